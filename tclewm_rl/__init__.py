@@ -1,0 +1,11 @@
+"""tclewm-rl: pixel world models with SIGReg on the latent (Raw LeWM) or on the temporally
+centered residual (TC-LeWM), built on TorchRL, and the tools to measure what those
+representations are worth for robot policy learning.
+
+Subpackages: ``envs`` (LIBERO-shaped dm_control benchmark), ``collectors`` (demonstrations and
+closed-loop evaluation through TorchRL collectors), ``data`` (windowed replay buffers on disk,
+MCAP/HDF5), ``modules`` (encoder, predictor, BC head), ``losses`` (SIGReg, prediction, LeWM,
+flow-matching BC), ``trainers`` and ``analysis``.
+"""
+
+__version__ = "0.1.0"

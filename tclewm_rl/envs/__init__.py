@@ -1,0 +1,1 @@
+"""tclewm_rl.envs."""
