@@ -1,0 +1,52 @@
+"""Figures are written as real PNG files."""
+
+import numpy as np
+import torch
+
+from tclewm_rl.analysis import (
+    MonteCarloConfig,
+    attention_rollout,
+    plot_attention_overlay,
+    plot_mc_delta_ep,
+    plot_mc_heatmap,
+    plot_norm_histograms,
+    plot_task_pca,
+    run_monte_carlo,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _is_png(path):
+    data = path.read_bytes()
+    return data.startswith(PNG_MAGIC) and len(data) > 5_000
+
+
+def test_mc_figures(tmp_path):
+    res = run_monte_carlo(
+        MonteCarloConfig(n_layouts=2, n_batches=2, var_c=(0, 2, 0.5), var_eps=(0.05, 1.3, 0.25))
+    )
+    assert _is_png(plot_mc_heatmap(res, tmp_path / "a" / "heat.png"))
+    assert _is_png(plot_mc_delta_ep(res, tmp_path / "b.png"))
+
+
+def test_latent_figures(tmp_path):
+    rng = np.random.default_rng(0)
+    task = np.repeat(np.arange(3), 60)
+    episode = np.repeat(np.arange(9), 20)
+    step = np.tile(np.arange(20), 9)
+    z = rng.normal(size=(180, 12))
+    assert _is_png(plot_norm_histograms({"raw": z, "tc": 2 * z + 1}, tmp_path / "norms.png"))
+    assert _is_png(plot_task_pca(z, task, episode, step, tmp_path / "pca.png", task_names={0: "open drawer"}))
+
+
+def test_attention_overlay(tmp_path):
+    att = [torch.softmax(torch.randn(3, 17, 17), -1) for _ in range(2)]
+    heat = attention_rollout(att).numpy()
+    img = np.random.default_rng(0).integers(0, 255, size=(3, 64, 64), dtype=np.uint8)
+    path = plot_attention_overlay(
+        {"agentview": img, "wrist": img.transpose(1, 2, 0)},
+        {"agentview": heat, "wrist": heat},
+        tmp_path / "att.png",
+    )
+    assert _is_png(path)
