@@ -43,3 +43,5 @@ CLS_TOKENS = "cls_tokens"  # [V, C]
 PRED_LATENT = "pred_latent"  # [D] predictor output for z_{t+1}
 ACTION_CHUNK = "action_chunk"  # [H, 7]
 ACTION_CHUNK_LEN = 8
+VISUAL_TOKENS = "visual_tokens"  # [V * (1 + 4*4), C]: per view CLS + 4x4 pooled patch grid, BC input
+IS_INIT = "is_init"  # bool [1], set by torchrl's InitTracker on the first step of an episode

@@ -286,14 +286,6 @@ def _field_type(tp):
     return tp, None, None
 
 
-def _parse_bool(s: str) -> bool:
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {s!r}")
-
-
 def config_parser(cls, *, description: str = "", skip: Sequence[str] = ()) -> argparse.ArgumentParser:
     """An ``argparse`` parser with one ``--option`` per field of dataclass ``cls``.
 
@@ -315,7 +307,7 @@ def config_parser(cls, *, description: str = "", skip: Sequence[str] = ()) -> ar
         help_ = f.metadata.get("help", "") + (f" (default: {default})" if default is not None else "")
         kw = dict(default=None, help=help_, dest=f.name)
         if tp is bool:
-            kw.update(type=_parse_bool, metavar="{true,false}")
+            kw.update(action=argparse.BooleanOptionalAction)  # --flag / --no-flag
         else:
             kw.update(type=tp)
             if nargs:

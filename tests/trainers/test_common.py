@@ -32,9 +32,7 @@ class _Cfg:
 
 def test_config_cli_overrides_only_given_options():
     p = config_parser(_Cfg)
-    cfg = config_from_args(
-        _Cfg(lr=0.5), p.parse_args(["--steps", "3", "--amp", "true", "--windows", "2", "8"])
-    )
+    cfg = config_from_args(_Cfg(lr=0.5), p.parse_args(["--steps", "3", "--amp", "--windows", "2", "8"]))
     assert cfg == _Cfg(steps=3, lr=0.5, amp=True, windows=(2, 8))
 
 
