@@ -1,1 +1,46 @@
-"""tclewm_rl.losses."""
+"""World-model losses as TorchRL ``LossModule`` classes.
+
+- :class:`PredictionLoss`: teacher-forced next-latent MSE (LeWM).
+- :class:`SIGRegLoss`: SIGReg on the latent (Raw LeWM) or on the temporally centred residual
+  (TC-LeWM), exact under ``torch.distributed``.
+- :class:`LeWMLoss`: prediction + lambda * SIGReg, with the variance-allocation diagnostics.
+- :class:`FlowMatchingBCLoss`: the flow-matching behaviour-cloning loss of the policy head.
+
+Each composes alone in a user's own loop::
+
+    pred_loss, sig_loss = PredictionLoss(), SIGRegLoss("residual", window=4)
+    td = world_model(batch)  # writes "latent" [B, T, D] and "pred_latent"
+    loss = pred_loss(td)["loss_pred"] + 0.09 * sig_loss(td)["loss_sigreg"]
+"""
+
+from tclewm_rl.losses.flow_matching import FlowMatchingBCLoss
+from tclewm_rl.losses.lewm import LeWMLoss, LeWMLossConfig
+from tclewm_rl.losses.prediction import PredictionLoss, prediction_mse
+from tclewm_rl.losses.sigreg import (
+    SIGRegConfig,
+    SIGRegLoss,
+    ep_knots_and_weights,
+    ep_null_mean,
+    epps_pulley,
+    sample_directions,
+    sigreg_statistic,
+    temporal_residual,
+    window_mean,
+)
+
+__all__ = [
+    "FlowMatchingBCLoss",
+    "LeWMLoss",
+    "LeWMLossConfig",
+    "PredictionLoss",
+    "prediction_mse",
+    "SIGRegConfig",
+    "SIGRegLoss",
+    "ep_knots_and_weights",
+    "ep_null_mean",
+    "epps_pulley",
+    "sample_directions",
+    "sigreg_statistic",
+    "temporal_residual",
+    "window_mean",
+]
