@@ -8,4 +8,11 @@ MCAP/HDF5), ``modules`` (encoder, predictor, BC head), ``losses`` (SIGReg, predi
 flow-matching BC), ``trainers`` and ``analysis``.
 """
 
+import os as _os
+
+# Headless MuJoCo rendering by default (EGL works on CPUs through Mesa llvmpipe). torchrl imports
+# MuJoCo when it is imported, and MuJoCo picks its GL backend then, so this must run first.
+_os.environ.setdefault("MUJOCO_GL", "egl")
+_os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
+
 __version__ = "0.1.0"

@@ -1,0 +1,81 @@
+"""Collect scripted-expert demonstrations with TorchRL collectors into an on-disk dataset.
+
+    python examples/collect_demos.py --suite goal --demos-per-task 50 --out data/goal
+    python examples/collect_demos.py --suite goal --demos-per-task 50 --out data/goal --workers 4
+    python examples/collect_demos.py --suite goal --demos-per-task 50 --out data/goal --workers 4 \
+        --backend ray
+
+Re-running the same command after an interruption (Ctrl-C, SIGKILL, a crash) resumes: committed
+episodes are kept and only the missing demonstrations are collected. --overwrite starts afresh.
+"""
+
+import os
+
+# Before anything imports torchrl (which imports MuJoCo and Ray): headless rendering, and Ray on
+# loopback only (Ray reads this variable when it is imported).
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--suite", default="goal")
+    parser.add_argument("--tasks", nargs="*", default=None, help="task names (default: the whole suite)")
+    parser.add_argument("--demos-per-task", type=int, default=50)
+    parser.add_argument("--out", required=True, help="dataset directory")
+    parser.add_argument("--workers", type=int, default=1, help="env workers (processes or Ray actors)")
+    parser.add_argument("--backend", choices=["auto", "direct", "process", "ray"], default="auto",
+                        help="auto: Collector for 1 worker, MultiSyncCollector for more")  # fmt: skip
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--val-fraction", type=float, default=0.1)
+    parser.add_argument("--max-attempts-per-task", type=int, default=None)
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="override the tasks' horizon")
+    parser.add_argument("--frames-per-batch", type=int, default=64, help="collector polling granularity")
+    parser.add_argument("--overwrite", action="store_true", help="delete an existing dataset at --out first")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import torch  # after argparse: --help stays instant
+
+    from tclewm_rl.collectors import CollectConfig, collect_demonstrations
+
+    torch.set_num_threads(args.threads)
+
+    cfg = CollectConfig(
+        suite=args.suite,
+        out=args.out,
+        demos_per_task=args.demos_per_task,
+        tasks=args.tasks,
+        workers=args.workers,
+        backend=args.backend,
+        image_size=args.image_size,
+        seed=args.seed,
+        overwrite=args.overwrite,
+        max_attempts_per_task=args.max_attempts_per_task,
+        frames_per_batch=args.frames_per_batch,
+        val_fraction=args.val_fraction,
+        env_kwargs={"max_steps": args.max_episode_steps} if args.max_episode_steps else {},
+        progress=not args.no_progress,
+    )
+    logging.getLogger("collect_demos").info("config: %s", json.dumps(cfg.__dict__))
+    ds = collect_demonstrations(cfg)
+    record = ds.manifest["collection"]
+    successes = record["attempts"] - record["failures"]
+    print(
+        f"{ds}\n  expert success {record['expert_success_rate']:.3f} ({successes}/{record['attempts']}), "
+        f"failed episodes dropped: {record['failures']}\n"
+        f"  train/val episodes: {len(ds.split('train'))}/{len(ds.split('val'))}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Export a demonstration dataset to MCAP for Foxglove.
+
+    python examples/export_mcap.py data/goal --out data/goal.mcap
+    python examples/export_mcap.py data/goal --out data/goal_mcap --per-episode --jpeg
+
+Open the file(s) in Foxglove (File > Open local file): Image panels on /camera/agentview/image and
+/camera/wrist/image, a Plot panel on /robot/action.action[0..6] or /robot/joint_states.position,
+a 3D panel on /robot/ee_pose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    parser.add_argument("--out", required=True, help="output .mcap file, or a directory with --per-episode")
+    parser.add_argument("--per-episode", action="store_true", help="one file per episode")
+    parser.add_argument("--jpeg", action="store_true", help="JPEG images instead of lossless PNG")
+    parser.add_argument("--jpeg-quality", type=int, default=95)
+    parser.add_argument("--episodes", type=int, nargs="*", default=None, help="episode ids (default: all)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from tclewm_rl.data import export_mcap, mcap_summary  # after argparse: --help stays instant
+
+    files = export_mcap(
+        args.dataset,
+        args.out,
+        image_format="jpeg" if args.jpeg else "png",
+        jpeg_quality=args.jpeg_quality,
+        per_episode=args.per_episode,
+        episodes=args.episodes,
+        overwrite=args.overwrite,
+    )
+    summary = mcap_summary(files[0])
+    print(f"wrote {len(files)} file(s), e.g. {files[0]}:")
+    for topic, (schema, count) in sorted(summary.items()):
+        print(f"  {topic:28s} {schema:26s} {count} messages")
+
+
+if __name__ == "__main__":
+    main()

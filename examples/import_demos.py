@@ -1,0 +1,56 @@
+"""Import demonstrations into the tclewm dataset format: LIBERO/robomimic HDF5 or tclewm MCAP.
+
+python examples/import_demos.py --hdf5 libero_goal/*.hdf5 --out data/libero_goal --image-size 64
+python examples/import_demos.py --mcap data/goal.mcap --out data/goal_from_mcap
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--hdf5", nargs="+", help="HDF5 files (one task each) or a directory of them")
+    src.add_argument("--mcap", nargs="+", help="MCAP file(s) from export_mcap.py, or a directory of them")
+    parser.add_argument("--out", required=True, help="dataset directory to create")
+    parser.add_argument("--image-size", type=int, default=64, help="HDF5: resize frames to this size")
+    parser.add_argument("--suite", default="libero", help="HDF5: suite name recorded in the manifest")
+    parser.add_argument(
+        "--image-convention",
+        choices=["auto", "opengl", "opencv"],
+        default="auto",
+        help="HDF5: 'auto' reads data.attrs['macros_image_convention'] (opengl = stored upside down)",
+    )
+    parser.add_argument("--max-demos-per-file", type=int, default=None)
+    parser.add_argument("--val-fraction", type=float, default=0.1)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from tclewm_rl.data import import_hdf5, import_mcap  # after argparse: --help stays instant
+
+    if args.hdf5:
+        paths = args.hdf5[0] if len(args.hdf5) == 1 else args.hdf5
+        ds = import_hdf5(
+            paths,
+            args.out,
+            image_size=args.image_size,
+            suite=args.suite,
+            image_convention=args.image_convention,
+            max_demos_per_file=args.max_demos_per_file,
+            overwrite=args.overwrite,
+            val_fraction=args.val_fraction,
+        )
+    else:
+        paths = args.mcap[0] if len(args.mcap) == 1 else args.mcap
+        ds = import_mcap(paths, args.out, overwrite=args.overwrite, val_fraction=args.val_fraction)
+    n_train, n_val = len(ds.split("train")), len(ds.split("val"))
+    print(f"{ds}: tasks {ds.manifest['tasks']}, train/val episodes {n_train}/{n_val}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,509 @@
+"""Expert demonstrations through TorchRL collectors, into a :class:`~tclewm_rl.data.DemoDataset`.
+
+One collector per task runs the task's scripted expert: ``Collector`` (one env in this process),
+``MultiSyncCollector`` (``workers`` env processes) or TorchRL's ``RayCollector``
+(``backend="ray"``, ``workers`` Ray actors on a loopback-only local Ray runtime). Collectors
+yield complete trajectories only (``trajs_per_batch`` with ``traj_format="cat"``); successful
+ones are appended to the dataset, failed ones are dropped and counted. The dataset's manifest is
+committed after every batch, so a killed run resumes where it stopped: it recounts the committed
+episodes per task and only collects what is missing, with fresh seeds derived from
+``(seed, task, attempts so far)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from tclewm_rl import keys as K
+from tclewm_rl.data.dataset import MANIFEST_NAME, DatasetError, DemoDataset, read_manifest
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "direct", "process", "ray")
+
+
+@dataclass
+class CollectConfig:
+    """Configuration of :func:`collect_demonstrations`.
+
+    Attributes:
+        suite: benchmark suite (``tclewm_rl.envs.list_suites()``).
+        out: dataset directory.
+        demos_per_task: successful demonstrations to keep per task.
+        tasks: task names to collect (``None`` = every task of the suite).
+        workers: env workers (processes or Ray actors) per task.
+        backend: ``"direct"`` (``Collector``, one env), ``"process"`` (``MultiSyncCollector``),
+            ``"ray"`` (TorchRL's ``RayCollector``), or ``"auto"`` (direct for 1 worker, else process).
+        image_size: camera resolution (H = W).
+        seed: base seed; per-run env seeds derive from it, the task and the attempts so far.
+        overwrite: replace an existing dataset at ``out`` (otherwise an existing one is resumed).
+        max_attempts_per_task: give up on a task after this many expert episodes
+            (default ``3 * demos_per_task + 10``).
+        frames_per_batch: collector polling granularity (frames per internal rollout).
+        val_fraction: fraction of each task's episodes in the validation split.
+        env_kwargs: extra keyword arguments for ``make_env`` (e.g. ``max_steps``: the horizon).
+        ray_tmpdir: Ray's temp dir (default ``out/.ray``, falling back to a short /tmp path when
+            that would exceed the Unix-socket path limit).
+        progress: show a tqdm bar.
+
+    Examples:
+        >>> from tclewm_rl.collectors import CollectConfig
+        >>> CollectConfig(suite="goal", out="data/goal", workers=4).resolved_backend
+        'process'
+        >>> CollectConfig(workers=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: workers=0 must be >= 1
+    """
+
+    suite: str = "goal"
+    out: str = "data/goal"
+    demos_per_task: int = 50
+    tasks: list[str] | None = None
+    workers: int = 1
+    backend: str = "auto"
+    image_size: int = 64
+    seed: int = 0
+    overwrite: bool = False
+    max_attempts_per_task: int | None = None
+    frames_per_batch: int = 64
+    val_fraction: float = 0.1
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    ray_tmpdir: str | None = None
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.demos_per_task < 1:
+            raise ValueError(f"demos_per_task={self.demos_per_task} must be >= 1")
+        if self.workers < 1:
+            raise ValueError(f"workers={self.workers} must be >= 1")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend={self.backend!r} must be one of {BACKENDS}")
+        if self.backend == "direct" and self.workers != 1:
+            raise ValueError(
+                f"backend='direct' runs one env; got workers={self.workers} (use backend='process')"
+            )
+        if self.image_size < 8:
+            raise ValueError(f"image_size={self.image_size} must be >= 8")
+        if self.frames_per_batch < 1:
+            raise ValueError(f"frames_per_batch={self.frames_per_batch} must be >= 1")
+        if self.max_attempts_per_task is not None and self.max_attempts_per_task < self.demos_per_task:
+            raise ValueError(
+                f"max_attempts_per_task={self.max_attempts_per_task} must be >= "
+                f"demos_per_task={self.demos_per_task}"
+            )
+
+    @property
+    def resolved_backend(self) -> str:
+        if self.backend == "auto":
+            return "direct" if self.workers == 1 else "process"
+        return self.backend
+
+
+# ---------------------------------------------------------------------------- env + expert
+def make_expert_env(suite: str, task: str, image_size: int, seed: int, env_kwargs: dict | None = None):
+    """The env of one task with its scripted expert (picklable for process / Ray workers)."""
+    from tclewm_rl.envs import make_env
+
+    return make_env(suite, task, image_size=image_size, seed=seed, **(env_kwargs or {}))
+
+
+def make_expert_policy(suite: str, task: str, seed: int, env_kwargs: dict | None = None):
+    """The task's scripted expert as a TensorDictModule (built where the collector runs it).
+
+    The expert reads observation keys only, so it is built from a camera-less env of the task
+    (no renderer, no images) and then drives the collector's own env(s).
+    """
+    from tclewm_rl.envs import make_env, make_expert
+
+    env = make_env(suite, task, seed=seed, **{**(env_kwargs or {}), "cameras": ()})
+    try:
+        return make_expert(env, seed=seed)
+    finally:
+        env.close()
+
+
+def _derive_seed(base: int, task_index: int, attempt: int) -> int:
+    # distinct, reproducible seeds per (task, resume point); workers add their index
+    return (base * 1_000_003 + task_index * 10_007 + attempt * 101) % (2**31 - 1)
+
+
+def split_rollout(batch: TensorDictBase) -> list[TensorDictBase]:
+    """Split a flat ``[sum L_i]`` batch of complete trajectories at ``("next", "done")``."""
+    batch = batch.reshape(-1)
+    done = batch[(K.NEXT, K.DONE)].reshape(batch.shape[0], -1).any(-1)
+    ends = done.nonzero().flatten().tolist()
+    out, start = [], 0
+    for end in ends:
+        out.append(batch[start : end + 1])
+        start = end + 1
+    if start != batch.shape[0]:
+        logger.warning("dropping %d trailing steps of an unfinished trajectory", batch.shape[0] - start)
+    return out
+
+
+def episode_succeeded(episode: TensorDictBase) -> bool:
+    """Expert success: the success flag is set at the episode's last step."""
+    success = episode.get((K.NEXT, K.SUCCESS), None)
+    if success is None:
+        raise DatasetError(
+            "the env's rollouts carry no ('next', 'success') flag; cannot tell successful demonstrations "
+            f"from failures. Keys present: {sorted(map(str, episode.keys(True, True)))}"
+        )
+    return bool(success.reshape(episode.shape[0], -1)[-1].any())
+
+
+# ---------------------------------------------------------------------------- collector factory
+def _ray_init(cfg: CollectConfig) -> tuple[str, str | None]:
+    """Start a loopback-only local Ray runtime with its temp files inside the run folder.
+
+    Returns:
+        (Ray's temp dir, the short-symlink directory to delete after ``ray.shutdown()`` or None).
+    """
+    # Must be set before ray is imported: otherwise Ray's GCS and raylet listen on every interface.
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    if "ray" in sys.modules:
+        # torchrl imports ray with torchrl.data, usually before we get here; Ray reads the variable
+        # into this constant at import time, so set the constant too (checked with `ss -ltn`).
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    tmp = Path(cfg.ray_tmpdir or Path(cfg.out).absolute() / ".ray")
+    tmp.mkdir(parents=True, exist_ok=True)
+    ray_dir, link_dir = str(tmp), None
+    # Ray's socket paths live ~60 characters below its temp dir and Unix sockets allow 107 bytes:
+    # for a long run folder, Ray gets a short symlink in /tmp pointing into it (files stay there).
+    if len(ray_dir) > 45:
+        link = Path(tempfile.mkdtemp(prefix="tclewm-ray-")) / "r"
+        link.symlink_to(tmp, target_is_directory=True)
+        logger.info("Ray temp dir %s is long for Unix socket paths; Ray uses the symlink %s to it", tmp, link)
+        ray_dir, link_dir = str(link), str(link.parent)
+    os.environ["RAY_TMPDIR"] = ray_dir
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(
+            address="local",
+            _node_ip_address="127.0.0.1",
+            include_dashboard=False,
+            num_cpus=max(cfg.workers, 1),
+            _temp_dir=ray_dir,
+            log_to_driver=False,
+            configure_logging=False,
+            # Ray runs an actor's methods on another thread than its constructor, and an EGL context
+            # is bound to the thread that made it current (EGL_BAD_ACCESS otherwise). OSMesa (the same
+            # Mesa rasteriser; identical frames in our check) has no such binding.
+            runtime_env={"env_vars": {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}},
+        )
+    return str(tmp), link_dir
+
+
+def make_collector(
+    env_fns: Sequence[Callable],
+    policy_factory: Callable | Sequence[Callable],
+    *,
+    backend: str,
+    frames_per_batch: int,
+    trajs_per_batch: int = 1,
+):
+    """A TorchRL collector yielding batches of ``trajs_per_batch`` complete trajectories (flat).
+
+    ``policy_factory`` builds the policy inside the worker that runs it (one per env, or one for all):
+    the scripted experts are stateful per env.
+
+    ``backend="direct"`` -> ``Collector``; ``"process"`` -> ``MultiSyncCollector`` (one env process
+    per entry of ``env_fns``); ``"ray"`` -> ``RayCollector`` (one actor per entry).
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    # the expert is stateless per step (no recurrent state), so no policy transforms are needed
+    local = dict(traj_format="cat", auto_register_policy_transforms=False)
+    common = dict(frames_per_batch=frames_per_batch, total_frames=-1, trajs_per_batch=trajs_per_batch)
+    if isinstance(policy_factory, Sequence):
+        if len(policy_factory) != len(env_fns):
+            raise ValueError(
+                f"got {len(policy_factory)} policy factories for {len(env_fns)} env constructors"
+            )
+        policy_factory = list(policy_factory)
+    if backend == "direct":
+        if len(env_fns) != 1:
+            raise ValueError(f"backend='direct' runs one env, got {len(env_fns)} env constructors")
+        factory = policy_factory[0] if isinstance(policy_factory, list) else policy_factory
+        return Collector(env_fns[0], policy_factory=factory, **local, **common)
+    if backend == "process":
+        return MultiSyncCollector(
+            list(env_fns), policy_factory=policy_factory, cat_results="stack", **local, **common
+        )
+    if backend == "ray":
+        # RayCollector loops while collected_frames < total_frames, so -1 ("endless") would yield
+        # nothing; a practically endless budget instead (we stop the loop ourselves).
+        common["total_frames"] = frames_per_batch * 10**12
+        return Collector(
+            list(env_fns),
+            backend="ray",
+            num_collectors=len(env_fns),
+            policy_factory=policy_factory,
+            collector_kwargs=local,
+            remote_configs={"num_cpus": 1, "memory": 1024**3},
+            **common,
+        )
+    raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS[1:]}")
+
+
+# ---------------------------------------------------------------------------- main entry point
+def _env_info(cfg: CollectConfig, tasks: list[str]) -> tuple[dict, int]:
+    """Env config recorded in the manifest and the episode horizon (probing every task's env)."""
+    from tclewm_rl.envs import get_task, make_env
+
+    privileged: dict[str, dict] = {}
+    per_task: dict[str, list[str]] = {}
+    control_hz = None
+    for task in tasks:
+        # camera-less probe: no renderer (and no GL context) in the collecting process
+        env = make_env(cfg.suite, task, image_size=cfg.image_size, **{**cfg.env_kwargs, "cameras": ()})
+        try:
+            control_hz = round(1.0 / env.sim.control_dt, 6)
+            spec = env.observation_spec[K.PRIVILEGED]
+            per_task[task] = sorted(spec.keys())
+            for name in per_task[task]:
+                entry = {
+                    "shape": list(spec[name].shape),
+                    "dtype": str(spec[name].dtype).removeprefix("torch."),
+                }
+                if privileged.setdefault(name, entry) != entry:
+                    raise DatasetError(
+                        f"privileged entry {name!r} has {entry} in {cfg.suite}/{task} but {privileged[name]} "
+                        "in another task of the suite; one dataset needs one layout per key"
+                    )
+        finally:
+            env.close()
+    if "max_steps" in cfg.env_kwargs:
+        horizons = {t: int(cfg.env_kwargs["max_steps"]) for t in tasks}
+    else:
+        horizons = {t: int(get_task(cfg.suite, t).max_steps) for t in tasks}
+    info = {
+        "image_size": cfg.image_size,
+        "cameras": list(cfg.env_kwargs.get("cameras", K.CAMERAS)),
+        "control_hz": control_hz,
+        "max_episode_steps": horizons,
+        "env_kwargs": cfg.env_kwargs,
+        # Tasks differ in their objects: the dataset stores the union of the suite's privileged
+        # entries, NaN where a task has no such object (privileged_keys lists the real ones).
+        "privileged": privileged,
+        "privileged_keys": per_task,
+    }
+    return info, max(horizons.values())
+
+
+def pad_privileged(episode: TensorDictBase, layout: dict[str, dict]) -> TensorDictBase:
+    """Add the suite's missing ``("privileged", name)`` entries to an episode, filled with NaN."""
+    n = episode.shape[0]
+    for name, spec in layout.items():
+        if episode.get((K.PRIVILEGED, name), None) is None:
+            dtype = getattr(torch, spec["dtype"])
+            episode.set((K.PRIVILEGED, name), torch.full((n, *spec["shape"]), float("nan"), dtype=dtype))
+    return episode
+
+
+def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
+    """Collect ``demos_per_task`` successful expert demonstrations per task into ``cfg.out``.
+
+    Resumes an interrupted collection at ``cfg.out`` (unless ``cfg.overwrite``), refusing to mix a
+    different suite, task list or env config into an existing dataset.
+
+    Returns:
+        the dataset (status ``"complete"`` unless a task ran out of attempts: ``"incomplete"``).
+    """
+    from tclewm_rl.envs import list_tasks
+
+    if cfg.resolved_backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ImportError("backend='ray' needs Ray: pip install 'tclewm-rl[ray]' (or 'ray[default]')")
+    all_tasks = list_tasks(cfg.suite)
+    if not all_tasks:
+        raise ValueError(f"suite {cfg.suite!r} has no tasks (yet); nothing to collect")
+    tasks = list(cfg.tasks) if cfg.tasks is not None else all_tasks
+    unknown = [t for t in tasks if t not in all_tasks]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {all_tasks}")
+    task_ids = {t: all_tasks.index(t) for t in tasks}
+    out = Path(cfg.out)
+    env_config, horizon = _env_info(cfg, tasks)
+    identity = {"suite": cfg.suite, "tasks": tasks, "env_config": env_config}
+
+    if (out / MANIFEST_NAME).exists() and not cfg.overwrite:
+        manifest = read_manifest(out)
+        theirs = {k: manifest.get(k) for k in identity}
+        if theirs != identity:
+            diff = {k: (theirs[k], identity[k]) for k in identity if theirs[k] != identity[k]}
+            raise DatasetError(
+                f"{out} holds a dataset collected with a different configuration {diff} "
+                "(existing, requested); "
+                "pass --overwrite to replace it or choose another --out"
+            )
+        ds = DemoDataset.open(out, writable=True)
+        logger.info("resuming collection in %s: %d episodes already committed", out, ds.num_episodes)
+    else:
+        capacity = len(tasks) * cfg.demos_per_task * horizon
+        ds = DemoDataset.create(
+            out,
+            capacity=capacity,
+            overwrite=cfg.overwrite,
+            val_fraction=cfg.val_fraction,
+            split_seed=cfg.seed,
+            info={**identity, "source": "collect", "collection": _new_record(cfg, tasks)},
+        )
+    record = ds.manifest.get("collection") or _new_record(cfg, tasks)
+    record["demos_per_task"] = cfg.demos_per_task
+    need = len(tasks) * cfg.demos_per_task
+    if ds.num_frames + (need - ds.num_episodes) * horizon > ds.capacity:
+        raise DatasetError(
+            f"{out} was sized for {ds.capacity} frames; {need} demonstrations of up to {horizon} steps "
+            "may not fit. Collect into a new --out (or --overwrite) to resize."
+        )
+    ray_link = None
+    if cfg.resolved_backend == "ray":
+        record["ray_tmpdir"], ray_link = _ray_init(cfg)
+    counts = {t: int((ds.episode_task_ids == task_ids[t]).sum()) for t in tasks}
+    bar = tqdm(
+        total=need,
+        initial=min(sum(counts.values()), need),
+        desc=f"collect {cfg.suite}",
+        unit="demo",
+        disable=not cfg.progress,
+    )
+    t_start, new_eps = time.perf_counter(), 0
+    complete = True
+    try:
+        for task in tasks:
+            if counts[task] >= cfg.demos_per_task:
+                continue
+            stats = record["per_task"].setdefault(task, {"attempts": 0, "successes": 0, "failures": 0})
+            max_attempts = cfg.max_attempts_per_task or 3 * cfg.demos_per_task + 10
+            seed = _derive_seed(cfg.seed, task_ids[task], stats["attempts"])
+            run = {
+                "task": task,
+                "seed": seed,
+                "worker_seeds": [seed + w for w in range(cfg.workers)],
+                "workers": cfg.workers,
+                "backend": cfg.resolved_backend,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            }
+            record["runs"].append(run)
+            env_fns = [
+                functools.partial(make_expert_env, cfg.suite, task, cfg.image_size, seed + w, cfg.env_kwargs)
+                for w in range(cfg.workers)
+            ]
+            # one expert per env: each is stateful and draws its own "demonstrator style" per episode
+            policy_factory = [
+                functools.partial(make_expert_policy, cfg.suite, task, seed + w, cfg.env_kwargs)
+                for w in range(cfg.workers)
+            ]
+            collector = make_collector(
+                env_fns,
+                policy_factory,
+                backend=cfg.resolved_backend,
+                frames_per_batch=cfg.frames_per_batch,
+                trajs_per_batch=cfg.workers,
+            )
+            try:
+                bar.set_description(f"collect {cfg.suite}/{task}")
+                stopped = True
+                for batch in collector:
+                    keep, infos = [], []
+                    for ep in split_rollout(batch):
+                        if counts[task] + len(keep) >= cfg.demos_per_task:
+                            continue  # surplus episode of the last batch (other workers): not an attempt
+                        stats["attempts"] += 1
+                        if episode_succeeded(ep):
+                            keep.append(pad_privileged(ep, env_config["privileged"]))
+                            infos.append({"task": task, "run_seed": seed, "attempt": stats["attempts"]})
+                        else:
+                            stats["failures"] += 1
+                    stats["successes"] += len(keep)
+                    _update_totals(record)
+                    ds.append_episodes(keep, episode_info=infos, update={"collection": record})
+                    counts[task] += len(keep)
+                    new_eps += len(keep)
+                    bar.update(len(keep))
+                    elapsed = time.perf_counter() - t_start
+                    bar.set_postfix(
+                        eps_per_s=f"{new_eps / max(elapsed, 1e-9):.2f}",
+                        expert_success=f"{record['expert_success_rate']:.2f}",
+                    )
+                    if counts[task] >= cfg.demos_per_task:
+                        stopped = False
+                        break
+                    if stats["attempts"] >= max_attempts:
+                        stopped = False
+                        logger.warning(
+                            "task %s: expert succeeded %d/%d times; stopping at max_attempts_per_task=%d",
+                            task,
+                            stats["successes"],
+                            stats["attempts"],
+                            max_attempts,
+                        )
+                        complete = False
+                        break
+                if stopped:
+                    raise RuntimeError(
+                        f"the {cfg.resolved_backend} collector for {cfg.suite}/{task} stopped yielding after "
+                        f"{counts[task]}/{cfg.demos_per_task} demonstrations (a worker died?); committed "
+                        f"episodes are safe, re-run the same command to resume"
+                    )
+            finally:
+                collector.shutdown()
+    finally:
+        bar.close()
+        if cfg.resolved_backend == "ray":
+            import ray
+
+            if ray.is_initialized():
+                ray.shutdown()
+            if ray_link is not None:
+                shutil.rmtree(ray_link, ignore_errors=True)
+    _update_totals(record)
+    ds.set_status("complete" if complete else "incomplete", update={"collection": record})
+    logger.info(
+        "collected %d new demonstrations in %.1fs (%s); expert success %.3f",
+        new_eps,
+        time.perf_counter() - t_start,
+        ds,
+        record["expert_success_rate"],
+    )
+    return ds
+
+
+def _new_record(cfg: CollectConfig, tasks: list[str]) -> dict:
+    return {
+        "config": {k: v for k, v in asdict(cfg).items() if k not in ("out", "overwrite", "progress")},
+        "demos_per_task": cfg.demos_per_task,
+        "seed": cfg.seed,
+        "per_task": {},
+        "runs": [],
+        "attempts": 0,
+        "failures": 0,
+        "expert_success_rate": 0.0,
+    }
+
+
+def _update_totals(record: dict) -> None:
+    attempts = sum(s["attempts"] for s in record["per_task"].values())
+    successes = sum(s["successes"] for s in record["per_task"].values())
+    record["attempts"] = attempts
+    record["failures"] = attempts - successes
+    record["expert_success_rate"] = successes / attempts if attempts else 0.0

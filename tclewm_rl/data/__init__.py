@@ -1,0 +1,47 @@
+"""tclewm_rl.data: demonstrations on disk, windowed sampling, MCAP export/import, HDF5 import.
+
+- :class:`DemoDataset`: a ``TensorDictReplayBuffer`` over ``LazyMemmapStorage`` + JSON manifest.
+- :class:`WindowSampler`: [B, T] windows with frame skip on TorchRL's ``SliceSampler``.
+- :func:`export_mcap` / :func:`import_mcap`: Foxglove-viewable MCAP and back.
+- :func:`import_hdf5`: LIBERO / robomimic HDF5 (needs the ``hdf5`` extra).
+"""
+
+import os
+
+# torchrl imports MuJoCo at import time (its custom mujoco envs); MuJoCo picks its GL backend then,
+# so the headless default has to be in place before torchrl is imported (as in tclewm_rl.envs).
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+from tclewm_rl.data.dataset import (
+    MANIFEST_NAME,
+    STORAGE_DIRNAME,
+    DatasetError,
+    DemoDataset,
+    read_manifest,
+    select_step_keys,
+    split_episodes,
+)
+from tclewm_rl.data.hdf5_import import import_hdf5, read_hdf5_demos
+from tclewm_rl.data.mcap_io import export_mcap, import_mcap, mcap_summary, read_mcap_episodes
+from tclewm_rl.data.sampler import WindowConfig, WindowSampler, window_table
+
+__all__ = [
+    "MANIFEST_NAME",
+    "STORAGE_DIRNAME",
+    "DatasetError",
+    "DemoDataset",
+    "WindowConfig",
+    "WindowSampler",
+    "export_mcap",
+    "import_hdf5",
+    "import_mcap",
+    "mcap_summary",
+    "read_hdf5_demos",
+    "read_manifest",
+    "read_mcap_episodes",
+    "select_step_keys",
+    "split_episodes",
+    "window_table",
+]

@@ -1,0 +1,607 @@
+"""World-model training: Raw LeWM or TC-LeWM on windowed demonstrations.
+
+``train_world_model(cfg)`` is the whole recipe (``examples/train_wm.py`` is a thin CLI over it):
+
+1. open the dataset (collecting a small default one first when ``cfg.data`` does not exist and
+   ``cfg.collect_if_missing``), check it fits the model config (image size, views, action dim);
+2. build the world model (action standardiser → multi-view encoder → predictor) and
+   :class:`~tclewm_rl.losses.LeWMLoss` (SIGReg on z for ``raw``, on r = z − z̄ for ``tc``);
+3. AdamW with linear warm-up + cosine decay, gradient clipping, bf16 autocast where supported;
+4. log to a TorchRL logger, checkpoint atomically (weights, optimiser, RNG streams, logger state),
+   resume bit-identically on CPU, stop with a clear message on a non-finite loss.
+
+Under ``torchrun`` each rank samples its own windows, the model runs under
+``DistributedDataParallel`` and SIGReg is computed on the global batch (autograd-aware all-reduce
+of the characteristic-function sums inside the loss), so a step equals one on the concatenated
+batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from tclewm_rl import keys
+from tclewm_rl.trainers.common import (
+    DistInfo,
+    NonFiniteLossError,
+    autocast,
+    init_distributed,
+    load_checkpoint,
+    make_logger,
+    resolve_device,
+    resolve_precision,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+    warmup_cosine,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "TRAIN_PRESETS",
+    "TrainWMConfig",
+    "StackedActionStandardizer",
+    "build_world_model",
+    "load_world_model",
+    "train_world_model",
+    "WorldModelTrainer",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "summary.json"
+CHECKPOINT_FORMAT = "tclewm-rl/world-model/1"
+
+# Training defaults per preset. ``paper`` is the paper's / LeWM's recipe; ``cpu`` is sized so that
+# ``python examples/train_wm.py`` (collection included) finishes in ~15 min on a 2-core CPU. The
+# small cpu model trains few steps, so it uses a larger learning rate than the paper's 5e-5.
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": dict(steps=1500, batch_size=32, lr=3e-4, num_directions=1024),
+    "paper": dict(steps=10_000, batch_size=128, lr=5e-5, num_directions=1024),
+}
+
+
+def _f(default, help_: str, **kw):
+    return field(default=default, metadata={"help": help_}, **kw)
+
+
+@dataclass
+class TrainWMConfig:
+    """World-model training configuration (every field is a ``--flag`` of ``examples/train_wm.py``).
+
+    Build it with :meth:`from_preset` to take a preset's step count, batch size and learning rate.
+    """
+
+    preset: Literal["cpu", "paper"] = _f("cpu", "model size and training defaults: cpu or paper")
+    method: Literal["raw", "tc"] = _f("tc", "SIGReg target: raw (latent z) or tc (residual z - mean_W z)")
+    window: int = _f(4, "TC centering window W in frames (2 <= W <= num_frames)")
+    sigreg_weight: float = _f(0.09, "lambda, weight of SIGReg")
+    num_directions: int = _f(1024, "J, random SIGReg directions per step")
+    data: str = _f("data/spatial-wm", "dataset directory (collected there first if missing)")
+    collect_if_missing: bool = _f(True, "collect a small dataset at --data when none exists")
+    suite: str = _f("spatial", "suite collected when --data does not exist")
+    demos_per_task: int = _f(6, "demonstrations per task collected when --data does not exist")
+    collect_workers: int = _f(2, "env workers for that collection")
+    image_size: int = _f(64, "render size for that collection (must match the preset's encoder)")
+    out: str = _f("runs/wm", "output directory: checkpoint.pt, summary.json, logs")
+    steps: int = _f(1500, "optimizer steps")
+    batch_size: int = _f(32, "windows per step (global: split over ranks under torchrun)")
+    lr: float = _f(3e-4, "peak AdamW learning rate")
+    weight_decay: float = _f(1e-3, "AdamW weight decay")
+    warmup_frac: float = _f(0.01, "fraction of steps of linear warm-up before cosine decay")
+    grad_clip: float = _f(1.0, "gradient-norm clip (0 disables)")
+    num_frames: int = _f(4, "T, frames per training window (h = T - 1 context frames)")
+    frame_skip: int = _f(4, "k, raw steps between kept frames (their actions are stacked)")
+    seed: int = _f(0, "seed of model init, sampling and SIGReg directions")
+    precision: Literal["auto", "fp32", "bf16"] = _f("auto", "auto = bf16 where the CPU/GPU supports it")
+    device: str = _f("auto", "auto, cpu or cuda[:N]")
+    logger: Literal["csv", "tensorboard", "none"] = _f("csv", "TorchRL logger")
+    log_every: int = _f(10, "steps between logged training metrics")
+    val_every: int = _f(250, "steps between validation passes (0: only at the end)")
+    val_batches: int = _f(4, "batches per validation pass")
+    ckpt_every: int = _f(250, "steps between checkpoints (the last step always checkpoints)")
+    resume: bool = _f(False, "continue the run in --out from its checkpoint")
+    overwrite: bool = _f(False, "replace an existing run in --out")
+    stop_after: int = _f(0, "stop this session after N more steps (checkpointed); 0 = run to --steps")
+    progress: bool = _f(True, "show a progress bar")
+    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+
+    def __post_init__(self):
+        if self.preset not in TRAIN_PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {sorted(TRAIN_PRESETS)}")
+        if self.method not in ("raw", "tc"):
+            raise ValueError(f"method={self.method!r} must be 'raw' or 'tc'")
+        if self.num_frames < 2:
+            raise ValueError(f"num_frames={self.num_frames} must be >= 2 (a context frame and a target)")
+        if self.method == "tc" and not 2 <= self.window <= self.num_frames:
+            raise ValueError(
+                f"window={self.window} must satisfy 2 <= W <= num_frames={self.num_frames}: W = 1 makes the "
+                "residual identically 0 and W > T has no frames to centre over"
+            )
+        for name in (
+            "steps",
+            "batch_size",
+            "num_directions",
+            "frame_skip",
+            "demos_per_task",
+            "collect_workers",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.val_every < 0 or self.val_batches < 0:
+            raise ValueError(f"val_every={self.val_every} and val_batches={self.val_batches} must be >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
+        if self.sigreg_weight < 0:
+            raise ValueError(f"sigreg_weight={self.sigreg_weight} must be >= 0")
+        if self.resume and self.overwrite:
+            raise ValueError("resume=True and overwrite=True contradict each other; pick one")
+
+    @classmethod
+    def from_preset(cls, preset: str = "cpu", **overrides) -> TrainWMConfig:
+        """The preset's training defaults, then ``overrides``."""
+        if preset not in TRAIN_PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(TRAIN_PRESETS)}")
+        return cls(preset=preset, **{**TRAIN_PRESETS[preset], **overrides})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class StackedActionStandardizer(nn.Module):
+    """Z-scores frame-skip-stacked actions ``[*, T, k·A]`` with per-dimension stats ``[A]``.
+
+    The statistics are buffers, so they live in the checkpoint beside the weights and training,
+    evaluation and analysis standardise identically (STYLE: statistics travel with the weights).
+
+    Examples:
+        >>> norm = StackedActionStandardizer(torch.zeros(7), 2 * torch.ones(7))
+        >>> norm(torch.full((2, 4, 28), 4.0)).unique()
+        tensor([2.])
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, *, min_std: float = 1e-6):
+        super().__init__()
+        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float32).reshape(-1)
+        if mean.shape != std.shape:
+            raise ValueError(f"mean {tuple(mean.shape)} and std {tuple(std.shape)} must match")
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", torch.where(std < min_std, torch.ones_like(std), std))
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        a = self.mean.numel()
+        if action.shape[-1] % a:
+            raise ValueError(f"action last dim {action.shape[-1]} is not a multiple of the {a}-D action")
+        shaped = action.unflatten(-1, (-1, a))  # [*, T, k, A]
+        return ((shaped - self.mean) / self.std).flatten(-2)
+
+
+def build_world_model(model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor) -> TensorDictSequential:
+    """Action standardiser → encoder → predictor, as one TensorDictSequential.
+
+    ``wm["encoder"]`` and ``wm["predictor"]`` are the TensorDictModules of
+    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``.
+    """
+    from tclewm_rl.modules import make_world_model
+
+    core = make_world_model(model_cfg)
+    norm = TensorDictModule(
+        StackedActionStandardizer(action_mean, action_std), in_keys=[keys.ACTION], out_keys=[keys.ACTION]
+    )
+    return TensorDictSequential(
+        {"action_norm": norm, "encoder": core["encoder"], "predictor": core["predictor"]}
+    )
+
+
+def _model_config(cfg: TrainWMConfig):
+    from tclewm_rl.modules.presets import get_preset
+
+    mc = get_preset(cfg.preset)
+    mc.predictor = dataclasses.replace(
+        mc.predictor, action_dim=cfg.frame_skip * keys.ACTION_DIM, history=cfg.num_frames - 1
+    )
+    return mc
+
+
+def _dataset_fingerprint(ds) -> str:
+    m = ds.manifest
+    blob = json.dumps(
+        {"episodes": m.get("episodes", {}).get("lengths"), "stats": m.get("stats")},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def open_or_collect_dataset(cfg: TrainWMConfig, dist: DistInfo):
+    """Open ``cfg.data``; collect a small default dataset there first when it does not exist."""
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.data.dataset import MANIFEST_NAME
+
+    path = Path(cfg.data)
+    if not (path / MANIFEST_NAME).exists():
+        if not cfg.collect_if_missing:
+            raise FileNotFoundError(
+                f"no dataset at {str(path)!r} (no {MANIFEST_NAME}); collect one with "
+                f"`python examples/collect_demos.py --suite {cfg.suite} --out {path}` or pass "
+                "--collect-if-missing true"
+            )
+        if dist.is_main:
+            from tclewm_rl.collectors import CollectConfig, collect_demonstrations
+
+            log.info(
+                "no dataset at %s: collecting %d demos/task of suite %r", path, cfg.demos_per_task, cfg.suite
+            )
+            collect_demonstrations(
+                CollectConfig(
+                    suite=cfg.suite,
+                    out=str(path),
+                    demos_per_task=cfg.demos_per_task,
+                    workers=cfg.collect_workers,
+                    image_size=cfg.image_size,
+                    seed=cfg.seed,
+                    progress=cfg.progress,
+                )
+            )
+        if dist.enabled:
+            torch.distributed.barrier()
+    return DemoDataset.open(path)
+
+
+def check_dataset_fits(ds, model_cfg, cfg: TrainWMConfig) -> None:
+    """Refuse a dataset whose images, views or actions do not fit the model, saying what to do."""
+    views = tuple(v for _, v in ds.pixel_keys)
+    want = tuple(model_cfg.encoder.views)
+    missing = [v for v in want if v not in views]
+    if missing:
+        raise ValueError(
+            f"dataset {ds.path} has camera views {views} but the {cfg.preset!r} model needs {want} "
+            f"(missing {missing}); collect with both cameras or change the encoder views"
+        )
+    schema = ds.schema or {}
+    for v in want:
+        shape = schema.get(f"pixels/{v}", {}).get("shape")
+        if shape is not None and tuple(shape[-2:]) != (model_cfg.encoder.image_size,) * 2:
+            raise ValueError(
+                f"dataset {ds.path} stores {v} images of {shape[-2]}x{shape[-1]} px but preset "
+                f"{cfg.preset!r} "
+                f"expects {model_cfg.encoder.image_size} px; collect with --image-size "
+                f"{model_cfg.encoder.image_size} or choose the matching preset"
+            )
+    act = schema.get("action", {}).get("shape")
+    if act is not None and tuple(act[-1:]) != (keys.ACTION_DIM,):
+        raise ValueError(
+            f"dataset {ds.path} has actions of shape {act}; the world model expects {keys.ACTION_DIM}-D "
+            "end-effector-delta actions"
+        )
+
+
+class WorldModelTrainer:
+    """Holds the model, loss, optimiser and logger of one run; :meth:`update` is one pure step.
+
+    Use :func:`train_world_model` for the whole recipe; the trainer is public for users who want
+    their own outer loop (``trainer.update(batch)`` returns the detached loss TensorDict).
+    """
+
+    def __init__(self, cfg: TrainWMConfig, dataset, *, dist: DistInfo | None = None):
+        from tclewm_rl.data import WindowConfig, WindowSampler
+        from tclewm_rl.losses import LeWMLoss
+
+        self.cfg = cfg
+        self.dist = dist or DistInfo()
+        self.device = resolve_device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        self.dataset = dataset
+        self.model_cfg = _model_config(cfg)
+        check_dataset_fits(dataset, self.model_cfg, cfg)
+        if cfg.batch_size % self.dist.world_size:
+            raise ValueError(
+                f"batch_size={cfg.batch_size} must be divisible by the {self.dist.world_size} ranks"
+            )
+        seed_everything(cfg.seed)  # same initial weights on every rank
+        stats = dataset.stats["action"]
+        self.world_model = build_world_model(self.model_cfg, stats["mean"], stats["std"]).to(self.device)
+        # Under torchrun the loss runs the model through DDP (gradient averaging over ranks); the
+        # SIGReg inside the loss all-reduces its characteristic functions, so its value and
+        # gradient are those of the global batch.
+        model_for_loss = self.world_model
+        if self.dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            model_for_loss = DistributedDataParallel(
+                self.world_model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        self.loss = LeWMLoss(
+            model_for_loss,
+            method=cfg.method,
+            sigreg_weight=cfg.sigreg_weight,
+            window=cfg.window,
+            num_directions=cfg.num_directions,
+            seed=cfg.seed,
+        ).to(self.device)
+        params = [p for p in self.world_model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, warmup_cosine(cfg.steps, cfg.warmup_frac)
+        )
+        # Windows are drawn from torch's global RNG (seeded per rank), so the RNG state saved in
+        # the checkpoint also restores the sampling stream on resume.
+        seed_everything(cfg.seed + 1000 * self.dist.rank)
+        wcfg = dict(batch_size=cfg.batch_size // self.dist.world_size, num_frames=cfg.num_frames,
+                    frame_skip=cfg.frame_skip,
+                    pixel_keys=[(keys.PIXELS, v) for v in self.model_cfg.encoder.views])  # fmt: skip
+        self.train_sampler = WindowSampler(dataset, WindowConfig(split="train", **wcfg))
+        self.val_sampler = None
+        if dataset.split("val").numel():
+            try:
+                self.val_sampler = WindowSampler(dataset, WindowConfig(split="val", **wcfg))
+            except Exception as e:  # noqa: BLE001 - a short val split only disables validation
+                log.warning("validation disabled: %s", e)
+        self.step = 0
+        self.last_finite: dict[str, float] = {}
+        self.logger = None
+
+    # -- one step ------------------------------------------------------------------------------
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One optimiser step on ``batch`` ([B, T] windows); returns the detached loss TensorDict."""
+        self.world_model.train()
+        batch = batch.to(self.device, non_blocking=True)
+        with autocast(self.device, self.precision):
+            out = self.loss(batch)
+        total = out["loss_pred"] + out["loss_sigreg"]
+        if not torch.isfinite(total):
+            raise NonFiniteLossError(
+                f"non-finite loss at step {self.step}: loss_pred={float(out['loss_pred'].detach())}, "
+                f"loss_sigreg={float(out['loss_sigreg'].detach())}; "
+                f"last finite values: {self.last_finite or 'none'}. "
+                "No checkpoint was written for this step; lower --lr, use --precision fp32, or check the "
+                "data."
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if self.cfg.grad_clip > 0:
+            gn = torch.nn.utils.clip_grad_norm_(self.world_model.parameters(), self.cfg.grad_clip)
+        else:
+            gn = torch.nn.utils.clip_grad_norm_(self.world_model.parameters(), float("inf"))
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        out = out.detach()
+        out.set("loss", total.detach())
+        out.set("grad_norm", gn.detach())
+        self.last_finite = {k: round(float(v), 6) for k, v in out.items() if v.numel() == 1}
+        return out
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        if self.val_sampler is None or self.cfg.val_batches == 0:
+            return {}
+        self.world_model.eval()
+        acc: dict[str, float] = {}
+        for _ in range(self.cfg.val_batches):
+            with autocast(self.device, self.precision):
+                out = self.loss(self.val_sampler.sample().to(self.device))
+            for k, v in out.items():
+                acc[k] = acc.get(k, 0.0) + float(v) / self.cfg.val_batches
+        self.world_model.train()
+        return acc
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "step": self.step,
+            "train_config": self.cfg.to_dict(),
+            "model_config": self.model_cfg.to_dict(),
+            "world_model": self.world_model.state_dict(),
+            "sigreg": self.loss.sigreg_loss.state_dict(),  # the direction stream's counter
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": rng_state(),
+            "logger": self.logger.state_dict()
+            if self.logger is not None and hasattr(self.logger, "state_dict")
+            else None,
+            "dataset": {"path": str(self.dataset.path), "fingerprint": _dataset_fingerprint(self.dataset)},
+            "action_stats": {k: v.tolist() for k, v in self.dataset.stats["action"].items()},
+            "versions": {"torch": torch.__version__},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"not a world-model checkpoint (format={state.get('format')!r})")
+        fp = _dataset_fingerprint(self.dataset)
+        if state["dataset"]["fingerprint"] != fp:
+            raise ValueError(
+                f"the checkpoint was trained on a different dataset ({state['dataset']['path']}, fingerprint "
+                f"{state['dataset']['fingerprint']}) than {self.dataset.path} ({fp}); resume with the same "
+                "--data"
+            )
+        self.world_model.load_state_dict(state["world_model"])
+        self.loss.sigreg_loss.load_state_dict(state["sigreg"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"])
+        self.step = int(state["step"])
+
+    def save(self, path: Path) -> None:
+        for name, p in self.world_model.named_parameters():
+            if not torch.isfinite(p).all():
+                raise NonFiniteLossError(
+                    f"parameter {name} is not finite at step {self.step}; checkpoint not written"
+                )
+        save_checkpoint(path, self.state_dict())
+
+
+def _prepare_out(cfg: TrainWMConfig) -> Path:
+    out = Path(cfg.out)
+    ckpt = out / CHECKPOINT_NAME
+    if cfg.resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}; start a new run without --resume")
+    elif ckpt.exists() and not cfg.overwrite:
+        raise FileExistsError(
+            f"{out} already holds a run ({ckpt.name}); pass --resume to continue it or --overwrite to "
+            "replace it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
+    """Train a world model as configured; returns the final summary (also in ``out/summary.json``)."""
+    from tqdm.auto import tqdm
+
+    from tclewm_rl.modules.factories import parameter_count
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    dist = init_distributed(device)
+    out = _prepare_out(cfg) if dist.is_main else Path(cfg.out)
+    if dist.enabled:
+        torch.distributed.barrier()
+    ds = open_or_collect_dataset(cfg, dist)
+    trainer = WorldModelTrainer(cfg, ds, dist=dist)
+    ckpt_path = out / CHECKPOINT_NAME
+    logger_state = None
+    if cfg.resume:
+        state = load_checkpoint(ckpt_path)
+        saved = TrainWMConfig(**state["train_config"])
+        changed = {
+            k: (getattr(saved, k), getattr(cfg, k))
+            for k in ("preset", "method", "window", "sigreg_weight", "num_directions", "steps", "batch_size",
+                      "lr", "num_frames", "frame_skip", "seed")
+            if getattr(saved, k) != getattr(cfg, k)
+        }  # fmt: skip
+        if changed:
+            raise ValueError(
+                f"--resume with a different config than the checkpoint's: {changed} (saved, given)"
+            )
+        trainer.load_state_dict(state)
+        logger_state = state.get("logger")
+        log.info("resumed %s at step %d", ckpt_path, trainer.step)
+    if dist.is_main:
+        trainer.logger = make_logger(cfg.logger, out / "logs", f"wm_{cfg.method}", state_dict=logger_state)
+        n_enc = parameter_count(trainer.world_model["encoder"])
+        n_pred = parameter_count(trainer.world_model["predictor"])
+        log.info("config: %s", json.dumps(cfg.to_dict()))
+        log.info(
+            "world model: encoder %.2fM, predictor %.2fM params; %s on %s, precision %s; %d windows in train",
+            n_enc / 1e6, n_pred / 1e6, cfg.method, trainer.device, trainer.precision,
+            trainer.train_sampler.num_windows,
+        )  # fmt: skip
+        if trainer.logger is not None and trainer.step == 0:
+            trainer.logger.log_hparams({**cfg.to_dict(), "params/encoder": n_enc, "params/predictor": n_pred})
+
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=cfg.steps,
+        initial=trainer.step,
+        disable=not (cfg.progress and dist.is_main),
+        desc=f"wm[{cfg.method}]",
+    )
+    last: TensorDictBase | None = None
+    sample_s = step_s = 0.0
+    stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
+    while trainer.step < stop_at:
+        ts = time.perf_counter()
+        batch = trainer.train_sampler.sample()
+        tu = time.perf_counter()
+        last = trainer.update(batch)
+        te = time.perf_counter()
+        sample_s += tu - ts
+        step_s += te - tu
+        step = trainer.step
+        if dist.is_main and (step % cfg.log_every == 0 or step == cfg.steps):
+            if trainer.logger is not None:
+                for k, v in last.items():
+                    trainer.logger.log_scalar(f"train/{k}", float(v), step=step)
+                trainer.logger.log_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step=step)
+                trainer.logger.log_scalar("time/sample_s", sample_s / cfg.log_every, step=step)
+                trainer.logger.log_scalar("time/update_s", step_s / cfg.log_every, step=step)
+            bar.set_postfix(
+                pred=f"{float(last['loss_pred']):.4f}", sigreg=f"{float(last['sigreg']):.3f}",
+                r_var=f"{float(last.get('var_residual', torch.nan)):.3f}",
+            )  # fmt: skip
+            sample_s = step_s = 0.0
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+            val = trainer.validate()
+            if dist.is_main and trainer.logger is not None:
+                for k, v in val.items():
+                    trainer.logger.log_scalar(f"val/{k}", v, step=step)
+        if dist.is_main and (step % cfg.ckpt_every == 0 or step == stop_at):
+            trainer.save(ckpt_path)
+        bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - t0
+    val = trainer.validate()
+    summary = {
+        "steps": trainer.step,
+        "method": cfg.method,
+        "preset": cfg.preset,
+        "train_wall_s_this_session": round(wall, 2),
+        "precision": trainer.precision,
+        "device": str(trainer.device),
+        "world_size": dist.world_size,
+        "final_train": {k: float(v) for k, v in last.items()} if last is not None else {},
+        "final_val": val,
+        "checkpoint": str(ckpt_path),
+    }
+    if dist.is_main:
+        if trainer.logger is not None:
+            for k, v in val.items():
+                trainer.logger.log_scalar(f"val/{k}", v, step=trainer.step)
+        (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
+        src = val or summary["final_train"]
+        log.info(
+            "done: %d steps in %.1f s; loss_pred %.4f, sigreg %.3f; variance allocation: persistent %.4f, "
+            "residual %.4f (%s)",
+            trainer.step, wall, src.get("loss_pred", float("nan")), src.get("sigreg", float("nan")),
+            src.get("var_persistent", float("nan")), src.get("var_residual", float("nan")),
+            "val" if val else "train",
+        )  # fmt: skip
+    if dist.enabled:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def load_world_model(path: str | os.PathLike, *, device="cpu") -> tuple[TensorDictSequential, dict[str, Any]]:
+    """Load a trained world model (eval mode) and its checkpoint metadata from ``checkpoint.pt``
+    (or a run directory holding one)."""
+    from tclewm_rl.modules.presets import WorldModelConfig
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    state = load_checkpoint(path, map_location=device)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a world-model checkpoint (format={state.get('format')!r})")
+    mc = WorldModelConfig(**state["model_config"])
+    stats = state["action_stats"]
+    wm = build_world_model(mc, torch.tensor(stats["mean"]), torch.tensor(stats["std"]))
+    wm.load_state_dict(state["world_model"])
+    wm.to(device).eval()
+    meta = {k: state[k] for k in ("step", "train_config", "model_config", "dataset", "action_stats")}
+    return wm, meta

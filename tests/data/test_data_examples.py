@@ -1,0 +1,45 @@
+"""examples/export_mcap.py and examples/import_demos.py end to end, in subprocesses."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from test_hdf5_import import write_libero_file
+
+from tclewm_rl import keys as K
+from tclewm_rl.data import DemoDataset
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _run(script, *args):
+    return subprocess.run([sys.executable, str(ROOT / "examples" / script), *map(str, args)],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+def test_help():
+    for script in ("export_mcap.py", "import_demos.py", "collect_demos.py"):
+        res = _run(script, "--help")
+        assert res.returncode == 0 and "--out" in res.stdout, res.stderr
+
+
+def test_export_then_import_mcap_cli(tmp_path, dataset):
+    out = tmp_path / "x.mcap"
+    res = _run("export_mcap.py", dataset.path, "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert "/camera/wrist/image" in res.stdout and "foxglove.CompressedImage" in res.stdout
+    res = _run("import_demos.py", "--mcap", out, "--out", tmp_path / "back")
+    assert res.returncode == 0, res.stderr
+    back = DemoDataset.open(tmp_path / "back", verify="full")
+    assert torch.equal(back.data[K.PIXELS_AGENTVIEW], dataset.data[K.PIXELS_AGENTVIEW])
+
+
+def test_import_hdf5_cli(tmp_path):
+    path = write_libero_file(tmp_path / "t.hdf5")
+    res = _run("import_demos.py", "--hdf5", path, "--out", tmp_path / "ds", "--image-size", 16)
+    assert res.returncode == 0, res.stderr
+    ds = DemoDataset.open(tmp_path / "ds")
+    assert ds.num_episodes == 2 and ds.schema["pixels/agentview"]["shape"] == [3, 16, 16]

@@ -1,0 +1,150 @@
+"""World-model training end to end on a small synthetic dataset in the real on-disk format."""
+
+import json
+import math
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tclewm_rl import keys
+from tclewm_rl.data import DemoDataset
+from tclewm_rl.trainers.common import NonFiniteLossError
+from tclewm_rl.trainers.world_model import TrainWMConfig, load_world_model, train_world_model
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _episode(n: int, size: int, task: int, gen: torch.Generator, bad_action: bool = False) -> TensorDict:
+    # A moving bright square: frames change with the actions, like a real episode would.
+    px = torch.zeros(n, 3, size, size, dtype=torch.uint8)
+    pos = torch.randint(0, size - 8, (2,), generator=gen)
+    act = torch.rand(n, 7, generator=gen) * 2 - 1
+    for t in range(n):
+        pos = (pos + (act[t, :2] * 2).round().long()).clamp(0, size - 8)
+        px[t, :, pos[0] : pos[0] + 8, pos[1] : pos[1] + 8] = 255
+    if bad_action:
+        act[3, 0] = math.inf
+    return TensorDict(
+        {
+            keys.ACTION: act,
+            keys.TASK_ID: torch.full((n,), task, dtype=torch.long),
+            keys.PIXELS_AGENTVIEW: px,
+            keys.PIXELS_WRIST: px.flip(-1),
+            keys.EE_POS: torch.rand(n, 3, generator=gen),
+            (keys.NEXT, keys.DONE): torch.arange(n).eq(n - 1).unsqueeze(-1),
+        },
+        [n],
+    )
+
+
+def make_dataset(path: Path, *, size: int = 64, episodes: int = 10, bad: bool = False) -> Path:
+    gen = torch.Generator().manual_seed(0)
+    ds = DemoDataset.create(path, capacity=episodes * 40, info={"suite": "synthetic"}, val_fraction=0.2)
+    ds.append_episodes([_episode(40, size, i % 2, gen, bad_action=bad and i == 0) for i in range(episodes)])
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("wm") / "data")
+
+
+def _cfg(data: Path, out: Path, **kw) -> TrainWMConfig:
+    base = dict(data=str(data), out=str(out), steps=6, batch_size=4, num_directions=64, log_every=1,
+                val_every=3, val_batches=1, ckpt_every=3, progress=False, collect_if_missing=False,
+                precision="fp32")  # fmt: skip
+    return TrainWMConfig.from_preset("cpu", **{**base, **kw})
+
+
+def test_train_writes_checkpoint_summary_and_logs(dataset, tmp_path):
+    summary = train_world_model(_cfg(dataset, tmp_path / "run", method="tc"))
+    assert summary["steps"] == 6
+    assert {"loss_pred", "loss_sigreg", "var_persistent", "var_residual"} <= set(summary["final_train"])
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["method"] == "tc"
+    scalars = list((tmp_path / "run" / "logs").rglob("train/loss_pred.csv"))
+    assert scalars and len(scalars[0].read_text().splitlines()) == 6
+    wm, meta = load_world_model(tmp_path / "run")
+    assert meta["step"] == 6 and meta["train_config"]["method"] == "tc"
+    td = DemoDataset.open(dataset).episode(0)[:4].unsqueeze(0)  # [1, T=4]
+    td = td.select(keys.PIXELS_AGENTVIEW, keys.PIXELS_WRIST).set(keys.ACTION, torch.zeros(1, 4, 28))
+    with torch.no_grad():
+        out = wm(td)
+    assert out[keys.LATENT].shape[:2] == (1, 4)
+
+
+def test_resume_continues_identically(dataset, tmp_path):
+    straight = tmp_path / "straight"
+    staged = tmp_path / "staged"
+    train_world_model(_cfg(dataset, straight))
+    train_world_model(_cfg(dataset, staged, stop_after=3))
+    assert torch.load(staged / "checkpoint.pt", weights_only=False)["step"] == 3
+    train_world_model(_cfg(dataset, staged, resume=True))
+    a = torch.load(straight / "checkpoint.pt", weights_only=False)["world_model"]
+    b = torch.load(staged / "checkpoint.pt", weights_only=False)["world_model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_existing_run_needs_resume_or_overwrite(dataset, tmp_path):
+    train_world_model(_cfg(dataset, tmp_path / "run", steps=1))
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_world_model(_cfg(dataset, tmp_path / "run", steps=1))
+    with pytest.raises(ValueError, match="different config"):
+        train_world_model(_cfg(dataset, tmp_path / "run", steps=2, lr=1e-2, resume=True))
+
+
+def test_bad_datasets_are_refused(tmp_path):
+    small = make_dataset(tmp_path / "small", size=32, episodes=4)
+    with pytest.raises(ValueError, match="--image-size 64"):
+        train_world_model(_cfg(small, tmp_path / "r1"))
+    with pytest.raises(FileNotFoundError, match="collect_demos.py"):
+        train_world_model(_cfg(tmp_path / "nothing", tmp_path / "r2"))
+
+
+def test_non_finite_loss_stops_without_checkpoint(tmp_path):
+    bad = make_dataset(tmp_path / "bad", episodes=4, bad=True)
+    with pytest.raises(NonFiniteLossError, match="step 0"):
+        train_world_model(_cfg(bad, tmp_path / "run"))
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_method_window_validation():
+    with pytest.raises(ValueError, match="W = 1"):
+        TrainWMConfig(window=1)
+    with pytest.raises(ValueError, match="num_frames"):
+        TrainWMConfig(window=8)
+
+
+def test_cli_end_to_end_and_unknown_option(dataset, tmp_path):
+    cmd = [sys.executable, str(ROOT / "examples" / "train_wm.py"), "--data", str(dataset), "--out",
+           str(tmp_path / "cli"), "--steps", "2", "--batch-size", "4", "--num-directions", "32",
+           "--no-progress", "--method", "raw", "--precision", "fp32"]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (tmp_path / "cli" / "checkpoint.pt").exists()
+    res = subprocess.run([*cmd, "--stpes", "3"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "unrecognized arguments" in res.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_torchrun_two_ranks_gloo(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr",
+           "127.0.0.1", "--master-port", str(_free_port()), str(ROOT / "examples" / "train_wm.py"),
+           "--data", str(dataset),
+           "--out", str(tmp_path / "ddp"), "--steps", "2", "--batch-size", "8", "--num-directions", "32",
+           "--no-progress", "--precision", "fp32", "--threads", "1"]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 2
