@@ -2,8 +2,8 @@
 de-normalisation and the clamp) from cached visual tokens, at a few batch sizes.
 
 The frozen encoder is not included (its cost belongs to the world model; with the token cache it
-runs once per frame at evaluation). Evaluation env-steps/s against the env-only throughput needs the
-environments and is not measured here.
+runs once per frame at evaluation). Evaluation env-steps/s against the env-only throughput, encoder
+included, is measured by benchmarks/eval_throughput.py.
 
     python benchmarks/policy_latency.py                      # cpu preset, batch 1 and 16
     python benchmarks/policy_latency.py --presets cpu paper --threads 2

@@ -104,7 +104,9 @@ class TrainWMConfig:
     weight_decay: float = _f(1e-3, "AdamW weight decay")
     warmup_frac: float = _f(0.01, "fraction of steps of linear warm-up before cosine decay")
     grad_clip: float = _f(1.0, "gradient-norm clip (0 disables)")
-    num_frames: int = _f(4, "T, frames per training window (h = T - 1 context frames)")
+    num_frames: int = _f(
+        4, "T, frames per training clip (>= window; the predictor context h is the preset's, 3)"
+    )
     frame_skip: int = _f(4, "k, raw steps between kept frames (their actions are stacked)")
     seed: int = _f(0, "seed of model init, sampling and SIGReg directions")
     precision: Literal["auto", "fp32", "bf16"] = _f("auto", "auto = bf16 where the CPU/GPU supports it")
@@ -218,9 +220,10 @@ def _model_config(cfg: TrainWMConfig):
     from tclewm_rl.modules.presets import get_preset
 
     mc = get_preset(cfg.preset)
-    mc.predictor = dataclasses.replace(
-        mc.predictor, action_dim=cfg.frame_skip * keys.ACTION_DIM, history=cfg.num_frames - 1
-    )
+    # The predictor's context h stays the preset's (paper: 3) whatever the clip length T: with
+    # T > h + 1 (e.g. the W = 8 / 16 ablations, which need T >= W) every prediction still sees at
+    # most h frames (the predictor slides its window), as in the paper.
+    mc.predictor = dataclasses.replace(mc.predictor, action_dim=cfg.frame_skip * keys.ACTION_DIM)
     return mc
 
 

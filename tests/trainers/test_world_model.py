@@ -148,3 +148,11 @@ def test_torchrun_two_ranks_gloo(dataset, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["steps"] == 2
+
+
+def test_long_clips_keep_predictor_context(dataset, tmp_path):
+    # The W = 8 ablation: clips of T = 8 frames, TC window 8, predictor context still h = 3.
+    summary = train_world_model(_cfg(dataset, tmp_path / "w8", steps=1, num_frames=8, window=8, frame_skip=2))
+    assert summary["steps"] == 1
+    _, meta = load_world_model(tmp_path / "w8")
+    assert meta["model_config"]["predictor"]["history"] == 3

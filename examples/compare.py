@@ -1,0 +1,58 @@
+"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
+
+    python examples/compare.py --suite goal --seeds 3 --preset cpu --out runs/cmp_goal
+    python examples/compare.py --suite goal --seeds 3 --out runs/cmp_goal --stage wm   # stage by stage
+    python examples/compare.py --suite long --seeds 3 --out runs/cmp_w --window 2 4    # TC window ablation
+    python examples/compare.py --suite long --seeds 3 --out runs/cmp_l --sigreg-weight 0.01 0.03 0.09
+    python examples/compare.py --suite spatial --suite object --suite goal --suite long --seeds 3 \
+        --preset paper --device cuda --out runs/cmp_paper   # GPU, paper protocol
+
+Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
+finished one), so re-running the same command resumes a killed run and skips finished stages,
+and changing an option recomputes only the stages it affects. Writes --out/results.md and
+--out/results.json. Every option is a field of ``tclewm_rl.trainers.compare.CompareConfig``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+
+from tclewm_rl.trainers.common import config_from_args, config_parser, setup_logging  # noqa: E402
+from tclewm_rl.trainers.compare import CompareConfig, run_comparison  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = config_parser(CompareConfig, description=__doc__, skip=("suite",))
+    # --suite a --suite b and --suite a b both work
+    parser.add_argument(
+        "--suite",
+        action="extend",
+        nargs="+",
+        dest="suite",
+        default=None,
+        help="suites to compare (repeat --suite or give several)",
+    )
+    args = parser.parse_args(argv)
+    if not args.suite:
+        parser.error("--suite is required (e.g. --suite goal)")
+    # Create config: defaults, then what was given on the command line.
+    cfg = config_from_args(CompareConfig(suite=args.suite), args)
+    setup_logging()
+    # Run every stage up to --stage (cached stages are skipped), then print the table.
+    out = run_comparison(cfg)
+    md = os.path.join(cfg.out, "results.md")
+    if out["results"] is not None:
+        sys.stdout.write(open(md).read())
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
+        sys.exit(f"error: {e}")

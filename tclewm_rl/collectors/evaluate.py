@@ -1,0 +1,626 @@
+"""Closed-loop evaluation of a policy on a suite through TorchRL collectors.
+
+For every task, one collector (``Collector`` for one env in this process, ``MultiSyncCollector``
+for ``workers`` env processes, TorchRL's ``RayCollector`` for ``backend="ray"``) runs the policy
+from the task's fixed evaluation init states: ``rollouts_per_task`` init states × ``eval_seeds``
+repetitions (each repetition draws fresh policy noise), ``terminate_on_success`` as in LIBERO.
+Each env is a ``TransformedEnv`` with TorchRL's ``InitTracker`` (the chunk executor re-plans on
+resets) and :class:`EvalInitStates` (which fixed init state each episode starts from).
+
+Outputs (``out/``): ``results.json`` (config, per-rollout records, per-task and overall success
+as mean ± std over the eval seeds, stage-wise grasp / placement-given-grasp rates, throughput),
+``results.md`` (the same as a table) and a few ``videos/*.mp4`` (both cameras side by side, the
+success flag drawn on every frame).
+
+Policies: a BC checkpoint (:func:`tclewm_rl.trainers.bc.load_bc_policy`, wrapped in
+:class:`~tclewm_rl.modules.policy.ActionChunkExecutor`) or ``"expert"``, the task's scripted
+expert (so that success counting can be checked against a policy whose behaviour is known).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs.transforms import Transform
+
+from tclewm_rl import keys
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "EVAL_SLOT",
+    "EvalConfig",
+    "EvalInitStates",
+    "check_policy_fits",
+    "evaluate",
+    "make_bc_actor",
+    "make_eval_env",
+    "results_markdown",
+    "summarize_rollouts",
+    "write_video",
+]
+
+EVAL_SLOT = "eval_slot"  # int64 []: position of the episode in the evaluation schedule
+INIT_STATE_INDEX = "init_state_index"  # the reset entry TableTopEnv reads (tclewm_rl.envs.torchrl_env)
+RESULTS_JSON = "results.json"
+RESULTS_MD = "results.md"
+
+
+def _f(default, help_: str, **kw):
+    return field(default=default, metadata={"help": help_}, **kw)
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation configuration (every field is a ``--flag`` of ``examples/evaluate.py``).
+
+    Examples:
+        >>> cfg = EvalConfig(policy="expert", suite="smoke", rollouts_per_task=2, eval_seeds=3)
+        >>> cfg.num_episodes_per_task
+        6
+    """
+
+    policy: str = _f("", "BC checkpoint (file or run dir), or 'expert' for the scripted experts")
+    suite: str = _f("", "suite to evaluate on (must be the policy's training suite)")
+    tasks: list[str] | None = _f(None, "task names (default: every task the policy was trained on)")
+    rollouts_per_task: int = _f(50, "fixed evaluation init states per task (at most 50)")
+    eval_seeds: int = _f(3, "repetitions with fresh policy noise; mean ± std over them")
+    workers: int = _f(1, "env workers per task")
+    backend: Literal["auto", "direct", "process", "ray"] = _f(
+        "auto", "direct (Collector, 1 env), process (MultiSyncCollector), ray (RayCollector); auto picks"
+    )
+    execution_horizon: int = _f(0, "actions executed per predicted chunk (0: the whole chunk, H)")
+    videos: int = _f(2, "rollout videos per task (of the first eval seed)")
+    video_scale: int = _f(3, "upscaling of the video frames")
+    image_size: int = _f(0, "camera size (0: the policy's training size; 64 for the expert)")
+    max_steps: int = _f(0, "episode horizon (0: the task's own)")
+    seed: int = _f(0, "seed of the policy noise and the env workers")
+    encoder_checkpoint: str = _f("", "world-model checkpoint to use instead of the path stored in the policy")
+    device: str = _f("cpu", "device of the policy")
+    out: str = _f("runs/eval", "output directory: results.json, results.md, videos/")
+    overwrite: bool = _f(False, "replace existing results in --out")
+    progress: bool = _f(True, "show a progress bar")
+    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+
+    def __post_init__(self):
+        if not self.policy:
+            raise ValueError("policy is required: a BC checkpoint (examples/train_bc.py) or 'expert'")
+        if not self.suite:
+            raise ValueError("suite is required (e.g. --suite spatial)")
+        if self.tasks is not None:
+            self.tasks = list(self.tasks)
+            if not self.tasks:
+                raise ValueError("tasks=[] selects nothing; omit --tasks to evaluate every task")
+        for name in ("rollouts_per_task", "eval_seeds", "workers", "video_scale"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("execution_horizon", "videos", "image_size", "max_steps", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        if self.backend not in ("auto", "direct", "process", "ray"):
+            raise ValueError(f"backend={self.backend!r} must be one of auto, direct, process, ray")
+        if self.backend == "direct" and self.workers != 1:
+            raise ValueError(
+                f"backend='direct' runs one env; got workers={self.workers} (use --backend process)"
+            )
+
+    @property
+    def resolved_backend(self) -> str:
+        if self.backend == "auto":
+            return "direct" if self.workers == 1 else "process"
+        return self.backend
+
+    @property
+    def num_episodes_per_task(self) -> int:
+        return self.rollouts_per_task * self.eval_seeds
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------------------------
+# Envs and actors (module-level so that process / Ray workers can build them)
+# ----------------------------------------------------------------------------------------------
+class EvalInitStates(Transform):
+    """Starts every episode of the env from the next entry of a fixed schedule of evaluation init
+    states, and writes the episode's schedule position ``EVAL_SLOT`` on every step.
+
+    ``slots[i]`` is the i-th episode's slot id; it starts from init state ``slot % num_states``
+    (``num_states`` = rollouts per task), so slot ``s·R + j`` is init state j of eval seed s.
+    After the schedule ends it starts over (the caller ignores repeated slots).
+
+    Examples:
+        >>> from tclewm_rl.envs import make_env
+        >>> env = TransformedEnv(make_env("smoke", "pick_place_bowl", cameras=()), EvalInitStates([3, 5], 4))
+        >>> int(env.reset()[EVAL_SLOT]), int(env.base_env.init_state_index)
+        (3, 3)
+        >>> int(env.reset()[EVAL_SLOT]), int(env.base_env.init_state_index)
+        (5, 1)
+    """
+
+    def __init__(self, slots: Sequence[int], num_states: int):
+        super().__init__(in_keys=[], out_keys=[EVAL_SLOT])
+        if not slots:
+            raise ValueError("slots must be a non-empty list of schedule positions")
+        if num_states < 1:
+            raise ValueError(f"{num_states=} must be >= 1")
+        self.slots = [int(s) for s in slots]
+        self.num_states = int(num_states)
+        self._next = 0
+        self._current = self.slots[0]
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        from tensordict import TensorDict
+
+        self._current = self.slots[self._next % len(self.slots)]
+        self._next += 1
+        if tensordict is None:
+            tensordict = TensorDict({}, batch_size=self.parent.batch_size if self.parent is not None else [])
+        tensordict.set(INIT_STATE_INDEX, torch.tensor(self._current % self.num_states, dtype=torch.int64))
+        return tensordict
+
+    def _slot(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(EVAL_SLOT, torch.full(td.batch_size, self._current, dtype=torch.int64, device=td.device))
+        return td
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._slot(tensordict_reset)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._slot(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[EVAL_SLOT] = Unbounded(
+            shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+
+def make_eval_env(
+    suite: str,
+    task: str,
+    *,
+    slots: Sequence[int],
+    num_states: int,
+    image_size: int = 64,
+    cameras: Sequence[str] = keys.CAMERAS,
+    max_steps: int | None = None,
+    seed: int = 0,
+) -> TransformedEnv:
+    """The env of ``suite/task`` for evaluation: success terminates the episode, ``InitTracker``
+    marks resets, :class:`EvalInitStates` picks the fixed init states of ``slots``."""
+    from tclewm_rl.envs import make_env
+
+    kw = {"max_steps": max_steps} if max_steps else {}
+    env = make_env(suite, task, image_size=image_size, seed=seed, cameras=tuple(cameras),
+                   terminate_on_success=True, **kw)  # fmt: skip
+    return TransformedEnv(env, Compose(InitTracker(), EvalInitStates(slots, num_states)))
+
+
+def make_bc_actor(
+    checkpoint: str,
+    *,
+    execution_horizon: int = 0,
+    seed: int = 0,
+    encoder_checkpoint: str = "",
+    device: str = "cpu",
+):
+    """A BC checkpoint as a per-step actor: :func:`~tclewm_rl.trainers.bc.load_bc_policy` inside
+    :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` (executes ``execution_horizon`` actions
+    of each chunk; 0 = all H)."""
+    from tclewm_rl.modules.policy import ActionChunkExecutor
+    from tclewm_rl.trainers.bc import load_bc_policy
+
+    torch.manual_seed(seed)  # the policy's noise stream in this worker
+    policy, _ = load_bc_policy(checkpoint, device=device, encoder_checkpoint=encoder_checkpoint or None)
+    return ActionChunkExecutor(
+        policy, execution_horizon=execution_horizon or None, horizon=int(policy.horizon)
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Input checks
+# ----------------------------------------------------------------------------------------------
+def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: int) -> None:
+    """Refuse a policy trained for another suite, task set, action space or image size.
+
+    Args:
+        meta: the ``meta`` of :func:`~tclewm_rl.trainers.bc.load_bc_policy`.
+        suite, tasks: what is to be evaluated.
+        image_size: the env's camera size.
+
+    Examples:
+        >>> meta = {"kind": "wm", "env": {"suite": "goal", "tasks": ["a"], "num_tasks": 1, "action_dim": 7},
+        ...         "encoder": {"encoder_config": {"image_size": 64}}}
+        >>> check_policy_fits(meta, "spatial", ["a"], 64)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: the policy was trained on suite 'goal', not 'spatial'; evaluate it with --suite goal ...
+    """
+    env = meta["env"]
+    if env.get("suite") and env["suite"] != suite:
+        raise ValueError(
+            f"the policy was trained on suite {env['suite']!r}, not {suite!r}; evaluate it with --suite "
+            f"{env['suite']} or train a policy on {suite} demonstrations"
+        )
+    known = env.get("tasks") or []
+    unknown = [t for t in tasks if known and t not in known]
+    if unknown:
+        raise ValueError(
+            f"the policy was not trained on tasks {unknown} (it knows {known}); pass --tasks among those"
+        )
+    if env.get("action_dim", keys.ACTION_DIM) != keys.ACTION_DIM:
+        raise ValueError(
+            f"the policy emits {env['action_dim']}-D actions but the {suite} envs take {keys.ACTION_DIM}-D "
+            "end-effector-delta actions"
+        )
+    if meta["kind"] != "oracle":
+        want = meta["encoder"]["encoder_config"]["image_size"]
+        if image_size != want:
+            raise ValueError(
+                f"the policy's encoder reads {want}x{want} px images but the env would render "
+                f"{image_size} px; use --image-size {want}"
+            )
+
+
+def _check_env_fits(env, suite: str, task: str, num_tasks: int | None) -> None:
+    shape = tuple(env.action_spec.shape)
+    if shape[-1:] != (keys.ACTION_DIM,):
+        raise ValueError(
+            f"{suite}/{task} has action shape {shape}; the policy emits {keys.ACTION_DIM}-D actions"
+        )
+    tid = int(env.base_env.task_id)
+    if num_tasks is not None and tid >= num_tasks:
+        raise ValueError(
+            f"{suite}/{task} has task_id {tid} but the policy's task embedding has {num_tasks} entries; "
+            "is this policy from another suite?"
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics, tables, videos
+# ----------------------------------------------------------------------------------------------
+def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
+    xs = list(xs)
+    if not xs:
+        return math.nan, math.nan
+    return float(statistics.fmean(xs)), float(statistics.pstdev(xs)) if len(xs) > 1 else 0.0
+
+
+def summarize_rollouts(records: Sequence[dict], tasks: Sequence[str], eval_seeds: int) -> dict[str, Any]:
+    """Per-task and overall statistics from per-rollout records
+    (``{"task", "seed", "success", "grasped", "steps"}``).
+
+    Success is the mean over each eval seed's rollouts, then mean ± std (population) over the
+    seeds; ``grasp_rate`` is the fraction of rollouts that lifted a target object,
+    ``place_given_grasp`` the success rate among those (``nan`` when none grasped).
+
+    Examples:
+        >>> recs = [{"task": "a", "seed": s, "success": ok, "grasped": g, "steps": 10}
+        ...         for s, ok, g in [(0, True, True), (0, False, True), (1, False, False), (1, False, False)]]
+        >>> out = summarize_rollouts(recs, ["a"], 2)
+        >>> a = out["tasks"]["a"]
+        >>> a["success_mean"], a["success_std"], a["place_given_grasp"]
+        (0.25, 0.25, 0.5)
+    """
+    per_task = {}
+    for t in tasks:
+        rs = [r for r in records if r["task"] == t]
+        by_seed = [[r for r in rs if r["seed"] == s] for s in range(eval_seeds)]
+        seed_rates = [statistics.fmean(r["success"] for r in b) for b in by_seed if b]
+        m, s = _mean_std(seed_rates)
+        grasped = [r for r in rs if r["grasped"]]
+        per_task[t] = {
+            "rollouts": len(rs),
+            "successes": sum(bool(r["success"]) for r in rs),
+            "success_mean": m,
+            "success_std": s,
+            "success_per_seed": seed_rates,
+            "grasp_rate": len(grasped) / len(rs) if rs else math.nan,
+            "place_given_grasp": (sum(bool(r["success"]) for r in grasped) / len(grasped))
+            if grasped
+            else math.nan,
+            "mean_steps": statistics.fmean(r["steps"] for r in rs) if rs else math.nan,
+        }
+    # overall: per seed the mean over tasks, then mean ± std over seeds
+    seed_means = []
+    for s in range(eval_seeds):
+        vals = [per_task[t]["success_per_seed"][s] for t in tasks if len(per_task[t]["success_per_seed"]) > s]
+        if vals:
+            seed_means.append(statistics.fmean(vals))
+    m, s = _mean_std(seed_means)
+    grasped_all = [r for r in records if r["grasped"]]
+    overall = {
+        "rollouts": len(records),
+        "successes": sum(bool(r["success"]) for r in records),
+        "success_mean": m,
+        "success_std": s,
+        "success_per_seed": seed_means,
+        "grasp_rate": len(grasped_all) / len(records) if records else math.nan,
+        "place_given_grasp": (sum(bool(r["success"]) for r in grasped_all) / len(grasped_all))
+        if grasped_all
+        else math.nan,
+    }
+    return {"tasks": per_task, "overall": overall}
+
+
+def _fmt(x: float, pct: bool = True) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    return f"{100 * x:.1f}" if pct else f"{x:.1f}"
+
+
+def results_markdown(summary: dict, title: str) -> str:
+    """``summary`` of :func:`summarize_rollouts` as a markdown table (percentages)."""
+    lines = [
+        f"# {title}",
+        "",
+        "| task | success % (mean ± std over seeds) | grasp % | place given grasp % | rollouts "
+        "| mean steps |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for t, r in summary["tasks"].items():
+        lines.append(
+            f"| {t} | {_fmt(r['success_mean'])} ± {_fmt(r['success_std'])} | {_fmt(r['grasp_rate'])} | "
+            f"{_fmt(r['place_given_grasp'])} | {r['rollouts']} | {_fmt(r['mean_steps'], pct=False)} |"
+        )
+    o = summary["overall"]
+    lines.append(
+        f"| **all** | **{_fmt(o['success_mean'])} ± {_fmt(o['success_std'])}** | {_fmt(o['grasp_rate'])} | "
+        f"{_fmt(o['place_given_grasp'])} | {o['rollouts']} | |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_video(
+    path: str | os.PathLike,
+    views: Sequence[torch.Tensor],
+    success: torch.Tensor,
+    *,
+    fps: int = 20,
+    scale: int = 3,
+    label: str = "",
+) -> Path:
+    """Write an mp4 of the camera ``views`` (each uint8 [T, 3, H, W]) side by side, with the
+    per-frame success flag ``success`` [T] (and ``label``) drawn on the frames.
+
+    Examples:
+        >>> import tempfile
+        >>> v = torch.zeros(4, 3, 16, 16, dtype=torch.uint8)
+        >>> p = write_video(tempfile.mkdtemp() + "/x.mp4", [v, v], torch.tensor([0, 0, 1, 1]).bool())
+        >>> p.stat().st_size > 0
+        True
+    """
+    import cv2
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = torch.cat([v.permute(0, 2, 3, 1) for v in views], dim=2).cpu().numpy()  # [T, H, V·W, 3]
+    T, H, W, _ = frames.shape
+    flags = success.reshape(T, -1).any(-1).tolist()
+    writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1)
+    try:
+        for t in range(T):
+            img = cv2.resize(frames[t], (W * scale, H * scale), interpolation=cv2.INTER_NEAREST)
+            img = np.ascontiguousarray(img)
+            ok = flags[t]
+            text = f"{label} t={t} {'SUCCESS' if ok else 'running' if t < T - 1 else 'FAIL'}".strip()
+            color = (40, 220, 40) if ok else (230, 230, 230) if t < T - 1 else (230, 40, 40)
+            cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, color, 1, cv2.LINE_AA)
+            writer.append_data(img)
+    finally:
+        writer.close()
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation
+# ----------------------------------------------------------------------------------------------
+def _episode_record(ep: TensorDictBase, task: str, rollouts: int) -> dict:
+    slot = int(ep.get(EVAL_SLOT).reshape(-1)[0])
+    n = ep.shape[0]
+    success = ep.get((keys.NEXT, keys.SUCCESS)).reshape(n, -1).any(-1)
+    grasped = ep.get((keys.NEXT, keys.GRASPED), None)
+    grasped = bool(grasped.reshape(n, -1).any()) if grasped is not None else bool(success.any())
+    return {
+        "task": task,
+        "seed": slot // rollouts,
+        "init_state": slot % rollouts,
+        "slot": slot,
+        "success": bool(success.any()),
+        "grasped": grasped,
+        "steps": n,
+    }
+
+
+def _episode_video(ep: TensorDictBase, cameras: Sequence[str]) -> tuple[list[torch.Tensor], torch.Tensor]:
+    views = []
+    for c in cameras:
+        obs = ep.get((keys.PIXELS, c))  # [T, 3, H, W]: observation at each step
+        last = ep.get((keys.NEXT, keys.PIXELS, c))[-1:]  # the final observation
+        views.append(torch.cat([obs, last]))
+    success = ep.get((keys.NEXT, keys.SUCCESS)).reshape(ep.shape[0], -1).any(-1)
+    success = torch.cat([success[:1].new_zeros(1), success])
+    return views, success
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run the evaluation; writes ``results.json``, ``results.md`` and videos to ``cfg.out`` and
+    returns the results dict (``{"config", "policy", "tasks", "overall", "rollouts", "videos",
+    "throughput"}``)."""
+    from tqdm.auto import tqdm
+
+    from tclewm_rl.collectors.demos import make_collector, make_expert_policy, split_rollout
+    from tclewm_rl.envs import list_tasks
+    from tclewm_rl.envs.init_states import N_INIT_STATES
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    if (out / RESULTS_JSON).exists() and not cfg.overwrite:
+        raise FileExistsError(
+            f"{out} already holds results ({RESULTS_JSON}); pass --overwrite or another --out"
+        )
+    if cfg.rollouts_per_task > N_INIT_STATES:
+        raise ValueError(
+            f"rollouts_per_task={cfg.rollouts_per_task}: each task has {N_INIT_STATES} fixed evaluation init "
+            f"states; use at most {N_INIT_STATES} (and --eval-seeds for repetitions)"
+        )
+    suite_tasks = list_tasks(cfg.suite)  # raises KeyError for an unknown suite
+    if not suite_tasks:
+        raise ValueError(f"suite {cfg.suite!r} has no tasks (its module is not written yet)")
+
+    expert = cfg.policy == "expert"
+    meta: dict[str, Any] = {"kind": "expert"}
+    if not expert:
+        from tclewm_rl.trainers.bc import load_bc_policy
+
+        # Load once here: bad checkpoints, a missing encoder checkpoint or a mismatch fail before
+        # any worker starts.
+        _, meta = load_bc_policy(cfg.policy, encoder_checkpoint=cfg.encoder_checkpoint or None)
+    tasks = list(cfg.tasks) if cfg.tasks else list(meta.get("env", {}).get("tasks") or suite_tasks)
+    unknown = [t for t in tasks if t not in suite_tasks]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
+    if expert:
+        image_size = cfg.image_size or 64
+    elif meta["kind"] == "oracle":
+        image_size = cfg.image_size or int(meta["env"].get("image_size") or 64)
+    else:
+        image_size = cfg.image_size or int(meta["encoder"]["encoder_config"]["image_size"])
+    if not expert:
+        check_policy_fits(meta, cfg.suite, tasks, image_size)
+    needs_pixels = not expert and meta["kind"] != "oracle"
+    cameras = tuple(keys.CAMERAS) if (needs_pixels or cfg.videos) else ()
+    out.mkdir(parents=True, exist_ok=True)
+
+    R, S = cfg.rollouts_per_task, cfg.eval_seeds
+    W = min(cfg.workers, R * S)
+    backend = cfg.resolved_backend if W > 1 or cfg.backend != "auto" else "direct"
+    if backend == "direct" and W != 1:
+        raise ValueError(f"backend='direct' runs one env; got workers={W}")
+    ray_link = None
+    if backend == "ray":
+        from tclewm_rl.collectors.demos import CollectConfig, _ray_init
+
+        _, ray_link = _ray_init(CollectConfig(suite=cfg.suite, out=str(out), workers=W))
+
+    records: list[dict] = []
+    videos: list[str] = []
+    env_steps_total = 0
+    t_start = time.perf_counter()
+    bar = tqdm(total=len(tasks) * R * S, desc=f"eval {cfg.suite}", unit="ep", disable=not cfg.progress)
+    try:
+        for task in tasks:
+            # probe: action space and task id of this env fit the policy
+            probe = make_eval_env(cfg.suite, task, slots=[0], num_states=R, image_size=image_size, cameras=())
+            try:
+                _check_env_fits(probe, cfg.suite, task, None if expert else meta["env"].get("num_tasks"))
+            finally:
+                probe.close()
+            slots = list(range(R * S))
+            env_fns = [
+                functools.partial(
+                    make_eval_env, cfg.suite, task, slots=slots[w::W], num_states=R, image_size=image_size,
+                    cameras=cameras, max_steps=cfg.max_steps or None, seed=cfg.seed * 1000 + w,
+                )
+                for w in range(W)
+            ]  # fmt: skip
+            if expert:
+                factory = functools.partial(make_expert_policy, cfg.suite, task, cfg.seed)
+            else:
+                factory = functools.partial(
+                    make_bc_actor, cfg.policy, execution_horizon=cfg.execution_horizon, seed=cfg.seed,
+                    encoder_checkpoint=cfg.encoder_checkpoint, device=cfg.device,
+                )  # fmt: skip
+            collector = make_collector(
+                env_fns, factory, backend=backend, frames_per_batch=64, trajs_per_batch=W
+            )
+            pending = set(slots)
+            bar.set_description(f"eval {cfg.suite}/{task}")
+            try:
+                for batch in collector:
+                    for ep in split_rollout(batch):
+                        env_steps_total += ep.shape[0]
+                        rec = _episode_record(ep, task, R)
+                        if rec["slot"] not in pending:
+                            continue  # a worker started its schedule over: already counted
+                        pending.discard(rec["slot"])
+                        records.append(rec)
+                        if rec["slot"] < cfg.videos and cameras:
+                            views, flags = _episode_video(ep, cameras)
+                            outcome = "success" if rec["success"] else "fail"
+                            name = f"{task}_init{rec['init_state']:02d}_{outcome}.mp4"
+                            write_video(
+                                out / "videos" / name, views, flags, scale=cfg.video_scale, label=task
+                            )
+                            videos.append(str(Path("videos") / name))
+                        bar.update(1)
+                        done = records
+                        bar.set_postfix(success=f"{sum(r['success'] for r in done) / len(done):.2f}")
+                    if not pending:
+                        break
+                if pending:
+                    raise RuntimeError(
+                        f"the {backend} collector for {cfg.suite}/{task} stopped before finishing slots "
+                        f"{sorted(pending)[:5]}... (a worker died?)"
+                    )
+            finally:
+                collector.shutdown()
+    finally:
+        bar.close()
+        if backend == "ray":
+            import shutil
+
+            import ray
+
+            if ray.is_initialized():
+                ray.shutdown()
+            if ray_link is not None:
+                shutil.rmtree(ray_link, ignore_errors=True)
+    wall = time.perf_counter() - t_start
+    records.sort(key=lambda r: (tasks.index(r["task"]), r["slot"]))
+    summary = summarize_rollouts(records, tasks, S)
+    results = {
+        "config": cfg.to_dict(),
+        "policy": {k: v for k, v in meta.items() if k != "train_config"},
+        **summary,
+        "rollouts": records,
+        "videos": videos,
+        "throughput": {
+            "env_steps": env_steps_total,
+            "wall_s": round(wall, 2),
+            "env_steps_per_s": env_steps_total / wall if wall > 0 else math.nan,
+            "workers": W,
+            "backend": backend,
+        },
+    }
+    (out / RESULTS_JSON).write_text(json.dumps(results, indent=2, default=str))
+    title = f"{cfg.suite}: {cfg.policy} ({R} init states × {S} seeds per task)"
+    (out / RESULTS_MD).write_text(results_markdown(summary, title))
+    o = summary["overall"]
+    log.info(
+        "eval %s: success %.3f ± %.3f over %d rollouts (grasp %.3f, place|grasp %.3f); %.0f env steps/s",
+        cfg.suite, o["success_mean"], o["success_std"], o["rollouts"], o["grasp_rate"],
+        o["place_given_grasp"],
+        results["throughput"]["env_steps_per_s"],
+    )  # fmt: skip
+    return results

@@ -1,0 +1,979 @@
+"""Behaviour cloning: the flow-matching DiT head on frozen world-model tokens (paper, appendix
+"Behavior-cloning head").
+
+``train_bc(cfg)`` is the whole recipe (``examples/train_bc.py`` is a thin CLI over it):
+
+1. open the demonstrations (by default the dataset the world model was trained on) and build, for
+   every frame t, the chunk of the next H = 8 actions (the last action repeated past the episode
+   end, with a pad mask) and its task id (:class:`BCData`);
+2. compute the frozen encoder's visual tokens (per view CLS + 4×4 pooled patch grid = 34 tokens)
+   once per (dataset manifest, encoder checkpoint) and keep them in a
+   :class:`~tclewm_rl.trainers.token_cache.TokenCache`, so BC steps never run the encoder;
+3. train the head with :class:`~tclewm_rl.losses.FlowMatchingBCLoss` (AdamW, warm-up + cosine,
+   gradient clipping), logging, atomic checkpoints and bit-identical resume as world-model
+   training does;
+4. end with a short closed-loop evaluation when the env of the dataset's suite exists.
+
+Encoders (``cfg.encoder``): ``wm`` (the trained world model's encoder), ``random`` (a randomly
+initialised frozen encoder of the same architecture: the lower bound) and ``oracle`` (no pixels:
+ground-truth proprio + privileged state, one token per state entry: the upper bound).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from tclewm_rl import keys
+from tclewm_rl.modules.dit_policy import DiTHead, DiTHeadConfig, visual_tokens
+from tclewm_rl.modules.policy import (
+    ActionNormalizer,
+    FlowMatchingPolicy,
+    ViewTokensAdapter,
+    make_bc_policy,
+    make_bc_policy_from_hparams,
+)
+from tclewm_rl.trainers.common import (
+    NonFiniteLossError,
+    autocast,
+    load_checkpoint,
+    make_logger,
+    resolve_device,
+    resolve_precision,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+    warmup_cosine,
+)
+from tclewm_rl.trainers.token_cache import TokenCache, encode_frames, file_digest
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "BC_PRESETS",
+    "BC_CHECKPOINT_FORMAT",
+    "PAD_MASK",
+    "TrainBCConfig",
+    "BCData",
+    "BCTrainer",
+    "OracleStateHead",
+    "StateFeatures",
+    "action_chunks",
+    "build_frozen_encoder",
+    "load_bc_policy",
+    "resolve_dataset_path",
+    "train_bc",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "summary.json"
+BC_CHECKPOINT_FORMAT = "tclewm-rl/bc-policy/1"
+PAD_MASK = "pad_mask"  # [*, H] bool: chunk step past the episode end (the last action repeated)
+
+# ``paper``: AdamW 2e-4, batch 256, 40k steps (paper appendix). ``cpu``: sized so that BC on a
+# small dataset finishes in a few minutes on a 2-core CPU; a smaller batch trains fine at a
+# slightly larger learning rate.
+BC_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": dict(steps=3000, batch_size=64, lr=3e-4),
+    "paper": dict(steps=40_000, batch_size=256, lr=2e-4),
+}
+
+
+def _f(default, help_: str, **kw):
+    return field(default=default, metadata={"help": help_}, **kw)
+
+
+@dataclass
+class TrainBCConfig:
+    """BC training configuration (every field is a ``--flag`` of ``examples/train_bc.py``).
+
+    Build it with :meth:`from_preset` to take a preset's step count, batch size and learning rate.
+
+    Examples:
+        >>> cfg = TrainBCConfig.from_preset("paper", wm_checkpoint="runs/wm")
+        >>> cfg.batch_size, cfg.steps, cfg.lr
+        (256, 40000, 0.0002)
+    """
+
+    preset: Literal["cpu", "paper"] = _f("cpu", "head size and training defaults: cpu or paper")
+    wm_checkpoint: str = _f("", "world-model checkpoint (file or run dir); its encoder is frozen")
+    encoder: Literal["wm", "random", "oracle"] = _f(
+        "wm", "wm (trained encoder), random (lower bound) or oracle (proprio + privileged state)"
+    )
+    data: str = _f("", "dataset directory (default: the dataset the world model was trained on)")
+    out: str = _f("runs/bc", "output directory: checkpoint.pt, summary.json, logs, eval/")
+    cache_dir: str = _f("runs/token_cache", "token cache folder (entries keyed by dataset + encoder)")
+    cache_dtype: Literal["float16", "float32"] = _f("float16", "dtype of cached tokens")
+    steps: int = _f(3000, "optimizer steps")
+    batch_size: int = _f(256, "frames per step")
+    lr: float = _f(3e-4, "peak AdamW learning rate")
+    weight_decay: float = _f(1e-4, "AdamW weight decay")
+    warmup_frac: float = _f(0.02, "fraction of steps of linear warm-up before cosine decay")
+    grad_clip: float = _f(1.0, "gradient-norm clip (0 disables)")
+    horizon: int = _f(keys.ACTION_CHUNK_LEN, "H, actions per chunk")
+    euler_steps: int = _f(10, "Euler steps of the sampler at inference")
+    grid: int = _f(4, "side of the pooled patch grid per view")
+    mask_padding: bool = _f(
+        False,
+        "exclude chunk steps past the episode end from the loss (default: learn to hold the last action)",
+    )
+    oracle_token_dim: int = _f(64, "token width of the oracle-state baseline")
+    seed: int = _f(0, "seed of head init, random encoder and frame sampling")
+    precision: Literal["auto", "fp32", "bf16"] = _f("auto", "auto = bf16 on GPUs that support it, else fp32")
+    device: str = _f("auto", "auto, cpu or cuda[:N]")
+    logger: Literal["csv", "tensorboard", "none"] = _f("csv", "TorchRL logger")
+    log_every: int = _f(25, "steps between logged training metrics")
+    val_every: int = _f(500, "steps between validation passes (0: only at the end)")
+    val_batches: int = _f(4, "batches per validation pass")
+    ckpt_every: int = _f(500, "steps between checkpoints (the last step always checkpoints)")
+    resume: bool = _f(False, "continue the run in --out from its checkpoint")
+    overwrite: bool = _f(False, "replace an existing run in --out")
+    stop_after: int = _f(0, "stop this session after N more steps (checkpointed); 0 = run to --steps")
+    eval_rollouts: int = _f(4, "closed-loop rollouts per task at the end (0 disables)")
+    eval_max_tasks: int = _f(0, "evaluate only the first N tasks at the end (0: all the dataset's)")
+    eval_workers: int = _f(1, "env workers of that evaluation")
+    progress: bool = _f(True, "show a progress bar")
+    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+
+    def __post_init__(self):
+        if self.preset not in BC_PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {sorted(BC_PRESETS)}")
+        if self.encoder not in ("wm", "random", "oracle"):
+            raise ValueError(f"encoder={self.encoder!r} must be 'wm', 'random' or 'oracle'")
+        if self.encoder in ("wm", "random") and not self.wm_checkpoint:
+            raise ValueError(
+                f"encoder={self.encoder!r} needs --wm-checkpoint (the world model whose encoder, or whose "
+                "encoder architecture for 'random', the policy reads); train one with examples/train_wm.py"
+            )
+        if self.encoder == "oracle" and not (self.data or self.wm_checkpoint):
+            raise ValueError("encoder='oracle' needs --data (or --wm-checkpoint to take its dataset)")
+        for name in ("steps", "batch_size", "horizon", "euler_steps", "grid", "log_every", "ckpt_every",
+                     "oracle_token_dim", "eval_workers"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("val_every", "val_batches", "stop_after", "eval_rollouts", "eval_max_tasks", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
+        if self.resume and self.overwrite:
+            raise ValueError("resume=True and overwrite=True contradict each other; pick one")
+
+    @classmethod
+    def from_preset(cls, preset: str = "cpu", **overrides) -> TrainBCConfig:
+        """The preset's training defaults, then ``overrides``."""
+        if preset not in BC_PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(BC_PRESETS)}")
+        return cls(preset=preset, **{**BC_PRESETS[preset], **overrides})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------------------------
+# Chunks and data
+# ----------------------------------------------------------------------------------------------
+def action_chunks(
+    lengths: torch.Tensor, offsets: torch.Tensor, horizon: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row indices of the next ``horizon`` actions of every frame, and the pad mask.
+
+    For the frame at step t of an episode of length L starting at row o, chunk step k reads row
+    ``o + min(t + k, L − 1)``: past the end the last action is repeated and ``pad`` is True.
+
+    Returns:
+        ``(index [N, H] int64, pad [N, H] bool)``, rows in storage order (N = sum of lengths).
+
+    Examples:
+        >>> idx, pad = action_chunks(torch.tensor([3, 2]), torch.tensor([0, 3]), 4)
+        >>> idx.tolist()
+        [[0, 1, 2, 2], [1, 2, 2, 2], [2, 2, 2, 2], [3, 4, 4, 4], [4, 4, 4, 4]]
+        >>> pad[0].tolist()
+        [False, False, False, True]
+    """
+    if horizon < 1:
+        raise ValueError(f"{horizon=} must be >= 1")
+    lengths = torch.as_tensor(lengths, dtype=torch.long)
+    offsets = torch.as_tensor(offsets, dtype=torch.long)
+    if (lengths < 1).any():
+        raise ValueError(f"episode lengths must be >= 1, got {lengths.tolist()}")
+    ep = torch.repeat_interleave(torch.arange(lengths.numel()), lengths)  # [N]
+    t = torch.arange(int(lengths.sum())) - torch.repeat_interleave(
+        torch.cumsum(lengths, 0) - lengths, lengths
+    )
+    steps = t[:, None] + torch.arange(horizon)[None]  # [N, H]
+    last = (lengths[ep] - 1)[:, None]
+    pad = steps > last
+    index = offsets[ep][:, None] + torch.minimum(steps, last)
+    return index, pad
+
+
+def _state_keys(ds) -> list:
+    """Proprio + privileged keys of a dataset, in a fixed order (schema order within groups)."""
+    ks = [k for k in keys.PROPRIO_KEYS if k in ds.keys]
+    ks += sorted((k for k in ds.keys if isinstance(k, tuple) and k[0] == keys.PRIVILEGED), key=str)
+    return ks
+
+
+class BCData:
+    """Per-frame BC samples of a :class:`~tclewm_rl.data.DemoDataset`, in memory (tokens memory-mapped).
+
+    Holds the raw actions [N, A], task ids [N], chunk indices/pad mask [N, H] (:func:`action_chunks`),
+    the per-frame conditioning ``inputs`` ([N, 34, C] cached visual tokens, or [N, 1, F] oracle
+    state) and the train/val frame rows. :meth:`sample` draws a batch of frames from torch's global
+    RNG (so a checkpointed RNG state also restores the sampling stream).
+
+    Args:
+        dataset: the demonstrations.
+        inputs: [N, M, C] per-frame conditioning, rows in storage order.
+        horizon: H.
+    """
+
+    def __init__(self, dataset, inputs: torch.Tensor, *, horizon: int = keys.ACTION_CHUNK_LEN):
+        n = dataset.num_frames
+        if inputs.shape[0] != n or inputs.ndim != 3:
+            raise ValueError(f"inputs must be [N={n}, M, C], got {tuple(inputs.shape)}")
+        data = dataset.data
+        self.actions = data.get(keys.ACTION).to(torch.float32).clone()  # [N, A]
+        if not torch.isfinite(self.actions).all():
+            bad = (~torch.isfinite(self.actions)).any(-1).nonzero()[:5, 0].tolist()
+            raise ValueError(f"dataset {dataset.path} has non-finite actions (rows {bad}...); fix the data")
+        self.task_ids = data.get(keys.TASK_ID).reshape(n).to(torch.long).clone()
+        self.index, self.pad = action_chunks(dataset.episode_lengths, dataset.episode_offsets, horizon)
+        self.inputs = inputs
+        self.horizon = horizon
+        self.rows = {s: self._rows(dataset, s) for s in ("train", "val")}
+        if self.rows["train"].numel() == 0:
+            self.rows["train"] = self._rows(dataset, "all")
+
+    @staticmethod
+    def _rows(ds, split: str) -> torch.Tensor:
+        eps = ds.split(split)
+        lengths, offsets = ds.episode_lengths, ds.episode_offsets
+        if eps.numel() == 0:
+            return torch.zeros(0, dtype=torch.long)
+        return torch.cat([torch.arange(int(offsets[e]), int(offsets[e] + lengths[e])) for e in eps])
+
+    def get(self, rows: torch.Tensor) -> TensorDict:
+        """The samples of frame ``rows`` [B]: tokens, task id, raw action chunk [B, H, A], pad mask."""
+        return TensorDict(
+            {
+                keys.VISUAL_TOKENS: self.inputs[rows].to(torch.float32),
+                keys.TASK_ID: self.task_ids[rows],
+                keys.ACTION_CHUNK: self.actions[self.index[rows]],
+                PAD_MASK: self.pad[rows],
+            },
+            [rows.numel()],
+        )
+
+    def sample(self, batch_size: int, split: str = "train") -> TensorDict:
+        rows = self.rows[split]
+        if rows.numel() == 0:
+            raise ValueError(f"the {split!r} split has no frames")
+        return self.get(rows[torch.randint(rows.numel(), (batch_size,))])
+
+
+# ----------------------------------------------------------------------------------------------
+# Oracle-state baseline
+# ----------------------------------------------------------------------------------------------
+class StateFeatures(TensorDictModuleBase):
+    """Concatenates state entries (proprio + privileged) into one "token" ``VISUAL_TOKENS`` [*, 1, F]
+    for the oracle-state policy (normalisation and tokenisation happen in :class:`OracleStateHead`).
+
+    Examples:
+        >>> f = StateFeatures([keys.EE_POS, keys.GRIPPER_QPOS])
+        >>> td = TensorDict({keys.EE_POS: torch.zeros(4, 3), keys.GRIPPER_QPOS: torch.ones(4, 2)}, [4])
+        >>> f(td)[keys.VISUAL_TOKENS].shape
+        torch.Size([4, 1, 5])
+    """
+
+    def __init__(self, state_keys: Sequence):
+        super().__init__()
+        self.state_keys = [tuple(k) if isinstance(k, list) else k for k in state_keys]
+        self.in_keys = list(self.state_keys)
+        self.out_keys = [keys.VISUAL_TOKENS]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.state_keys if k not in tensordict.keys(True, True)]
+        if missing:
+            raise KeyError(
+                f"the oracle-state policy needs {missing}, which the input lacks; it was trained on a "
+                "dataset with these proprio/privileged entries: evaluate it on the same suite's envs"
+            )
+        batch = tensordict.batch_size
+        parts = [tensordict.get(k).to(torch.float32).reshape(*batch, -1) for k in self.state_keys]
+        tensordict.set(keys.VISUAL_TOKENS, torch.cat(parts, -1).unsqueeze(-2))
+        return tensordict
+
+
+class OracleStateHead(nn.Module):
+    """The DiT head on ground-truth state: z-scores the state vector [*, 1, F] with the dataset
+    statistics (buffers), maps each state entry (a slice of F) by its own linear layer to one token
+    of width C, and runs :class:`DiTHead` over those K tokens. Trains end to end with the head
+    (the projection is part of the head, so ``FlowMatchingBCLoss`` updates it).
+
+    Args:
+        cfg: the DiT head config (``num_visual_tokens`` = number of state entries K, ``token_dim`` = C).
+        dims: size of each state entry (sum = F).
+        mean, std: [F] state statistics.
+
+    Examples:
+        >>> cfg = DiTHeadConfig(token_dim=8, num_tasks=2, num_visual_tokens=2, width=16, depth=1, heads=2)
+        >>> head = OracleStateHead(cfg, [3, 2], torch.zeros(5), torch.ones(5))
+        >>> x, g, task = torch.randn(4, 8, 7), torch.rand(4), torch.zeros(4, dtype=torch.long)
+        >>> head(x, g, torch.randn(4, 1, 5), task).shape  # state [*, 1, F=5] -> 2 tokens
+        torch.Size([4, 8, 7])
+    """
+
+    def __init__(self, cfg: DiTHeadConfig, dims: Sequence[int], mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        dims = [int(d) for d in dims]
+        if len(dims) != cfg.num_visual_tokens:
+            raise ValueError(f"{len(dims)} state entries but cfg.num_visual_tokens={cfg.num_visual_tokens}")
+        self.cfg = cfg
+        self.dims = dims
+        self.dit = DiTHead(cfg)
+        self.proj = nn.ModuleList(nn.Linear(d, cfg.token_dim) for d in dims)
+        std = torch.as_tensor(std, dtype=torch.float32)
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    def tokenize(self, state: torch.Tensor) -> torch.Tensor:
+        """[*, 1, F] → [*, K, C]."""
+        if state.shape[-2:] != (1, sum(self.dims)):
+            raise ValueError(f"oracle state must be [*, 1, {sum(self.dims)}], got {tuple(state.shape)}")
+        x = ((state.squeeze(-2) - self.mean) / self.std).split(self.dims, dim=-1)
+        return torch.stack([p(xi) for p, xi in zip(self.proj, x)], dim=-2)
+
+    def prepare(self, tokens: torch.Tensor, task_id: torch.Tensor, *, gammas=None) -> dict:
+        return self.dit.prepare(self.tokenize(tokens), task_id, gammas=gammas)
+
+    def velocity(self, noisy_actions: torch.Tensor, gamma: torch.Tensor, ctx: dict) -> torch.Tensor:
+        return self.dit.velocity(noisy_actions, gamma, ctx)
+
+    def forward(self, noisy_actions, gamma, tokens, task_id) -> torch.Tensor:
+        return self.dit(noisy_actions, gamma, self.tokenize(tokens), task_id)
+
+
+# ----------------------------------------------------------------------------------------------
+# Encoders
+# ----------------------------------------------------------------------------------------------
+def _wm_checkpoint_file(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        p = p / CHECKPOINT_NAME
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"world-model checkpoint {str(path)!r} does not exist; train one with examples/train_wm.py "
+            "or pass the right --wm-checkpoint"
+        )
+    return p
+
+
+def _state_digest(module: nn.Module) -> str:
+    """SHA-256 of a module's state dict (names, shapes and bytes), e.g. of a random encoder."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def build_frozen_encoder(
+    kind: str,
+    wm_checkpoint: str | os.PathLike | None = None,
+    *,
+    encoder_config: dict | None = None,
+    seed: int = 0,
+    device="cpu",
+):
+    """The frozen multi-view encoder of a world-model checkpoint (``kind="wm"``) or a randomly
+    initialised one of the same architecture (``kind="random"``: the architecture comes from
+    ``wm_checkpoint`` or from ``encoder_config``; the weights from ``seed``).
+
+    Returns:
+        ``(encoder, info)``: a :class:`~tclewm_rl.modules.policy.ViewTokensAdapter` around the
+        ``MultiViewEncoder`` (eval mode, ``requires_grad=False``) and a dict with ``kind``,
+        ``checkpoint`` (resolved path, ``wm`` only), ``digest`` (SHA-256 of the checkpoint file for
+        ``wm``, of the weights for ``random``), ``encoder_config`` and ``seed``.
+    """
+    from tclewm_rl.modules.factories import make_encoder
+    from tclewm_rl.modules.presets import EncoderConfig, WorldModelConfig
+    from tclewm_rl.trainers.world_model import load_world_model
+
+    if kind == "wm":
+        if wm_checkpoint is None:
+            raise ValueError("kind='wm' needs the world-model checkpoint")
+        path = _wm_checkpoint_file(wm_checkpoint)
+        wm, meta = load_world_model(path, device=device)
+        net = wm["encoder"].module
+        enc_cfg = WorldModelConfig(**meta["model_config"]).encoder
+        info = {"checkpoint": str(path.resolve()), "digest": file_digest(path)}
+    elif kind == "random":
+        if encoder_config is not None:
+            enc_cfg = EncoderConfig(**encoder_config)
+        elif wm_checkpoint is not None:
+            state = load_checkpoint(_wm_checkpoint_file(wm_checkpoint))
+            enc_cfg = WorldModelConfig(**state["model_config"]).encoder
+        else:
+            raise ValueError("kind='random' needs wm_checkpoint or encoder_config for the architecture")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = make_encoder(enc_cfg)
+        net.to(device)
+        info = {"checkpoint": None, "digest": _state_digest(net)}
+    else:
+        raise ValueError(f"{kind=} must be 'wm' or 'random'")
+    net.requires_grad_(False)
+    net.eval()
+    info.update(kind=kind, encoder_config=dataclasses.asdict(enc_cfg), seed=seed)
+    return ViewTokensAdapter(net, cameras=enc_cfg.views), info
+
+
+def _cache_name(path: Path, kind: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", f"{path.name}-{kind}")[:80]
+
+
+def _check_pixels_fit(ds, enc_cfg: dict) -> None:
+    views = tuple(enc_cfg["views"])
+    have = tuple(v for _, v in ds.pixel_keys)
+    missing = [v for v in views if v not in have]
+    if missing:
+        raise ValueError(
+            f"dataset {ds.path} has camera views {have} but the encoder reads {views} (missing {missing}); "
+            "collect with both cameras or use the world model trained on this kind of data"
+        )
+    for v in views:
+        shape = (ds.schema or {}).get(f"pixels/{v}", {}).get("shape")
+        if shape is not None and shape[-1] != enc_cfg["image_size"]:
+            raise ValueError(
+                f"dataset {ds.path} stores {v} images of {shape[-2]}x{shape[-1]} px but the encoder expects "
+                f"{enc_cfg['image_size']} px; collect with --image-size {enc_cfg['image_size']} or use a "
+                "world model trained at this size"
+            )
+
+
+# ----------------------------------------------------------------------------------------------
+# Trainer
+# ----------------------------------------------------------------------------------------------
+def _dataset_digest(ds) -> str:
+    from tclewm_rl.data import MANIFEST_NAME
+
+    return file_digest(Path(ds.path) / MANIFEST_NAME)
+
+
+class BCTrainer:
+    """Policy, loss, optimiser and data of one BC run; :meth:`update` is one pure step.
+
+    Use :func:`train_bc` for the whole recipe; the trainer is public for users who want their own
+    outer loop (``trainer.update(trainer.data.sample(B))`` returns the detached loss TensorDict).
+    """
+
+    def __init__(self, cfg: TrainBCConfig, dataset, *, cache: TokenCache | None = None):
+        from tclewm_rl.losses import FlowMatchingBCLoss
+
+        self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        # bf16 autocast makes this small head slower on CPU, AMX included (0.18 vs 0.10 s CPU time per
+        # step at B = 64, measured here), so "auto" means bf16 on GPUs only.
+        auto_cpu = cfg.precision == "auto" and self.device.type == "cpu"
+        self.precision = "fp32" if auto_cpu else resolve_precision(cfg.precision, self.device)
+        self.dataset = dataset
+        if keys.ACTION not in dataset.stats:
+            raise ValueError(f"dataset {dataset.path} has no action statistics; is it empty?")
+        stats = dataset.stats[keys.ACTION]
+        if stats["mean"].numel() != keys.ACTION_DIM:
+            raise ValueError(
+                f"dataset {dataset.path} has {stats['mean'].numel()}-D actions; the policy emits "
+                f"{keys.ACTION_DIM}-D end-effector-delta actions"
+            )
+        num_tasks = max(int(dataset.episode_task_ids.max()) + 1, len(dataset.manifest.get("tasks") or []))
+        self.encoder_info: dict[str, Any] = {"kind": cfg.encoder}
+        self.state_keys: list = []
+        seed_everything(cfg.seed)
+        if cfg.encoder == "oracle":
+            inputs, head_cfg, head = self._oracle_inputs(num_tasks)
+            self.policy = FlowMatchingPolicy(
+                head, ActionNormalizer(stats["mean"], stats["std"]), num_steps=cfg.euler_steps, grid=cfg.grid
+            )
+        else:
+            inputs = self._token_inputs(cache)
+            head_cfg = DiTHeadConfig.preset(
+                cfg.preset,
+                token_dim=int(inputs.shape[-1]),
+                num_tasks=num_tasks,
+                horizon=cfg.horizon,
+                num_visual_tokens=int(inputs.shape[-2]),
+            )
+            seed_everything(cfg.seed)  # head init independent of whether the cache was hit
+            self.policy = make_bc_policy(
+                head_cfg, action_mean=stats["mean"], action_std=stats["std"], num_steps=cfg.euler_steps,
+                grid=cfg.grid,
+            )  # fmt: skip
+        self.head_cfg = head_cfg
+        self.policy.to(self.device)
+        self.data = BCData(dataset, inputs, horizon=cfg.horizon)
+        self.loss = FlowMatchingBCLoss(self.policy)
+        if cfg.mask_padding:
+            self.loss.set_keys(pad_mask=PAD_MASK)
+        params = [p for p in self.policy.head.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, warmup_cosine(cfg.steps, cfg.warmup_frac)
+        )
+        seed_everything(cfg.seed + 1)  # the sampling / noise stream
+        self.step = 0
+        self.last_finite: dict[str, float] = {}
+        self.logger = None
+
+    # -- inputs --------------------------------------------------------------------------------
+    def _token_inputs(self, cache: TokenCache | None) -> torch.Tensor:
+        cfg, ds = self.cfg, self.dataset
+        encoder, info = build_frozen_encoder(
+            cfg.encoder, cfg.wm_checkpoint, seed=cfg.seed, device=self.device
+        )
+        _check_pixels_fit(ds, info["encoder_config"])
+        self.encoder_info = info
+        cams = tuple(info["encoder_config"]["views"])
+        parts = {
+            "dataset": str(Path(ds.path).resolve()),
+            "manifest": _dataset_digest(ds),
+            "encoder": f"{cfg.encoder}:{info['digest']}",
+            "grid": cfg.grid,
+            "cameras": list(cams),
+            "dtype": cfg.cache_dtype,
+        }
+        self.encoder_info["cache_key"] = parts
+
+        def encode(pixels):
+            return visual_tokens(*encoder.encode_tokens(pixels), grid=cfg.grid)
+
+        def compute():
+            data = ds.data
+            pixels = {c: data.get((keys.PIXELS, c)) for c in cams}
+            return encode_frames(
+                encode, pixels, batch_size=256, device=self.device, out_dtype=getattr(torch, cfg.cache_dtype),
+                progress=cfg.progress,
+            )  # fmt: skip
+
+        cache = cache or TokenCache(cfg.cache_dir)
+        return cache.get_or_compute(parts, compute, name=_cache_name(Path(ds.path), cfg.encoder))
+
+    def _oracle_inputs(self, num_tasks: int):
+        cfg, ds = self.cfg, self.dataset
+        self.state_keys = _state_keys(ds)
+        if not any(k[0] == keys.PRIVILEGED for k in self.state_keys):
+            raise ValueError(
+                f"encoder='oracle' needs privileged state in the dataset, but {ds.path} has only "
+                f"{[str(k) for k in self.state_keys]}; collect it with examples/collect_demos.py (which "
+                "stores ('privileged', ...) entries)"
+            )
+        data = ds.data
+        cols = [data.get(k).to(torch.float32).reshape(ds.num_frames, -1) for k in self.state_keys]
+        dims = [c.shape[-1] for c in cols]
+        state = torch.cat(cols, -1)  # [N, F]
+        train = BCData._rows(ds, "train")
+        ref = state[train] if train.numel() else state
+        mean, std = ref.mean(0), ref.std(0, correction=0)
+        head_cfg = DiTHeadConfig.preset(
+            cfg.preset, token_dim=cfg.oracle_token_dim, num_tasks=num_tasks, horizon=cfg.horizon,
+            num_visual_tokens=len(dims),
+        )  # fmt: skip
+        self.encoder_info = {"kind": "oracle", "state_keys": [list(k) for k in self.state_keys], "dims": dims}
+        head = OracleStateHead(head_cfg, dims, mean, std)
+        return state.unsqueeze(1), head_cfg, head
+
+    # -- one step ------------------------------------------------------------------------------
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One optimiser step on ``batch`` (frames); returns the detached loss TensorDict."""
+        self.policy.train()
+        batch = batch.to(self.device, non_blocking=True)
+        with autocast(self.device, self.precision):
+            out = self.loss(batch)
+        loss = out["loss_bc"].float()
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(
+                f"non-finite loss_bc at step {self.step}: {float(loss.detach())}; last finite values: "
+                f"{self.last_finite or 'none'}. No checkpoint was written for this step; lower --lr, use "
+                "--precision fp32, or check the data."
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        clip = self.cfg.grad_clip if self.cfg.grad_clip > 0 else float("inf")
+        gn = torch.nn.utils.clip_grad_norm_(self.policy.head.parameters(), clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        out = out.detach()
+        out.set("grad_norm", gn.detach())
+        self.last_finite = {k: round(float(v), 6) for k, v in out.items() if v.numel() == 1}
+        return out
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Flow-matching loss and sampled-chunk MSE (normalised units) on the val split, with a fixed
+        noise stream so that passes at different steps are comparable."""
+        if self.cfg.val_batches == 0 or self.data.rows["val"].numel() == 0:
+            return {}
+        self.policy.eval()
+        acc: dict[str, float] = {}
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            torch.manual_seed(self.cfg.seed + 12345)
+            for _ in range(self.cfg.val_batches):
+                batch = self.data.sample(self.cfg.batch_size, "val").to(self.device)
+                with autocast(self.device, self.precision):
+                    out = self.loss(batch)
+                    chunk = self.policy(batch.clone(False).exclude(keys.ACTION_CHUNK))[keys.ACTION_CHUNK]
+                norm = self.policy.normalizer
+                mse = (norm.normalize(chunk.float()) - norm.normalize(batch[keys.ACTION_CHUNK])).pow(2).mean()
+                for k, v in {**{k: float(v) for k, v in out.items()}, "action_mse": float(mse)}.items():
+                    acc[k] = acc.get(k, 0.0) + v / self.cfg.val_batches
+        self.policy.train()
+        return acc
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def policy_record(self) -> dict[str, Any]:
+        """What :func:`load_bc_policy` needs: kind, hparams, head + normaliser weights, encoder info."""
+        hp = self.policy.hparams
+        hp["head"] = dataclasses.asdict(self.head_cfg)
+        ds = self.dataset
+        m = ds.manifest
+        return {
+            "kind": self.cfg.encoder,
+            "hparams": hp,
+            "head": self.policy.head.state_dict(),
+            "normalizer": self.policy.normalizer.state_dict(),
+            "encoder": {k: v for k, v in self.encoder_info.items() if k != "cache_key"},
+            "state_keys": [list(k) for k in self.state_keys],
+            "env": {
+                "suite": m.get("suite"),
+                "tasks": m.get("tasks"),
+                "image_size": (m.get("env_config") or {}).get("image_size"),
+                "cameras": (m.get("env_config") or {}).get("cameras", list(keys.CAMERAS)),
+                "action_dim": keys.ACTION_DIM,
+                "num_tasks": self.head_cfg.num_tasks,
+            },
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": BC_CHECKPOINT_FORMAT,
+            "step": self.step,
+            "train_config": self.cfg.to_dict(),
+            "policy": self.policy_record(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": rng_state(),
+            "logger": self.logger.state_dict()
+            if self.logger is not None and hasattr(self.logger, "state_dict")
+            else None,
+            "dataset": {"path": str(self.dataset.path), "manifest_digest": _dataset_digest(self.dataset)},
+            "action_stats": {k: v.tolist() for k, v in self.dataset.stats[keys.ACTION].items()},
+            "versions": {"torch": torch.__version__},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("format") != BC_CHECKPOINT_FORMAT:
+            raise ValueError(f"not a BC checkpoint (format={state.get('format')!r})")
+        digest = _dataset_digest(self.dataset)
+        if state["dataset"]["manifest_digest"] != digest:
+            raise ValueError(
+                f"the checkpoint was trained on a different dataset ({state['dataset']['path']}) than "
+                f"{self.dataset.path} (manifest changed); resume with the same --data"
+            )
+        enc = state["policy"]["encoder"]
+        if enc.get("digest") != self.encoder_info.get("digest"):  # None == None for the oracle
+            raise ValueError(
+                f"the checkpoint's encoder ({enc.get('checkpoint')}) differs from the given --wm-checkpoint "
+                f"({self.encoder_info.get('checkpoint')}); resume with the same world model"
+            )
+        self.policy.head.load_state_dict(state["policy"]["head"])
+        self.policy.normalizer.load_state_dict(state["policy"]["normalizer"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"])
+        self.step = int(state["step"])
+
+    def save(self, path: Path) -> None:
+        for name, p in self.policy.head.named_parameters():
+            if not torch.isfinite(p).all():
+                raise NonFiniteLossError(
+                    f"parameter {name} is not finite at step {self.step}; checkpoint not written"
+                )
+        save_checkpoint(path, self.state_dict())
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading a trained policy (evaluation, benchmarks)
+# ----------------------------------------------------------------------------------------------
+def load_bc_policy(
+    path: str | os.PathLike, *, device="cpu", encoder_checkpoint: str | os.PathLike | None = None
+) -> tuple[TensorDictModuleBase, dict[str, Any]]:
+    """Rebuild a trained BC policy for rollouts from ``checkpoint.pt`` (or a run directory).
+
+    The returned module reads env observations (pixels through the frozen encoder, or proprio +
+    privileged state for the oracle) and ``keys.TASK_ID`` and writes ``keys.ACTION_CHUNK``
+    [*, H, 7]; wrap it in :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` for an env. It has
+    ``.horizon``.
+
+    Args:
+        path: the BC checkpoint.
+        device: where the policy runs.
+        encoder_checkpoint: override the world-model checkpoint path stored in the BC checkpoint
+            (e.g. after moving files); its SHA-256 must still match.
+
+    Returns:
+        ``(policy, meta)`` with ``meta = {"kind", "env", "step", "encoder", "train_config"}``.
+
+    Raises:
+        FileNotFoundError: the BC checkpoint or the world-model checkpoint it needs is missing.
+        ValueError: not a BC checkpoint, or the encoder checkpoint changed since training.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / CHECKPOINT_NAME
+    state = load_checkpoint(p, map_location=device)
+    if state.get("format") != BC_CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{p} is not a BC policy checkpoint (format={state.get('format')!r}, expected "
+            f"{BC_CHECKPOINT_FORMAT!r}); train one with examples/train_bc.py"
+        )
+    rec = state["policy"]
+    kind = rec["kind"]
+    hp = rec["hparams"]
+    enc = rec["encoder"]
+    if kind == "oracle":
+        cfg = DiTHeadConfig(**hp["head"])
+        dims = enc["dims"]
+        head = OracleStateHead(cfg, dims, torch.zeros(sum(dims)), torch.ones(sum(dims)))
+        head.load_state_dict(rec["head"])
+        core = FlowMatchingPolicy(
+            head, ActionNormalizer(torch.zeros(cfg.action_dim), torch.ones(cfg.action_dim)),
+            num_steps=hp["num_steps"], grid=hp["grid"], action_low=hp["action_low"],
+            action_high=hp["action_high"],
+        )  # fmt: skip
+        core.normalizer.load_state_dict(rec["normalizer"])
+        policy = TensorDictSequential(StateFeatures([tuple(k) for k in enc["state_keys"]]), core)
+        policy.horizon = core.horizon
+    else:
+        if kind == "random":
+            # the weights come from the seed; the digest proves they are the ones trained on
+            encoder, info = build_frozen_encoder(
+                "random", encoder_config=enc["encoder_config"], seed=enc.get("seed", 0), device=device
+            )
+        else:
+            ckpt = Path(encoder_checkpoint) if encoder_checkpoint else Path(enc["checkpoint"])
+            if not (ckpt.is_file() or (ckpt / CHECKPOINT_NAME).is_file()):
+                raise FileNotFoundError(
+                    f"the policy {p} reads the frozen encoder of the world-model checkpoint {str(ckpt)!r}, "
+                    "which does not exist; restore it or pass its new location (--encoder-checkpoint)"
+                )
+            encoder, info = build_frozen_encoder("wm", ckpt, device=device)
+        if info["digest"] != enc["digest"]:
+            what = "world-model checkpoint " + str(info["checkpoint"]) if kind == "wm" else "random encoder"
+            raise ValueError(
+                f"the {what} changed since the policy was trained (SHA-256 {info['digest'][:12]} != "
+                f"{enc['digest'][:12]}); the policy only works with the encoder it was trained on"
+            )
+        hp = {**hp, "cameras": list(info["encoder_config"]["views"])}
+        policy = make_bc_policy_from_hparams(hp, encoder=encoder)
+        policy.head.load_state_dict(rec["head"])
+        policy.normalizer.load_state_dict(rec["normalizer"])
+    policy.to(device).eval()
+    meta = {
+        "kind": kind,
+        "env": rec["env"],
+        "step": state["step"],
+        "encoder": enc,
+        "train_config": state["train_config"],
+        "checkpoint": str(p),
+    }
+    return policy, meta
+
+
+# ----------------------------------------------------------------------------------------------
+# The recipe
+# ----------------------------------------------------------------------------------------------
+def _prepare_out(cfg: TrainBCConfig) -> Path:
+    out = Path(cfg.out)
+    ckpt = out / CHECKPOINT_NAME
+    if cfg.resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}; start a new run without --resume")
+    elif ckpt.exists() and not cfg.overwrite:
+        raise FileExistsError(
+            f"{out} already holds a run ({ckpt.name}); pass --resume to continue it or --overwrite to "
+            "replace it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def resolve_dataset_path(cfg: TrainBCConfig) -> Path:
+    """``cfg.data``, or the dataset recorded in the world-model checkpoint."""
+    if cfg.data:
+        return Path(cfg.data)
+    state = load_checkpoint(_wm_checkpoint_file(cfg.wm_checkpoint))
+    return Path(state["dataset"]["path"])
+
+
+def _final_evaluation(cfg: TrainBCConfig, out: Path, ds) -> dict | None:
+    """A short closed-loop evaluation of the trained policy, when the dataset's suite has envs."""
+    if cfg.eval_rollouts == 0:
+        return None
+    suite = ds.manifest.get("suite")
+    tasks = list(ds.manifest.get("tasks") or [])
+    try:
+        from tclewm_rl.envs import list_tasks
+
+        known = list_tasks(suite) if suite else []
+    except (KeyError, LookupError, ImportError) as e:
+        log.info("no closed-loop evaluation: no env for suite %r (%s)", suite, e)
+        return None
+    tasks = [t for t in tasks if t in known]
+    if not tasks:
+        log.info("no closed-loop evaluation: the dataset's suite %r has no envs for its tasks", suite)
+        return None
+    if cfg.eval_max_tasks:
+        tasks = tasks[: cfg.eval_max_tasks]
+    from tclewm_rl.collectors.evaluate import EvalConfig, evaluate
+
+    ecfg = EvalConfig(
+        policy=str(out / CHECKPOINT_NAME), suite=suite, tasks=tasks, rollouts_per_task=cfg.eval_rollouts,
+        eval_seeds=1, workers=cfg.eval_workers, videos=1, out=str(out / "eval"), progress=cfg.progress,
+        device="cpu", overwrite=True,
+    )  # fmt: skip
+    return evaluate(ecfg)
+
+
+def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
+    """Train a BC policy as configured; returns the final summary (also in ``out/summary.json``)."""
+    from tqdm.auto import tqdm
+
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.modules.factories import parameter_count
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = _prepare_out(cfg)
+    data_path = resolve_dataset_path(cfg)
+    ds = DemoDataset.open(data_path)
+    trainer = BCTrainer(cfg, ds)
+    ckpt_path = out / CHECKPOINT_NAME
+    logger_state = None
+    if cfg.resume:
+        state = load_checkpoint(ckpt_path)
+        saved = TrainBCConfig(**state["train_config"])
+        changed = {
+            k: (getattr(saved, k), getattr(cfg, k))
+            for k in ("preset", "encoder", "steps", "batch_size", "lr", "weight_decay", "horizon", "seed",
+                      "mask_padding", "grid")
+            if getattr(saved, k) != getattr(cfg, k)
+        }  # fmt: skip
+        if changed:
+            raise ValueError(
+                f"--resume with a different config than the checkpoint's: {changed} (saved, given)"
+            )
+        trainer.load_state_dict(state)
+        logger_state = state.get("logger")
+        log.info("resumed %s at step %d", ckpt_path, trainer.step)
+    trainer.logger = make_logger(cfg.logger, out / "logs", f"bc_{cfg.encoder}", state_dict=logger_state)
+    n_head = parameter_count(trainer.policy.head)
+    log.info("config: %s", json.dumps(cfg.to_dict()))
+    log.info(
+        "BC[%s]: head %.2fM params, inputs %s per frame, %d train / %d val frames, %s on %s",
+        cfg.encoder, n_head / 1e6, tuple(trainer.data.inputs.shape[1:]), trainer.data.rows["train"].numel(),
+        trainer.data.rows["val"].numel(), trainer.precision, trainer.device,
+    )  # fmt: skip
+    if trainer.logger is not None and trainer.step == 0:
+        trainer.logger.log_hparams({**cfg.to_dict(), "params/head": n_head})
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not cfg.progress, desc=f"bc[{cfg.encoder}]")
+    last: TensorDictBase | None = None
+    sample_s = step_s = 0.0
+    stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
+    while trainer.step < stop_at:
+        ts = time.perf_counter()
+        batch = trainer.data.sample(cfg.batch_size)
+        tu = time.perf_counter()
+        last = trainer.update(batch)
+        te = time.perf_counter()
+        sample_s += tu - ts
+        step_s += te - tu
+        step = trainer.step
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            if trainer.logger is not None:
+                for k, v in last.items():
+                    trainer.logger.log_scalar(f"train/{k}", float(v), step=step)
+                trainer.logger.log_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step=step)
+                trainer.logger.log_scalar("time/sample_s", sample_s / cfg.log_every, step=step)
+                trainer.logger.log_scalar("time/update_s", step_s / cfg.log_every, step=step)
+            bar.set_postfix(loss=f"{float(last['loss_bc']):.4f}", gn=f"{float(last['grad_norm']):.2f}")
+            sample_s = step_s = 0.0
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+            val = trainer.validate()
+            if trainer.logger is not None:
+                for k, v in val.items():
+                    trainer.logger.log_scalar(f"val/{k}", v, step=step)
+        if step % cfg.ckpt_every == 0 or step == stop_at:
+            trainer.save(ckpt_path)
+        bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - t0
+    val = trainer.validate()
+    if trainer.logger is not None:
+        for k, v in val.items():
+            trainer.logger.log_scalar(f"val/{k}", v, step=trainer.step)
+    summary: dict[str, Any] = {
+        "steps": trainer.step,
+        "encoder": cfg.encoder,
+        "preset": cfg.preset,
+        "dataset": str(ds.path),
+        "train_wall_s_this_session": round(wall, 2),
+        "precision": trainer.precision,
+        "device": str(trainer.device),
+        "params_head": n_head,
+        "final_train": {k: float(v) for k, v in last.items()} if last is not None else {},
+        "final_val": val,
+        "checkpoint": str(ckpt_path),
+    }
+    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))  # before the (slower) evaluation
+    if trainer.step >= cfg.steps:
+        ev = _final_evaluation(cfg, out, ds)
+        if ev is not None:
+            summary["eval"] = {
+                "success_rate": ev["overall"]["success_mean"],
+                "rollouts": ev["overall"]["rollouts"],
+                "results": str(Path(cfg.out) / "eval" / "results.json"),
+            }
+            if trainer.logger is not None:
+                trainer.logger.log_scalar(
+                    "eval/success_rate", ev["overall"]["success_mean"], step=trainer.step
+                )
+    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
+    src = val or summary["final_train"]
+    log.info(
+        "done: %d steps in %.1f s; loss_bc %.4f%s%s", trainer.step, wall, src.get("loss_bc", math.nan),
+        f", val action_mse {val['action_mse']:.4f}" if "action_mse" in val else "",
+        f", eval success {summary['eval']['success_rate']:.2f}" if "eval" in summary else "",
+    )  # fmt: skip
+    return summary

@@ -1,0 +1,920 @@
+"""Raw LeWM vs TC-LeWM end to end, as a resumable pipeline of content-addressed stages.
+
+``run_comparison(cfg)`` is the whole recipe (``examples/compare.py`` is a thin CLI over it). Per
+suite:
+
+1. ``collect``: expert demonstrations (:func:`~tclewm_rl.collectors.collect_demonstrations`);
+2. ``wm``: one world model per (variant, training seed) on that same dataset; the variants differ
+   only in the SIGReg target (``raw``: z, ``tc``: r = z − z̄_W) and in the ablated knob
+   (``window`` for TC, ``sigreg_weight`` for both), everything else (data, steps, batch, λ,
+   architecture, seed) is shared;
+3. ``bc``: the flow-matching BC head on each frozen encoder;
+4. ``eval``: closed-loop evaluation of each policy from the fixed init states;
+5. ``analyze``: the representation report with every variant of one training seed side by side;
+
+and finally ``report``: ``out/results.md`` and ``out/results.json`` (success as mean ± std over
+training seeds per suite and on average, Δ(TC − Raw), the representation summary, figure links).
+
+Stage cache. Every stage instance lives in ``out/stages/<stage>-<key>/`` where ``key`` is the
+first 16 hex digits of the SHA-256 of ``{stage, version, config, inputs}``: its own
+result-affecting settings (never paths, progress bars, threads or devices) and the keys of the
+stages it reads. ``done.json`` is written atomically (temporary file + ``os.replace``) as the very
+last act of a stage, with the config, the input keys, the outputs and the compute seconds; a
+directory without it is an unfinished stage, which is resumed through the stage's own mechanism
+(the collector's manifest, the trainers' ``resume=True`` checkpoints). A changed option changes
+only the keys of the stages that read it (and of everything downstream), so only those rerun.
+Each run appends what it did (``ran`` / ``resumed`` / ``cached``) to ``out/stages.jsonl``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "COMPARE_PRESETS",
+    "STAGES",
+    "CompareConfig",
+    "StageCache",
+    "Variant",
+    "make_variants",
+    "run_comparison",
+]
+
+STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
+RESULTS_FORMAT = "tclewm-rl/compare/1"
+STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
+DONE_NAME = "done.json"
+EVENTS_NAME = "stages.jsonl"
+PAPER_SIGREG_WEIGHT = 0.09
+PAPER_WINDOW = 4
+
+# Defaults per preset for what CompareConfig leaves unset (None). ``paper``: the paper's protocol
+# (50 demos per task, 50 init states x 3 evaluation seeds; WM/BC steps from their own presets).
+# ``cpu``: small enough that one suite x 3 seeds runs stage by stage on a 2-core CPU.
+COMPARE_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1),
+    "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3),
+}
+
+# Rows of the representation summary (keys of analyze_checkpoints' report.json "scalars").
+REPRESENTATION_KEYS: tuple[str, ...] = (
+    "variance/consecutive/var_mean",
+    "variance/consecutive/var_residual",
+    "variance/consecutive/residual_share",
+    "attribution/task",
+    "attribution/progress",
+    "attribution/trajectory",
+    "attribution/residual",
+    "ep/loss_1e2",
+    *(
+        f"decodability/{t}/{o}"
+        for t in ("gripper", "ee", "joints")
+        for o in ("state", "velocity", "acceleration")
+    ),
+)
+
+
+def _f(default, help_: str, **kw):
+    return field(default=default, metadata={"help": help_}, **kw)
+
+
+@dataclass
+class CompareConfig:
+    """Configuration of :func:`run_comparison` (every field is a ``--flag`` of ``examples/compare.py``).
+
+    Options left at ``None`` take the preset's value (:data:`COMPARE_PRESETS`, and the WM / BC
+    trainers' own presets for steps and batch sizes).
+
+    Examples:
+        >>> cfg = CompareConfig(suite=["goal"], seeds=3, out="runs/cmp")
+        >>> cfg.resolved("demos_per_task"), cfg.resolved("rollouts_per_task"), cfg.resolved("eval_seeds")
+        (10, 10, 1)
+        >>> [v.label for v in make_variants(CompareConfig(suite=["goal"], window=[2, 4]))]
+        ['raw', 'tc_w2', 'tc_w4']
+        >>> CompareConfig(suite=["goal"], window=[1])
+        Traceback (most recent call last):
+        ...
+        ValueError: window=[1]: every TC window must be >= 2 (W = 1 makes the residual identically zero)
+    """
+
+    suite: list[str] = _f(None, "suites to compare (repeat --suite or give several)")
+    tasks: list[str] | None = _f(None, "restrict every suite to these tasks (default: all tasks)")
+    seeds: int = _f(3, "training seeds 0..N-1 of the world models and BC heads")
+    preset: Literal["cpu", "paper"] = _f("cpu", "model sizes and training defaults: cpu or paper")
+    out: str = _f("runs/compare", "output directory: stages/, results.md, results.json")
+    window: list[int] = _f(None, "TC centering windows W (one TC run per W; default: 4)")
+    sigreg_weight: list[float] = _f(None, "SIGReg weights lambda (Raw and TC per lambda; default: 0.09)")
+    num_frames: int = _f(4, "T, frames per world-model training clip (a TC window W > T trains on W frames)")
+    demos_per_task: int | None = _f(None, "expert demonstrations per task (cpu 10, paper 50)")
+    collect_workers: int = _f(1, "env workers of the demonstration collection")
+    data_seed: int = _f(0, "seed of the demonstration collection (shared by every run)")
+    wm_steps: int | None = _f(None, "world-model optimizer steps (default: the WM preset's)")
+    wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
+    num_directions: int | None = _f(None, "SIGReg random directions J (default: the WM preset's)")
+    bc_steps: int | None = _f(None, "BC optimizer steps (default: the BC preset's)")
+    bc_batch_size: int | None = _f(None, "BC batch size (default: the BC preset's)")
+    rollouts_per_task: int | None = _f(None, "evaluation init states per task (cpu 10, paper 50)")
+    eval_seeds: int | None = _f(None, "evaluation repetitions with fresh policy noise (cpu 1, paper 3)")
+    eval_max_steps: int = _f(0, "evaluation episode horizon (0: each task's own)")
+    eval_workers: int = _f(1, "env workers per task of the evaluation")
+    videos: int = _f(1, "rollout videos per task and policy")
+    analysis_max_frames: int | None = _f(None, "frames analysed per report (default: the whole dataset)")
+    attention_episodes: int = _f(3, "episodes shown in the attention-rollout figures")
+    stage: Literal["collect", "wm", "bc", "eval", "analyze", "report", "all"] = _f(
+        "all", "run the stages up to and including this one"
+    )
+    device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
+    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+    progress: bool = _f(True, "show progress bars")
+
+    def __post_init__(self):
+        self.suite = [self.suite] if isinstance(self.suite, str) else list(self.suite or [])
+        if not self.suite:
+            raise ValueError("suite=[] selects nothing; pass at least one --suite (e.g. --suite goal)")
+        if len(set(self.suite)) != len(self.suite):
+            raise ValueError(f"suite={self.suite} lists a suite twice")
+        if self.tasks is not None:
+            self.tasks = list(self.tasks)
+            if not self.tasks:
+                raise ValueError("tasks=[] selects nothing; omit --tasks to use every task")
+        self.window = list(self.window or [PAPER_WINDOW])
+        self.sigreg_weight = [float(x) for x in (self.sigreg_weight or [PAPER_SIGREG_WEIGHT])]
+        if any(w < 2 for w in self.window):
+            raise ValueError(
+                f"window={self.window}: every TC window must be >= 2 "
+                "(W = 1 makes the residual identically zero)"
+            )
+        if len(set(self.window)) != len(self.window) or len(set(self.sigreg_weight)) != len(
+            self.sigreg_weight
+        ):
+            raise ValueError(f"window={self.window} / sigreg_weight={self.sigreg_weight} repeat a value")
+        if any(not x >= 0 for x in self.sigreg_weight):
+            raise ValueError(f"sigreg_weight={self.sigreg_weight} must all be >= 0")
+        if self.preset not in COMPARE_PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {sorted(COMPARE_PRESETS)}")
+        if self.stage not in (*STAGES, "all"):
+            raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
+        for name in ("seeds", "num_frames", "collect_workers", "eval_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in (
+            "demos_per_task",
+            "wm_steps",
+            "wm_batch_size",
+            "num_directions",
+            "bc_steps",
+            "bc_batch_size",
+            "rollouts_per_task",
+            "eval_seeds",
+        ):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"{name}={v} must be >= 1 (or unset for the preset's value)")
+        for name in ("eval_max_steps", "videos", "attention_episodes", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+
+    def resolved(self, name: str):
+        """The value of ``name``, or the preset's when it is unset."""
+        v = getattr(self, name)
+        return COMPARE_PRESETS[self.preset][name] if v is None else v
+
+    @property
+    def last_stage(self) -> int:
+        return len(STAGES) - 1 if self.stage == "all" else STAGES.index(self.stage)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One world-model training recipe of the comparison (a row of the results table)."""
+
+    label: str
+    method: Literal["raw", "tc"]
+    window: int
+    sigreg_weight: float
+
+    @property
+    def display(self) -> str:
+        name = {"raw": "Raw LeWM", "tc": "TC-LeWM"}[self.method]
+        bits = ([f"W={self.window}"] if "_w" in self.label else []) + (
+            [f"λ={self.sigreg_weight:g}"] if "_l" in self.label else []
+        )
+        return f"{name} ({', '.join(bits)})" if bits else name
+
+
+def make_variants(cfg: CompareConfig) -> list[Variant]:
+    """Raw for every λ, TC for every (W, λ); labels name only the knobs that are ablated.
+
+    Raw ignores the window, so its runs carry the default W and are shared across window ablations.
+    """
+    many_w, many_l = len(cfg.window) > 1, len(cfg.sigreg_weight) > 1
+    out = []
+    for lam in cfg.sigreg_weight:
+        sl = f"_l{lam:g}" if many_l else ""
+        out.append(Variant(f"raw{sl}", "raw", PAPER_WINDOW, lam))
+        for w in cfg.window:
+            out.append(Variant(f"tc{f'_w{w}' if many_w else ''}{sl}", "tc", w, lam))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The stage cache
+# ----------------------------------------------------------------------------------------------
+def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str]) -> str:
+    """First 16 hex digits of the SHA-256 of the stage's canonical JSON description.
+
+    Examples:
+        >>> a = stage_key("wm", {"steps": 10}, {"data": "0123"})
+        >>> a == stage_key("wm", {"steps": 10}, {"data": "0123"})
+        True
+        >>> a == stage_key("wm", {"steps": 11}, {"data": "0123"})
+        False
+    """
+    blob = json.dumps(
+        {"stage": stage, "version": STAGE_VERSION, "config": config, "inputs": dict(inputs)},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, default=str, allow_nan=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class StageCache:
+    """Content-addressed stage directories ``root/stages/<stage>-<key>/`` with a ``done.json`` marker.
+
+    Examples:
+        >>> import tempfile
+        >>> cache = StageCache(tempfile.mkdtemp())
+        >>> rec = cache.run("demo", {"n": 2}, {}, lambda d, resumed: {"value": 2 * 21})
+        >>> rec["status"], rec["outputs"]["value"]
+        ('ran', 42)
+        >>> cache.run("demo", {"n": 2}, {}, lambda d, resumed: 1 / 0)["status"]  # not recomputed
+        'cached'
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self.stages = self.root / "stages"
+        self.events: list[dict] = []
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.stages / f"{stage}-{key}"
+
+    def run(
+        self,
+        stage: str,
+        config: Mapping[str, Any],
+        inputs: Mapping[str, Mapping[str, Any] | str],
+        work: Callable[[Path, bool], dict],
+        *,
+        label: str = "",
+    ) -> dict[str, Any]:
+        """Return the stage's record, computing it with ``work(dir, resumed)`` unless ``done.json`` exists.
+
+        ``inputs`` maps names to upstream records (or their keys); ``work`` returns the outputs
+        (JSON-serialisable; paths relative to the stage directory). ``resumed`` is True when an
+        unfinished attempt left files in the directory.
+        """
+        in_keys = {k: (v if isinstance(v, str) else v["key"]) for k, v in inputs.items()}
+        key = stage_key(stage, config, in_keys)
+        d = self.path(stage, key)
+        done = d / DONE_NAME
+        if done.exists():
+            rec = json.loads(done.read_text())
+            if rec.get("key") == key:
+                return self._event({**rec, "dir": str(d), "status": "cached"}, label)
+            log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
+        resumed = d.exists() and any(p.name != "config.json" for p in d.iterdir())
+        d.mkdir(parents=True, exist_ok=True)
+        _write_json_atomic(
+            d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
+        )
+        log.info("stage %s-%s (%s): %s", stage, key, label or "-", "resuming" if resumed else "running")
+        t0 = time.perf_counter()
+        outputs = work(d, resumed)
+        rec = {
+            "stage": stage,
+            "key": key,
+            "label": label,
+            "config": dict(config),
+            "inputs": in_keys,
+            "outputs": outputs,
+            "seconds": round(time.perf_counter() - t0, 2),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        _write_json_atomic(done, rec)  # last act of the stage: its presence means "finished"
+        return self._event({**rec, "dir": str(d), "status": "resumed" if resumed else "ran"}, label)
+
+    def _event(self, rec: dict, label: str) -> dict:
+        ev = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "stage": rec["stage"],
+            "key": rec["key"],
+            "label": label,
+            "status": rec["status"],
+            "seconds": rec.get("seconds"),
+        }
+        self.events.append(ev)
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / EVENTS_NAME, "a") as f:
+            f.write(json.dumps(ev) + "\n")
+        if rec["status"] == "cached":
+            log.info("stage %s-%s (%s): cached", rec["stage"], rec["key"], label or "-")
+        return rec
+
+
+# ----------------------------------------------------------------------------------------------
+# Stage configs (result-affecting settings only) and their work
+# ----------------------------------------------------------------------------------------------
+def _image_size(preset: str) -> int:
+    from tclewm_rl.modules.presets import get_preset
+
+    return int(get_preset(preset).encoder.image_size)
+
+
+def _collect_stage(cache: StageCache, cfg: CompareConfig, suite: str) -> dict:
+    from tclewm_rl.collectors import CollectConfig, collect_demonstrations
+    from tclewm_rl.envs import list_tasks
+
+    tasks = list(cfg.tasks) if cfg.tasks is not None else list_tasks(suite)
+    if not tasks:
+        raise ValueError(f"suite {suite!r} has no tasks (yet); choose another --suite")
+    conf = {
+        "suite": suite,
+        "tasks": tasks,
+        "demos_per_task": cfg.resolved("demos_per_task"),
+        "image_size": _image_size(cfg.preset),
+        "seed": cfg.data_seed,
+        "workers": cfg.collect_workers,  # env seeds derive from the worker index: part of the data
+    }
+
+    def work(d: Path, resumed: bool) -> dict:
+        ds = collect_demonstrations(
+            CollectConfig(
+                suite=suite,
+                out=str(d / "data"),
+                demos_per_task=conf["demos_per_task"],
+                tasks=tasks,
+                workers=cfg.collect_workers,
+                image_size=conf["image_size"],
+                seed=cfg.data_seed,
+                progress=cfg.progress,
+            )
+        )
+        rec = ds.manifest.get("collection") or {}
+        return {
+            "data": "data",
+            "episodes": int(ds.num_episodes),
+            "frames": int(ds.num_frames),
+            "status": ds.manifest.get("status"),
+            "expert_success_rate": rec.get("expert_success_rate"),
+        }
+
+    return cache.run("collect", conf, {}, work, label=suite)
+
+
+def _wm_config(cfg: CompareConfig, v: Variant, seed: int):
+    from tclewm_rl.trainers.world_model import TrainWMConfig
+
+    over = {
+        k: getattr(cfg, f)
+        for k, f in (
+            ("steps", "wm_steps"),
+            ("batch_size", "wm_batch_size"),
+            ("num_directions", "num_directions"),
+        )
+        if getattr(cfg, f)
+    }
+    return TrainWMConfig.from_preset(
+        cfg.preset,
+        method=v.method,
+        window=v.window,
+        sigreg_weight=v.sigreg_weight,
+        seed=seed,
+        # A TC window longer than the clip trains that variant on clips of W frames; the
+        # predictor's context stays h = 3 (the trainer slides it), as in the paper's ablation.
+        num_frames=max(cfg.num_frames, v.window),
+        collect_if_missing=False,
+        **over,
+    )
+
+
+# Fields of the trainers' configs that never change a result (paths, I/O, resume mechanics).
+_WM_NON_KEY = {
+    "data",
+    "out",
+    "collect_if_missing",
+    "suite",
+    "demos_per_task",
+    "collect_workers",
+    "image_size",
+    "device",
+    "logger",
+    "log_every",
+    "resume",
+    "overwrite",
+    "stop_after",
+    "progress",
+    "threads",
+}
+_BC_NON_KEY = {
+    "wm_checkpoint",
+    "data",
+    "out",
+    "cache_dir",
+    "device",
+    "logger",
+    "log_every",
+    "resume",
+    "overwrite",
+    "stop_after",
+    "eval_rollouts",
+    "eval_max_tasks",
+    "eval_workers",
+    "progress",
+    "threads",
+}
+_EVAL_NON_KEY = {
+    "policy",
+    "suite",
+    "encoder_checkpoint",
+    "device",
+    "out",
+    "overwrite",
+    "progress",
+    "threads",
+    "workers",
+    "backend",
+    "video_scale",
+}
+
+
+def _wm_stage(cache: StageCache, cfg: CompareConfig, data: dict, v: Variant, seed: int) -> dict:
+    from tclewm_rl.trainers.world_model import CHECKPOINT_NAME, train_world_model
+
+    base = _wm_config(cfg, v, seed)
+    conf = {k: val for k, val in base.to_dict().items() if k not in _WM_NON_KEY}
+    if v.method == "raw":
+        conf.pop("window")  # Raw never reads W: its runs are shared by every window ablation
+
+    def work(d: Path, resumed: bool) -> dict:
+        ckpt = d / CHECKPOINT_NAME
+        run = dataclasses.replace(
+            base,
+            data=_data_dir(cache, data),
+            out=str(d),
+            resume=ckpt.exists(),
+            device=cfg.device,
+            threads=cfg.threads,
+            progress=cfg.progress,
+        )
+        summary = train_world_model(run)
+        return {
+            "checkpoint": CHECKPOINT_NAME,
+            "steps": summary["steps"],
+            "final_val": summary["final_val"],
+            "final_train": summary["final_train"],
+            "precision": summary["precision"],
+        }
+
+    return cache.run(
+        "wm", conf, {"data": data}, work, label=f"{data['config']['suite']}/{v.label}/seed{seed}"
+    )
+
+
+def _data_dir(cache: StageCache, data: dict) -> str:
+    return str((cache.path("collect", data["key"]) / data["outputs"]["data"]).absolute())
+
+
+def _bc_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict, seed: int, label: str) -> dict:
+    from tclewm_rl.trainers.bc import CHECKPOINT_NAME, TrainBCConfig, train_bc
+
+    over = {
+        k: getattr(cfg, f)
+        for k, f in (("steps", "bc_steps"), ("batch_size", "bc_batch_size"))
+        if getattr(cfg, f)
+    }
+    wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute())
+    base = TrainBCConfig.from_preset(
+        cfg.preset, wm_checkpoint=wm_ckpt, encoder="wm", seed=seed, eval_rollouts=0, **over
+    )
+    conf = {k: val for k, val in base.to_dict().items() if k not in _BC_NON_KEY}
+
+    def work(d: Path, resumed: bool) -> dict:
+        ckpt = d / CHECKPOINT_NAME
+        run = dataclasses.replace(
+            base,
+            data=_data_dir(cache, data),
+            out=str(d),
+            cache_dir=str(cache.root.absolute() / "token_cache"),
+            resume=ckpt.exists(),
+            device=cfg.device,
+            threads=cfg.threads,
+            progress=cfg.progress,
+        )
+        summary = train_bc(run)
+        return {"checkpoint": CHECKPOINT_NAME, "steps": summary["steps"], "final_val": summary["final_val"]}
+
+    return cache.run("bc", conf, {"data": data, "wm": wm}, work, label=label)
+
+
+def _eval_stage(
+    cache: StageCache, cfg: CompareConfig, suite: str, tasks: list[str], bc: dict, label: str
+) -> dict:
+    from tclewm_rl.collectors.evaluate import EvalConfig, evaluate
+
+    policy = str((cache.path("bc", bc["key"]) / bc["outputs"]["checkpoint"]).absolute())
+    base = EvalConfig(
+        policy=policy,
+        suite=suite,
+        tasks=tasks,
+        rollouts_per_task=cfg.resolved("rollouts_per_task"),
+        eval_seeds=cfg.resolved("eval_seeds"),
+        videos=cfg.videos,
+        max_steps=cfg.eval_max_steps,
+        seed=0,
+        workers=cfg.eval_workers,
+    )
+    conf = {k: val for k, val in base.to_dict().items() if k not in _EVAL_NON_KEY}
+
+    def work(d: Path, resumed: bool) -> dict:
+        # evaluation writes results.json only at its end: an unfinished one simply starts over
+        dev = "cpu" if cfg.device == "auto" else cfg.device
+        run = dataclasses.replace(
+            base, out=str(d), overwrite=True, device=dev, threads=cfg.threads, progress=cfg.progress
+        )
+        res = evaluate(run)
+        o = res["overall"]
+        return {
+            "results": "results.json",
+            "success_mean": o["success_mean"],
+            "success_std_eval_seeds": o["success_std"],
+            "rollouts": o["rollouts"],
+            "grasp_rate": o["grasp_rate"],
+            "place_given_grasp": o["place_given_grasp"],
+            "tasks": {t: r["success_mean"] for t, r in res["tasks"].items()},
+            "videos": res["videos"],
+        }
+
+    return cache.run("eval", conf, {"bc": bc}, work, label=label)
+
+
+def _analyze_stage(
+    cache: StageCache, cfg: CompareConfig, data: dict, wms: dict[str, dict], label: str
+) -> dict:
+    from tclewm_rl.analysis.report import REPORT_JSON, REPORT_MD, ReportConfig, analyze_checkpoints
+
+    rcfg = ReportConfig(max_frames=cfg.analysis_max_frames, attention_episodes=cfg.attention_episodes)
+    conf = {
+        k: v for k, v in rcfg.to_dict().items() if k not in ("device", "progress", "threads", "batch_size")
+    }
+    conf["labels"] = list(wms)
+
+    def work(d: Path, resumed: bool) -> dict:
+        ckpts = [
+            str((cache.path("wm", r["key"]) / r["outputs"]["checkpoint"]).absolute()) for r in wms.values()
+        ]
+        dev = "cpu" if cfg.device == "auto" else cfg.device
+        rep = analyze_checkpoints(
+            ckpts,
+            _data_dir(cache, data),
+            d,
+            labels=list(wms),
+            config=dataclasses.replace(rcfg, device=dev, progress=cfg.progress, threads=cfg.threads),
+        )
+        return {
+            "report_md": REPORT_MD,
+            "report_json": REPORT_JSON,
+            "scalars": rep["scalars"],
+            "metrics": rep["metrics"],
+            "figures": rep["figures"],
+        }
+
+    inputs = {"data": data, **{f"wm/{k}": r for k, r in wms.items()}}
+    return cache.run("analyze", conf, inputs, work, label=label)
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation and the report
+# ----------------------------------------------------------------------------------------------
+def _mean_std(xs: Sequence[float]) -> dict:
+    xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    if not xs:
+        return {"mean": None, "std": None, "n": 0, "per_seed": []}
+    # sample standard deviation over training seeds (n - 1); 0 for a single seed
+    return {
+        "mean": statistics.fmean(xs),
+        "std": statistics.stdev(xs) if len(xs) > 1 else 0.0,
+        "n": len(xs),
+        "per_seed": xs,
+    }
+
+
+def _pct(ms: dict | None) -> str:
+    if not ms or ms.get("mean") is None:
+        return "–"
+    return f"{100 * ms['mean']:.1f} ± {100 * ms['std']:.1f}"
+
+
+def _num(ms: dict | None) -> str:
+    if not ms or ms.get("mean") is None:
+        return "–"
+    return f"{ms['mean']:.3f} ± {ms['std']:.3f}"
+
+
+def _partner(v: Variant, variants: Sequence[Variant]) -> Variant | None:
+    """The Raw run a TC run is compared with: Raw at the same λ."""
+    for r in variants:
+        if r.method == "raw" and r.sigreg_weight == v.sigreg_weight:
+            return r
+    return None
+
+
+def _aggregate(cfg: CompareConfig, variants: list[Variant], per_suite: dict) -> dict:
+    success: dict[str, dict] = {}
+    for v in variants:
+        row = {}
+        for suite, s in per_suite.items():
+            vals = [
+                s["eval"].get((v.label, seed), {}).get("outputs", {}).get("success_mean")
+                for seed in range(cfg.seeds)
+            ]
+            if any(x is not None for x in vals):
+                row[suite] = _mean_std(vals)
+        suites_done = [su for su in per_suite if su in row and row[su]["n"] == cfg.seeds]
+        if len(suites_done) == len(per_suite) and suites_done:
+            # Avg.: per training seed the mean over suites, then mean ± std over seeds
+            per_seed = [
+                statistics.fmean(row[su]["per_seed"][i] for su in suites_done) for i in range(cfg.seeds)
+            ]
+            row["avg"] = _mean_std(per_seed)
+        success[v.label] = row
+    # stage-wise (paper): grasp rate and placement success given a grasp, per suite
+    stagewise: dict[str, dict] = {}
+    for v in variants:
+        stagewise[v.label] = {
+            suite: {
+                k: _mean_std(
+                    [s["eval"].get((v.label, i), {}).get("outputs", {}).get(k) for i in range(cfg.seeds)]
+                )
+                for k in ("grasp_rate", "place_given_grasp")
+            }
+            for suite, s in per_suite.items()
+            if s["eval"]
+        }
+    delta: dict[str, dict] = {}
+    for v in variants:
+        p = _partner(v, variants)
+        if v.method != "tc" or p is None:
+            continue
+        d = {"vs": p.label}
+        for col in [*per_suite, "avg"]:
+            a, b = success[p.label].get(col), success[v.label].get(col)
+            if a and b and a["mean"] is not None and b["mean"] is not None:
+                d[col] = b["mean"] - a["mean"]
+        delta[v.label] = d
+    representation: dict[str, dict] = {}
+    names: dict[str, str] = {}
+    for suite, s in per_suite.items():
+        reps = [r for r in s["analyze"].values()]
+        if not reps:
+            continue
+        for r in reps:
+            names.update({m["key"]: m["name"] for m in r["outputs"]["metrics"]})
+        rep_suite = {}
+        for v in variants:
+            rep_suite[v.label] = {
+                k: _mean_std([r["outputs"]["scalars"].get(v.label, {}).get(k) for r in reps])
+                for k in REPRESENTATION_KEYS
+            }
+        representation[suite] = rep_suite
+    return {
+        "success": success,
+        "delta": delta,
+        "stagewise": stagewise,
+        "representation": representation,
+        "metric_names": names,
+    }
+
+
+def _markdown(cfg: CompareConfig, variants: list[Variant], agg: dict, per_suite: dict, timings: dict) -> str:
+    suites = list(per_suite)
+    lines = [
+        "# Raw LeWM vs TC-LeWM",
+        "",
+        f"Preset `{cfg.preset}`; suites {', '.join(suites)}; {cfg.seeds} training seed(s); "
+        f"{cfg.resolved('demos_per_task')} demonstrations per task; evaluation: "
+        f"{cfg.resolved('rollouts_per_task')} init states × {cfg.resolved('eval_seeds')} seed(s) per task.",
+        "",
+        "## Success rate (%) — mean ± std over training seeds",
+        "",
+        "| Method | " + " | ".join(suites) + " | Avg. |",
+        "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
+    ]
+    for v in variants:
+        row = agg["success"].get(v.label, {})
+        lines.append(
+            f"| {v.display} | "
+            + " | ".join(_pct(row.get(s)) for s in suites)
+            + f" | {_pct(row.get('avg'))} |"
+        )
+    for v in variants:
+        d = agg["delta"].get(v.label)
+        if d:
+            vs = next(x for x in variants if x.label == d["vs"])
+            cells = [f"{100 * d[c]:+.1f}" if c in d else "–" for c in [*suites, "avg"]]
+            lines.append(f"| Δ ({v.display} − {vs.display}) | " + " | ".join(cells) + " |")
+    lines += ["", "Std is the sample standard deviation over training seeds (0 with one seed).", ""]
+    lines += ["Stage-wise (%): grasp rate / placement success given a grasp", ""]
+    lines += [
+        "| Method | " + " | ".join(suites) + " |",
+        "| --- | " + " | ".join("---" for _ in suites) + " |",
+    ]
+    for v in variants:
+        sw = agg["stagewise"].get(v.label, {})
+        cells = [
+            f"{_pct(sw.get(s, {}).get('grasp_rate'))} / {_pct(sw.get(s, {}).get('place_given_grasp'))}"
+            for s in suites
+        ]
+        lines.append(f"| {v.display} | " + " | ".join(cells) + " |")
+    names = agg["metric_names"]
+    for suite in suites:
+        rep = agg["representation"].get(suite)
+        if not rep:
+            continue
+        lines += ["", f"## Representation summary — {suite} (mean ± std over training seeds)", ""]
+        lines += [
+            "| Metric | " + " | ".join(v.display for v in variants) + " |",
+            "| --- | " + " | ".join("---" for _ in variants) + " |",
+        ]
+        for k in REPRESENTATION_KEYS:
+            cells = [_num(rep[v.label].get(k)) for v in variants]
+            if all(c == "–" for c in cells):
+                continue
+            lines.append(f"| {names.get(k, k)} (`{k}`) | " + " | ".join(cells) + " |")
+        lines += ["", "Figures (per training seed):", ""]
+        for seed, r in sorted(per_suite[suite]["analyze"].items()):
+            base = os.path.relpath(r["dir"], cfg.out)
+            figs = r["outputs"]["figures"]
+            links = [
+                f"[report]({base}/{r['outputs']['report_md']})",
+                f"[summary]({base}/{figs['summary']})",
+                f"[latent norms]({base}/{figs['norm_histograms']})",
+            ]
+            links += [f"[PCA {lab}]({base}/{p})" for lab, p in figs.get("task_pca", {}).items()]
+            links += [f"[attention {i}]({base}/{p})" for i, p in enumerate(figs.get("attention", []))]
+            lines.append(f"- seed {seed}: " + ", ".join(links))
+    lines += ["", "## Compute (seconds, as recorded when each stage ran)", ""]
+    lines += ["| Stage | runs | seconds |", "| --- | --- | --- |"]
+    for st, t in timings.items():
+        lines.append(f"| {st} | {t['runs']} | {t['seconds']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dict) -> dict:
+    upstream = {}
+    for suite, s in per_suite.items():
+        upstream[f"{suite}/collect"] = s["collect"]
+        for stage in ("wm", "bc", "eval"):
+            for (lab, seed), r in s[stage].items():
+                upstream[f"{suite}/{stage}/{lab}/{seed}"] = r
+        for seed, r in s["analyze"].items():
+            upstream[f"{suite}/analyze/{seed}"] = r
+    conf = {
+        "format": RESULTS_FORMAT,
+        "variants": [dataclasses.asdict(v) for v in variants],
+        "seeds": cfg.seeds,
+    }
+    root = Path(cfg.out)
+
+    def work(d: Path, resumed: bool) -> dict:
+        agg = _aggregate(cfg, variants, per_suite)
+        timings: dict[str, dict] = {}
+        for r in upstream.values():
+            t = timings.setdefault(r["stage"], {"runs": 0, "seconds": 0.0})
+            t["runs"] += 1
+            t["seconds"] += float(r.get("seconds") or 0.0)
+        results = {
+            "format": RESULTS_FORMAT,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "config": cfg.to_dict(),
+            "resolved": {k: cfg.resolved(k) for k in COMPARE_PRESETS[cfg.preset]},
+            "variants": [{**dataclasses.asdict(v), "display": v.display} for v in variants],
+            "suites": list(per_suite),
+            **agg,
+            "runs": {
+                suite: {
+                    stage: {
+                        f"{lab}/seed{seed}": os.path.relpath(r["dir"], root)
+                        for (lab, seed), r in s[stage].items()
+                    }
+                    for stage in ("wm", "bc", "eval")
+                }
+                | {
+                    "collect": os.path.relpath(s["collect"]["dir"], root),
+                    "analyze": {
+                        f"seed{seed}": os.path.relpath(r["dir"], root) for seed, r in s["analyze"].items()
+                    },
+                }
+                for suite, s in per_suite.items()
+            },
+            "compute_seconds": timings,
+        }
+        _write_json_atomic(root / "results.json", results)
+        md = _markdown(cfg, variants, agg, per_suite, timings)
+        tmp = root / "results.md.tmp"
+        tmp.write_text(md)
+        os.replace(tmp, root / "results.md")
+        return {"results_json": str(root / "results.json"), "results_md": str(root / "results.md")}
+
+    rec = cache.run("report", conf, upstream, work, label="report")
+    if rec["status"] == "cached" and not (
+        (root / "results.json").exists() and (root / "results.md").exists()
+    ):
+        work(Path(rec["dir"]), False)  # the marker survived but the tables were deleted: rewrite them
+    return rec
+
+
+# ----------------------------------------------------------------------------------------------
+# The recipe
+# ----------------------------------------------------------------------------------------------
+def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
+    """Run (or resume) the comparison up to ``cfg.stage``; returns ``{"stages": [...], "results": ...}``.
+
+    ``stages`` lists every stage instance this call touched with its status (``ran`` / ``resumed``
+    / ``cached``); ``results`` is the ``results.json`` content once the report stage has run.
+    """
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cache = StageCache(cfg.out)
+    variants = make_variants(cfg)
+    last = cfg.last_stage
+    log.info(
+        "comparison: %s; variants %s; seeds %d; stages up to %s",
+        cfg.suite,
+        [v.label for v in variants],
+        cfg.seeds,
+        STAGES[last],
+    )
+    t0 = time.perf_counter()
+    per_suite: dict[str, dict] = {}
+    for suite in cfg.suite:
+        s = per_suite[suite] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
+        s["collect"] = data = _collect_stage(cache, cfg, suite)
+        tasks = data["config"]["tasks"]
+        if last >= STAGES.index("wm"):
+            for seed in range(cfg.seeds):
+                for v in variants:
+                    s["wm"][(v.label, seed)] = _wm_stage(cache, cfg, data, v, seed)
+        if last >= STAGES.index("bc"):
+            for (lab, seed), wm in s["wm"].items():
+                s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
+        if last >= STAGES.index("eval"):
+            for (lab, seed), bc in s["bc"].items():
+                s["eval"][(lab, seed)] = _eval_stage(
+                    cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}"
+                )
+        if last >= STAGES.index("analyze"):
+            for seed in range(cfg.seeds):
+                wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
+                s["analyze"][seed] = _analyze_stage(cache, cfg, data, wms, f"{suite}/seed{seed}")
+    results = None
+    if last >= STAGES.index("report"):
+        _report_stage(cache, cfg, variants, per_suite)
+        results = json.loads((Path(cfg.out) / "results.json").read_text())
+    counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
+    log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)
+    return {"stages": cache.events, "results": results, "wall_s": round(time.perf_counter() - t0, 2)}

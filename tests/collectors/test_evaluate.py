@@ -1,0 +1,166 @@
+"""Closed-loop evaluation through TorchRL collectors on the real smoke-suite env."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tclewm_rl import keys
+from tclewm_rl.collectors.evaluate import (
+    EVAL_SLOT,
+    EvalConfig,
+    EvalInitStates,
+    check_policy_fits,
+    evaluate,
+    make_eval_env,
+    summarize_rollouts,
+)
+from tclewm_rl.data import DemoDataset
+
+SUITE, TASK = "smoke", "pick_place_bowl"
+
+
+def _cfg(out: Path, **kw) -> EvalConfig:
+    base = dict(policy="expert", suite=SUITE, tasks=[TASK], rollouts_per_task=2, eval_seeds=1, videos=0,
+                out=str(out), progress=False)  # fmt: skip
+    return EvalConfig(**{**base, **kw})
+
+
+def test_expert_successes_are_counted(tmp_path):
+    res = evaluate(_cfg(tmp_path / "ok"))
+    t = res["tasks"][TASK]
+    assert (t["rollouts"], t["successes"], t["success_mean"], t["grasp_rate"]) == (2, 2, 1.0, 1.0)
+    assert [r["init_state"] for r in res["rollouts"]] == [0, 1]  # the fixed init states, in order
+    assert all(r["steps"] < 200 for r in res["rollouts"])  # success ended the episodes early
+    md = (tmp_path / "ok" / "results.md").read_text()
+    assert "| pick_place_bowl | 100.0 ± 0.0 | 100.0 | 100.0 | 2 |" in md
+    assert json.loads((tmp_path / "ok" / "results.json").read_text())["overall"]["successes"] == 2
+
+
+def test_truncated_expert_fails_and_video_is_written(tmp_path):
+    # 12 steps are far too few to pick and place: every rollout must count as a failure.
+    res = evaluate(_cfg(tmp_path / "short", max_steps=12, videos=1, rollouts_per_task=1))
+    t = res["tasks"][TASK]
+    assert (t["successes"], t["success_mean"], t["grasp_rate"]) == (0, 0.0, 0.0)
+    assert math.isnan(t["place_given_grasp"])
+    assert [r["steps"] for r in res["rollouts"]] == [12]
+    video = tmp_path / "short" / res["videos"][0]
+    assert video.name.endswith("_fail.mp4") and video.stat().st_size > 0
+    import imageio.v2 as imageio
+
+    frames = [f for f in imageio.get_reader(str(video))]  # list() would ask len() = inf
+    assert len(frames) == 13 and frames[0].shape[1] == 2 * frames[0].shape[0]  # both cameras side by side
+
+
+def test_init_state_schedule_transform():
+    env = make_eval_env(SUITE, TASK, slots=[1, 2], num_states=2, cameras=())
+    first = env.reset()
+    assert int(first[EVAL_SLOT]) == 1 and bool(first[keys.IS_INIT])
+    p1 = first[keys.PRIVILEGED].clone()
+    second = env.reset()
+    assert int(second[EVAL_SLOT]) == 2 and env.base_env.init_state_index == 0
+    env.reset()  # the schedule starts over: slot 1 = init state 1 again
+    again = env.reset()
+    assert int(again[EVAL_SLOT]) == 2
+    assert not torch.equal(
+        p1.to_dict()[next(iter(p1.keys()))], second[keys.PRIVILEGED].to_dict()[next(iter(p1.keys()))]
+    )
+    with pytest.raises(ValueError, match="non-empty"):
+        EvalInitStates([], 2)
+    env.close()
+
+
+def test_summary_statistics():
+    recs = [{"task": t, "seed": s, "success": ok, "grasped": g, "steps": 5}
+            for t, s, ok, g in [("a", 0, 1, 1), ("a", 0, 1, 1), ("a", 1, 0, 1), ("a", 1, 1, 1),
+                                ("b", 0, 0, 0), ("b", 0, 0, 1), ("b", 1, 0, 0), ("b", 1, 0, 0)]]  # fmt: skip
+    out = summarize_rollouts(recs, ["a", "b"], 2)
+    assert out["tasks"]["a"]["success_per_seed"] == [1.0, 0.5]
+    assert out["tasks"]["a"]["success_mean"] == 0.75 and out["tasks"]["a"]["success_std"] == 0.25
+    assert out["tasks"]["b"]["grasp_rate"] == 0.25 and out["tasks"]["b"]["place_given_grasp"] == 0.0
+    assert out["overall"]["success_per_seed"] == [0.5, 0.25] and out["overall"]["successes"] == 3
+
+
+def test_bad_policy_inputs_are_refused(tmp_path):
+    meta = {"kind": "wm", "env": {"suite": SUITE, "tasks": [TASK], "num_tasks": 1, "action_dim": 7},
+            "encoder": {"encoder_config": {"image_size": 64}}}  # fmt: skip
+    check_policy_fits(meta, SUITE, [TASK], 64)
+    with pytest.raises(ValueError, match="--suite smoke"):
+        check_policy_fits(meta, "spatial", [TASK], 64)
+    with pytest.raises(ValueError, match="--image-size 64"):
+        check_policy_fits(meta, SUITE, [TASK], 96)
+    with pytest.raises(ValueError, match="not trained on tasks"):
+        check_policy_fits(meta, SUITE, ["other"], 64)
+    with pytest.raises(ValueError, match="7-D"):
+        check_policy_fits({**meta, "env": {**meta["env"], "action_dim": 6}}, SUITE, [TASK], 64)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluate(_cfg(tmp_path / "x", policy=str(tmp_path / "no_such_policy")))
+    with pytest.raises(ValueError, match="at most 50"):
+        evaluate(_cfg(tmp_path / "y", rollouts_per_task=51))
+    evaluate(_cfg(tmp_path / "z", rollouts_per_task=1, max_steps=2))
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        evaluate(_cfg(tmp_path / "z", rollouts_per_task=1, max_steps=2))
+
+
+def _smoke_like_dataset(path: Path, suite: str) -> Path:
+    # Real smoke-env frames would need an expert run; a synthetic dataset that *claims* the smoke
+    # suite is enough to train a 2-step BC policy whose rollouts exercise the whole pipeline.
+    gen = torch.Generator().manual_seed(0)
+    info = {"suite": suite, "tasks": [TASK], "env_config": {"image_size": 64, "cameras": list(keys.CAMERAS)}}
+    ds = DemoDataset.create(path, capacity=100, info=info, val_fraction=0.0)
+    eps = []
+    for n in (20, 24):
+        px = torch.randint(0, 255, (n, 3, 64, 64), dtype=torch.uint8, generator=gen)
+        eps.append(TensorDict({
+            keys.ACTION: torch.rand(n, 7, generator=gen) * 2 - 1,
+            keys.TASK_ID: torch.zeros(n, dtype=torch.long),
+            keys.PIXELS_AGENTVIEW: px, keys.PIXELS_WRIST: px.flip(-1), keys.EE_POS: torch.rand(n, 3),
+            (keys.NEXT, keys.DONE): torch.arange(n).eq(n - 1).unsqueeze(-1)}, [n]))  # fmt: skip
+    ds.append_episodes(eps)
+    return path
+
+
+@pytest.fixture(scope="module")
+def bc_policies(tmp_path_factory):
+    from tclewm_rl.trainers.bc import TrainBCConfig, train_bc
+    from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+
+    root = tmp_path_factory.mktemp("evalbc")
+    out = {}
+    for suite in (SUITE, "spatial"):
+        data = _smoke_like_dataset(root / f"data_{suite}", suite)
+        train_world_model(TrainWMConfig.from_preset(
+            "cpu", data=str(data), out=str(root / f"wm_{suite}"), steps=1, batch_size=4, num_directions=16,
+            progress=False, collect_if_missing=False, precision="fp32", val_every=0,
+            logger="none"))  # fmt: skip
+        train_bc(TrainBCConfig.from_preset(
+            "cpu", wm_checkpoint=str(root / f"wm_{suite}"), out=str(root / f"bc_{suite}"), steps=2,
+            batch_size=4,
+            progress=False, precision="fp32", cache_dir=str(root / "cache"), eval_rollouts=0, val_batches=0,
+            logger="none"))  # fmt: skip
+        out[suite] = root / f"bc_{suite}"
+    out["wm"] = root / f"wm_{SUITE}"
+    return out
+
+
+def test_bc_policy_rollouts_through_the_collector(bc_policies, tmp_path):
+    res = evaluate(_cfg(tmp_path / "bc", policy=str(bc_policies[SUITE]), rollouts_per_task=1, max_steps=10,
+                        execution_horizon=4))  # fmt: skip
+    assert res["policy"]["kind"] == "wm"
+    assert [r["steps"] for r in res["rollouts"]] == [10]
+    assert res["throughput"]["env_steps"] >= 10
+
+
+def test_policy_from_another_suite_or_without_its_encoder_is_refused(bc_policies, tmp_path):
+    with pytest.raises(ValueError, match="trained on suite 'spatial'"):
+        evaluate(_cfg(tmp_path / "a", policy=str(bc_policies["spatial"])))
+    ckpt = bc_policies["wm"] / "checkpoint.pt"
+    ckpt.rename(ckpt.with_suffix(".moved"))
+    try:
+        with pytest.raises(FileNotFoundError, match="frozen encoder"):
+            evaluate(_cfg(tmp_path / "b", policy=str(bc_policies[SUITE])))
+    finally:
+        ckpt.with_suffix(".moved").rename(ckpt)

@@ -1,0 +1,276 @@
+"""BC training on a small synthetic dataset in the real on-disk format, with a real (2-step) world model."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tclewm_rl import keys
+from tclewm_rl.data import DemoDataset
+from tclewm_rl.losses import FlowMatchingBCLoss
+from tclewm_rl.modules.policy import FlowMatchingPolicy, make_bc_policy
+from tclewm_rl.trainers.bc import (
+    PAD_MASK,
+    BCTrainer,
+    TrainBCConfig,
+    action_chunks,
+    build_frozen_encoder,
+    load_bc_policy,
+    train_bc,
+)
+from tclewm_rl.trainers.token_cache import TokenCache
+from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _episode(n: int, size: int, task: int, gen: torch.Generator, privileged: bool = True) -> TensorDict:
+    # A bright square moved by the actions: frames depend on the actions as in a real episode, and
+    # the action is a function of the (privileged) square position, so BC has something to learn.
+    px = torch.zeros(n, 3, size, size, dtype=torch.uint8)
+    pos = torch.randint(0, size - 8, (2,), generator=gen).float()
+    acts, poses = [], []
+    for t in range(n):
+        a = torch.zeros(7)
+        a[:2] = ((size / 2 - pos) / size).clamp(-1, 1)
+        a[6] = 1.0 if task else -1.0
+        poses.append(torch.cat([pos / size, torch.zeros(5)]))
+        pos = (pos + 4 * a[:2] + torch.randn(2, generator=gen)).clamp(0, size - 8)
+        p = pos.long()
+        px[t, :, p[0] : p[0] + 8, p[1] : p[1] + 8] = 255
+        acts.append(a)
+    td = {
+        keys.ACTION: torch.stack(acts),
+        keys.TASK_ID: torch.full((n,), task, dtype=torch.long),
+        keys.PIXELS_AGENTVIEW: px,
+        keys.PIXELS_WRIST: px.flip(-1),
+        keys.EE_POS: torch.rand(n, 3, generator=gen),
+        (keys.NEXT, keys.DONE): torch.arange(n).eq(n - 1).unsqueeze(-1),
+    }
+    if privileged:
+        td[(keys.PRIVILEGED, "cube_pose")] = torch.stack(poses)
+    return TensorDict(td, [n])
+
+
+def make_dataset(path: Path, *, size: int = 64, episodes: int = 6, privileged: bool = True, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    info = {"suite": "synthetic", "tasks": ["left", "right"], "env_config": {"image_size": size}}
+    ds = DemoDataset.create(path, capacity=episodes * 30, info=info, val_fraction=0.2)
+    ds.append_episodes([_episode(25 + i, size, i % 2, gen, privileged) for i in range(episodes)])
+    return path
+
+
+def make_wm(data: Path, out: Path, seed: int = 0) -> Path:
+    train_world_model(
+        TrainWMConfig.from_preset(
+            "cpu", data=str(data), out=str(out), steps=2, batch_size=4, num_directions=32, progress=False,
+            collect_if_missing=False, precision="fp32", val_every=0, seed=seed, logger="none",
+        )
+    )  # fmt: skip
+    return out / "checkpoint.pt"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bc")
+    data = make_dataset(root / "data")
+    wm = make_wm(data, root / "wm")
+    return {"root": root, "data": data, "wm": wm}
+
+
+def _cfg(setup, out, **kw) -> TrainBCConfig:
+    base = dict(wm_checkpoint=str(setup["wm"]), data=str(setup["data"]), out=str(out), steps=6, batch_size=8,
+                log_every=1, val_every=3, val_batches=1, ckpt_every=3, progress=False, precision="fp32",
+                cache_dir=str(setup["root"] / "cache"), eval_rollouts=0)  # fmt: skip
+    return TrainBCConfig.from_preset("cpu", **{**base, **kw})
+
+
+def test_action_chunks_match_a_loop():
+    lengths = torch.tensor([5, 1, 9, 3])
+    offsets = torch.cumsum(lengths, 0) - lengths
+    idx, pad = action_chunks(lengths, offsets, 8)
+    assert idx.shape == pad.shape == (18, 8)
+    row = 0
+    for L, o in zip(lengths.tolist(), offsets.tolist()):
+        for t in range(L):
+            for k in range(8):
+                assert idx[row, k] == o + min(t + k, L - 1)
+                assert pad[row, k] == (t + k >= L)
+            row += 1
+
+
+def test_bc_data_shapes_and_padding(setup):
+    trainer = BCTrainer(_cfg(setup, setup["root"] / "shapes"), DemoDataset.open(setup["data"]))
+    batch = trainer.data.sample(5)
+    assert batch[keys.VISUAL_TOKENS].shape == (5, 34, 96)  # CLS + 4x4 per view, cpu ViT width 96
+    assert batch[keys.ACTION_CHUNK].shape == (5, 8, 7) and batch[PAD_MASK].shape == (5, 8)
+    assert batch[keys.TASK_ID].dtype == torch.long
+    # the last frame of an episode: its chunk is the last action 8 times, 7 of them padding
+    ds = DemoDataset.open(setup["data"])
+    last = int(ds.episode_offsets[0] + ds.episode_lengths[0] - 1)
+    s = trainer.data.get(torch.tensor([last]))
+    assert s[PAD_MASK][0].tolist() == [False] + [True] * 7
+    assert torch.equal(s[keys.ACTION_CHUNK][0], ds.data[keys.ACTION][last].expand(8, 7))
+    # train and val frames never mix
+    assert not set(trainer.data.rows["train"].tolist()) & set(trainer.data.rows["val"].tolist())
+
+
+def test_encoder_receives_no_gradients(setup):
+    encoder, _ = build_frozen_encoder("wm", setup["wm"])
+    before = {k: v.clone() for k, v in encoder.state_dict().items()}
+    from tclewm_rl.modules.dit_policy import DiTHeadConfig
+
+    cfg = DiTHeadConfig(token_dim=96, num_tasks=2, width=32, depth=1, heads=2)
+    policy = make_bc_policy(cfg, action_mean=torch.zeros(7), action_std=torch.ones(7), encoder=encoder)
+    ep = DemoDataset.open(setup["data"]).episode(0)[:4]
+    batch = TensorDict(
+        {keys.PIXELS: ep[keys.PIXELS].to_dict(), keys.TASK_ID: ep[keys.TASK_ID],
+         keys.ACTION_CHUNK: torch.rand(4, 8, 7)}, [4],
+    )  # fmt: skip
+    policy.train()
+    FlowMatchingBCLoss(policy)(batch)["loss_bc"].backward()
+    assert all(p.grad is None and not p.requires_grad for p in encoder.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.head.parameters())
+    assert not encoder.encoder.training  # BatchNorm of the projector stays in eval mode
+    assert all(torch.equal(before[k], v) for k, v in encoder.state_dict().items())
+
+
+def test_token_cache_hit_and_invalidated_by_new_encoder(setup, tmp_path):
+    cache = TokenCache(tmp_path / "cache")
+    ds = DemoDataset.open(setup["data"])
+    a = BCTrainer(_cfg(setup, tmp_path / "a"), ds, cache=cache).data.inputs
+    assert (cache.hits, cache.misses) == (0, 1)
+    b = BCTrainer(_cfg(setup, tmp_path / "b"), ds, cache=cache).data.inputs
+    assert (cache.hits, cache.misses) == (1, 1) and torch.equal(a, b)
+    other = make_wm(setup["data"], tmp_path / "wm2", seed=1)
+    c = BCTrainer(_cfg(setup, tmp_path / "c", wm_checkpoint=str(other)), ds, cache=cache).data.inputs
+    assert cache.misses == 2 and not torch.equal(a, c)
+    assert len(cache.entries()) == 1  # the stale entry of this dataset was evicted
+    # the cached tokens are what the frozen encoder computes from the pixels
+    enc, _ = build_frozen_encoder("wm", other)
+    pix = {cam: ds.data[keys.PIXELS, cam][:3] for cam in keys.CAMERAS}
+    from tclewm_rl.modules.dit_policy import visual_tokens
+
+    want = visual_tokens(*enc.encode_tokens(pix))
+    torch.testing.assert_close(c[:3].float(), want, atol=2e-2, rtol=1e-2)  # float16 cache
+
+
+@pytest.mark.parametrize("encoder", ["wm", "oracle"])
+def test_loss_decreases(setup, tmp_path, encoder):
+    torch.manual_seed(0)
+    trainer = BCTrainer(_cfg(setup, tmp_path / "run", encoder=encoder, steps=40, lr=2e-3, batch_size=32),
+                        DemoDataset.open(setup["data"]))  # fmt: skip
+    losses = [float(trainer.update(trainer.data.sample(32))["loss_bc"]) for _ in range(40)]
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.6 * first, (first, last)
+
+
+def test_train_writes_checkpoint_and_policy_loads(setup, tmp_path):
+    summary = train_bc(_cfg(setup, tmp_path / "run"))
+    assert summary["steps"] == 6 and "action_mse" in summary["final_val"]
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["encoder"] == "wm"
+    assert list((tmp_path / "run" / "logs").rglob("train/loss_bc.csv"))
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["format"] == "tclewm-rl/bc-policy/1"
+    assert state["policy"]["encoder"]["checkpoint"] == str(setup["wm"].resolve())
+    policy, meta = load_bc_policy(tmp_path / "run")
+    assert isinstance(policy, FlowMatchingPolicy) and meta["env"]["suite"] == "synthetic"
+    # the action statistics travel with the weights
+    torch.testing.assert_close(
+        policy.normalizer.mean, DemoDataset.open(setup["data"]).stats["action"]["mean"]
+    )
+    ep = DemoDataset.open(setup["data"]).episode(1)[:3]
+    obs = TensorDict({keys.PIXELS: ep[keys.PIXELS].to_dict(), keys.TASK_ID: ep[keys.TASK_ID]}, [3])
+    chunk = policy(obs)[keys.ACTION_CHUNK]
+    assert chunk.shape == (3, 8, 7) and chunk.abs().max() <= 1.0
+
+
+def test_resume_continues_identically(setup, tmp_path):
+    train_bc(_cfg(setup, tmp_path / "straight"))
+    train_bc(_cfg(setup, tmp_path / "staged", stop_after=3))
+    assert torch.load(tmp_path / "staged" / "checkpoint.pt", weights_only=False)["step"] == 3
+    train_bc(_cfg(setup, tmp_path / "staged", resume=True))
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["policy"]["head"]
+    b = torch.load(tmp_path / "staged" / "checkpoint.pt", weights_only=False)["policy"]["head"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_random_encoder_and_oracle_baselines(setup, tmp_path):
+    train_bc(_cfg(setup, tmp_path / "rand", encoder="random", steps=2))
+    train_bc(_cfg(setup, tmp_path / "oracle", encoder="oracle", steps=2))
+    rand, meta = load_bc_policy(tmp_path / "rand")
+    wm_enc, _ = build_frozen_encoder("wm", setup["wm"])
+    assert meta["kind"] == "random"
+    assert not torch.equal(next(rand.encoder.parameters()), next(wm_enc.parameters()))
+    oracle, meta = load_bc_policy(tmp_path / "oracle")
+    assert meta["encoder"]["state_keys"] == [list(keys.EE_POS), [keys.PRIVILEGED, "cube_pose"]]
+    obs = TensorDict({keys.EE_POS: torch.zeros(2, 3), (keys.PRIVILEGED, "cube_pose"): torch.zeros(2, 7),
+                      keys.TASK_ID: torch.tensor([0, 1])}, [2])  # fmt: skip
+    assert oracle(obs)[keys.ACTION_CHUNK].shape == (2, 8, 7)
+    with pytest.raises(KeyError, match="cube_pose"):
+        oracle(obs.exclude((keys.PRIVILEGED, "cube_pose")))
+
+
+def test_bad_inputs(setup, tmp_path):
+    with pytest.raises(ValueError, match="--wm-checkpoint"):
+        TrainBCConfig(encoder="wm")
+    with pytest.raises(FileNotFoundError, match="train_wm.py"):
+        train_bc(_cfg(setup, tmp_path / "r0", wm_checkpoint=str(tmp_path / "nothing")))
+    small = make_dataset(tmp_path / "small", size=32, episodes=3)
+    with pytest.raises(ValueError, match="--image-size 64"):
+        train_bc(_cfg(setup, tmp_path / "r1", data=str(small)))
+    nopriv = make_dataset(tmp_path / "nopriv", episodes=3, privileged=False)
+    with pytest.raises(ValueError, match="privileged"):
+        train_bc(_cfg(setup, tmp_path / "r2", data=str(nopriv), encoder="oracle"))
+    train_bc(_cfg(setup, tmp_path / "r3", steps=1))
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_bc(_cfg(setup, tmp_path / "r3", steps=1))
+    with pytest.raises(ValueError, match="different config"):
+        train_bc(_cfg(setup, tmp_path / "r3", steps=2, lr=1e-2, resume=True))
+    with pytest.raises(ValueError, match="not a BC policy checkpoint"):
+        load_bc_policy(setup["wm"])
+
+
+def test_missing_or_changed_encoder_checkpoint_is_a_clear_error(setup, tmp_path):
+    wm = tmp_path / "wm.pt"
+    shutil.copy(setup["wm"], wm)
+    train_bc(_cfg(setup, tmp_path / "run", wm_checkpoint=str(wm), steps=1))
+    moved = tmp_path / "moved.pt"
+    wm.rename(moved)
+    with pytest.raises(FileNotFoundError, match="does not exist; restore it"):
+        load_bc_policy(tmp_path / "run")
+    assert load_bc_policy(tmp_path / "run", encoder_checkpoint=moved)[1]["kind"] == "wm"
+    other = make_wm(setup["data"], tmp_path / "wm_other", seed=3)
+    with pytest.raises(ValueError, match="changed since the policy was trained"):
+        load_bc_policy(tmp_path / "run", encoder_checkpoint=other)
+
+
+def _load_example(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cli_end_to_end_and_bad_options(setup, tmp_path):
+    cmd = [sys.executable, str(ROOT / "examples" / "train_bc.py"), "--wm-checkpoint", str(setup["wm"]),
+           "--out", str(tmp_path / "cli"), "--steps", "3", "--batch-size", "8", "--no-progress",
+           "--precision", "fp32", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "cli" / "summary.json").read_text())
+    assert summary["steps"] == 3 and summary["dataset"] == str(setup["data"])  # the WM's dataset by default
+    assert "no closed-loop evaluation" in res.stderr  # the synthetic suite has no env
+    main = _load_example("train_bc").main
+    with pytest.raises(SystemExit) as e:
+        main(["--wm-checkpoint", str(setup["wm"]), "--stpes", "3"])
+    assert e.value.code == 2  # unknown options are errors
+    with pytest.raises(ValueError, match="--wm-checkpoint"):
+        main(["--out", str(tmp_path / "x")])

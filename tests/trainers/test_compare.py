@@ -1,0 +1,194 @@
+"""Raw vs TC comparison: the whole pipeline end to end on the real smoke env, and its stage cache."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tclewm_rl.trainers.compare import (
+    DONE_NAME,
+    EVENTS_NAME,
+    STAGES,
+    CompareConfig,
+    StageCache,
+    make_variants,
+    run_comparison,
+    stage_key,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+SUITE, TASK = "smoke", "pick_place_bowl"
+
+# 1 task, 2 demos, 2 WM / 2 BC steps, 1 seed, 1 rollout of 16 steps: every stage runs for real.
+TINY = dict(
+    suite=[SUITE], tasks=[TASK], seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32,
+    bc_steps=2, bc_batch_size=8, rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0,
+    attention_episodes=1, threads=1, progress=False,
+)  # fmt: skip
+
+
+def _cli_args(cfg: dict, out: Path) -> list[str]:
+    args = ["--out", str(out)]
+    for k, v in cfg.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(flag if v else "--no-" + k.replace("_", "-"))
+        elif isinstance(v, list):
+            args += [flag, *map(str, v)]
+        else:
+            args += [flag, str(v)]
+    return args
+
+
+def _markers(out: Path) -> dict[str, int]:
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "stages").glob(f"*/{DONE_NAME}")}
+
+
+def _status(res: dict) -> dict[str, set[str]]:
+    by: dict[str, set[str]] = {}
+    for e in res["stages"]:
+        by.setdefault(e["stage"], set()).add(e["status"])
+    return by
+
+
+def test_compare_script_end_to_end_then_everything_is_cached(tmp_path):
+    out = tmp_path / "cmp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "compare.py"), *_cli_args(TINY, out)],
+        capture_output=True, text=True, timeout=300, cwd=ROOT, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| Raw LeWM |" in proc.stdout and "| Δ (TC-LeWM − Raw LeWM) |" in proc.stdout
+
+    # one stage directory per instance: 1 collect, 2 WMs, 2 BCs, 2 evals, 1 analysis, 1 report
+    names = sorted(p.name.split("-")[0] for p in (out / "stages").glob(f"*/{DONE_NAME}") for p in [p.parent])
+    assert names == ["analyze", "bc", "bc", "collect", "eval", "eval", "report", "wm", "wm"]
+    res = json.loads((out / "results.json").read_text())
+    assert [v["label"] for v in res["variants"]] == ["raw", "tc"]
+    for lab in ("raw", "tc"):
+        cell = res["success"][lab][SUITE]
+        assert cell["n"] == 1 and 0.0 <= cell["mean"] <= 1.0 and cell["std"] == 0.0
+        assert res["success"][lab]["avg"]["mean"] == cell["mean"]
+    assert res["delta"]["tc"]["vs"] == "raw"
+    assert res["delta"]["tc"][SUITE] == pytest.approx(
+        res["success"]["tc"][SUITE]["mean"] - res["success"]["raw"][SUITE]["mean"]
+    )
+    rep = res["representation"][SUITE]
+    for k in ("variance/consecutive/residual_share", "ep/loss_1e2", "decodability/gripper/velocity",
+              "decodability/ee/acceleration", "decodability/joints/state"):  # fmt: skip
+        assert rep["raw"][k]["n"] == 1 and rep["tc"][k]["n"] == 1, k
+    # the two encoders were trained differently (only the SIGReg target differs): their latents differ
+    assert rep["raw"]["ep/loss_1e2"]["mean"] != rep["tc"]["ep/loss_1e2"]["mean"]
+    # same data, same architecture, same λ: the WM stage configs differ only in the method (and W)
+    wm_cfgs = [json.loads(p.read_text())["config"] for p in (out / "stages").glob(f"wm-*/{DONE_NAME}")]
+    a, b = sorted(wm_cfgs, key=lambda c: c["method"])
+    assert {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)} == {"method", "window"}
+    assert a["sigreg_weight"] == b["sigreg_weight"] == 0.09
+    md = (out / "results.md").read_text()
+    for fig in ("summary.png", "latent_norms.png", "task_pca_raw.png", "task_pca_tc.png"):
+        assert fig in md
+        link = md.split(fig)[0].rsplit("(", 1)[1] + fig
+        assert (out / link).is_file(), link
+
+    # Second run of the same comparison: every stage is cached, no marker rewritten.
+    before = _markers(out)
+    again = run_comparison(CompareConfig(out=str(out), **TINY))
+    assert {s for st in _status(again).values() for s in st} == {"cached"}
+    assert set(_status(again)) == set(STAGES)
+    assert _markers(out) == before
+    assert again["results"]["success"] == res["success"]
+    events = [json.loads(x) for x in (out / EVENTS_NAME).read_text().splitlines()]
+    assert [e["status"] for e in events[: len(before)]] == ["ran"] * len(before)
+
+
+@pytest.mark.slow
+def test_stage_by_stage_resume_and_changed_option_reruns_only_affected(tmp_path):
+    out = tmp_path / "cmp"
+    # --stage wm: collection and the world models only
+    first = run_comparison(CompareConfig(out=str(out), stage="wm", **TINY))
+    assert set(_status(first)) == {"collect", "wm"} and first["results"] is None
+    assert not list((out / "stages").glob("bc-*")) and not (out / "results.json").exists()
+
+    # A WM killed after its last checkpoint but before its marker: resumed (not retrained from scratch).
+    wm_dir = next((out / "stages").glob("wm-*"))
+    (wm_dir / DONE_NAME).unlink()
+    full = run_comparison(CompareConfig(out=str(out), **TINY))
+    st = {(e["stage"], e["key"]): e["status"] for e in full["stages"]}
+    assert st[("wm", wm_dir.name.split("-")[1])] == "resumed"
+    assert _status(full)["collect"] == {"cached"}
+    assert _status(full)["bc"] == _status(full)["eval"] == {"ran"}
+    before = _markers(out)
+
+    # More BC steps: only BC, evaluation and the report are recomputed (analyses read the WMs only).
+    more = run_comparison(CompareConfig(out=str(out), **{**TINY, "bc_steps": 3}))
+    s = _status(more)
+    assert s["collect"] == s["wm"] == s["analyze"] == {"cached"}
+    assert s["bc"] == s["eval"] == s["report"] == {"ran"}
+    assert all(_markers(out)[k] == v for k, v in before.items())  # old stages kept, untouched
+
+    # A window ablation reuses the Raw runs (Raw ignores W) and trains only the new TC windows.
+    abl = run_comparison(CompareConfig(out=str(out), **{**TINY, "window": [2, 4], "stage": "wm"}))
+    wm = {e["label"]: e["status"] for e in abl["stages"] if e["stage"] == "wm"}
+    assert wm == {
+        f"{SUITE}/raw/seed0": "cached",
+        f"{SUITE}/tc_w2/seed0": "ran",
+        f"{SUITE}/tc_w4/seed0": "cached",
+    }
+
+
+def test_stage_cache_marks_done_last_and_resumes_unfinished(tmp_path):
+    cache = StageCache(tmp_path)
+    calls = []
+
+    def failing(d, resumed):
+        calls.append(resumed)
+        (d / "partial.bin").write_bytes(b"x")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        cache.run("s", {"a": 1}, {}, failing)
+    key = stage_key("s", {"a": 1}, {})
+    assert (cache.path("s", key) / "partial.bin").exists() and not (cache.path("s", key) / DONE_NAME).exists()
+    rec = cache.run("s", {"a": 1}, {}, lambda d, resumed: calls.append(resumed) or {"ok": True})
+    assert rec["status"] == "resumed" and calls == [False, True]
+    done = json.loads((cache.path("s", key) / DONE_NAME).read_text())
+    assert done["outputs"] == {"ok": True} and done["key"] == key
+    # downstream keys follow upstream keys: a changed input changes the stage's key
+    up1 = cache.run("u", {"n": 1}, {}, lambda d, r: {})
+    up2 = cache.run("u", {"n": 2}, {}, lambda d, r: {})
+    k1 = cache.run("v", {}, {"u": up1}, lambda d, r: {})["key"]
+    k2 = cache.run("v", {}, {"u": up2}, lambda d, r: {})["key"]
+    assert k1 != k2
+
+
+def test_config_validation_and_variants():
+    cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
+    labels = [v.label for v in make_variants(cfg)]
+    assert labels == ["raw_l0.01", "tc_w2_l0.01", "tc_w4_l0.01", "raw_l0.09", "tc_w2_l0.09", "tc_w4_l0.09"]
+    assert [v.display for v in make_variants(cfg)][:2] == ["Raw LeWM (λ=0.01)", "TC-LeWM (W=2, λ=0.01)"]
+    assert CompareConfig(suite="goal", preset="paper").resolved("rollouts_per_task") == 50
+    with pytest.raises(ValueError, match="num_frames=4"):
+        CompareConfig(suite=["long"], window=[8])
+    assert make_variants(CompareConfig(suite=["long"], window=[8], num_frames=8))[1].window == 8
+    with pytest.raises(ValueError, match="suite"):
+        CompareConfig(suite=[])
+    with pytest.raises(ValueError, match="stage="):
+        CompareConfig(suite=["goal"], stage="train")
+    with pytest.raises(ValueError, match="seeds=0"):
+        CompareConfig(suite=["goal"], seeds=0)
+
+
+def test_cli_rejects_unknown_options_and_needs_a_suite(capsys):
+    import runpy
+
+    main = runpy.run_path(str(ROOT / "examples" / "compare.py"))["main"]
+    with pytest.raises(SystemExit):
+        main(["--suite", "goal", "--bogus", "1"])
+    assert "--bogus" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--out", "x"])
+    assert "--suite is required" in capsys.readouterr().err
