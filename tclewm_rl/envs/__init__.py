@@ -1,1 +1,20 @@
-"""tclewm_rl.envs."""
+"""LIBERO-shaped manipulation benchmark on dm_control/MuJoCo, exposed as TorchRL envs.
+
+Public API (fixed names, DESIGN.md): :func:`list_suites`, :func:`list_tasks`, :func:`make_env`,
+:func:`make_expert`. Framework for writing tasks: :mod:`.tasks.base` (``TaskSpec``, layouts),
+:mod:`.objects`, :mod:`.predicates`, :mod:`.experts`; simulator: :mod:`.core`; evaluation init
+states: :mod:`.init_states`. See ``.helper_status/env_core.md`` for the guide.
+
+Rendering is headless: unless the user chose a backend, ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``)
+default to ``egl`` here, before MuJoCo or dm_control are imported.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+from tclewm_rl.envs.registry import get_task, list_suites, list_tasks, task_id
+from tclewm_rl.envs.torchrl_env import TableTopEnv, make_env, make_expert
+
+__all__ = ["TableTopEnv", "get_task", "list_suites", "list_tasks", "make_env", "make_expert", "task_id"]

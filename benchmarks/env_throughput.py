@@ -1,0 +1,126 @@
+"""Environment throughput: TorchRL env vs a bare MuJoCo loop, and ParallelEnv scaling.
+
+For each image size, both cameras rendered every step:
+
+* ``torchrl``: ``env.rollout(N)`` with random actions through :class:`tclewm_rl.envs.TableTopEnv`;
+* ``bare``: the same compiled model and render settings driven directly (10 ``mj_step`` per control
+  step with the same inner-loop servo, both cameras through one ``mujoco.Renderer``) — the cost floor;
+* ``ratio`` = torchrl / bare (goal >= 0.8).
+
+Then ``ParallelEnv`` with 2 workers vs 1 env (goal >= 1.6x; needs >= 2 free cores).
+
+    python benchmarks/env_throughput.py --steps 300 --out outputs/bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torchrl.envs import ParallelEnv  # noqa: E402
+
+from tclewm_rl.envs import make_env  # noqa: E402
+from tclewm_rl.envs.scene import CONTROL_SUBSTEPS  # noqa: E402
+
+
+def bench_torchrl(env, steps: int) -> float:
+    env.set_seed(0)
+    env.rollout(5, break_when_any_done=False)  # warm-up (renderer creation)
+    t = time.perf_counter()
+    env.rollout(steps, break_when_any_done=False)
+    return steps / (time.perf_counter() - t)
+
+
+def bench_bare(env, steps: int) -> float:
+    """Same model, same controller servo and render settings, no TorchRL/observation plumbing."""
+    sim = env.sim
+    sim.reset(np.random.default_rng(0))
+    sim.render()  # creates the renderer with the env's settings
+    m, d, ctrl, renderer = sim.model, sim.data, sim.controller, sim._renderer
+    cams = list(sim._cam_ids.values())
+    opt = sim._scene_option
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (steps, 7))
+    t = time.perf_counter()
+    for i in range(steps):
+        ctrl.set_action(actions[i])
+        for _ in range(CONTROL_SUBSTEPS):
+            ctrl.apply()
+            mujoco.mj_step(m, d)
+        for cam in cams:
+            renderer.update_scene(d, camera=cam, scene_option=opt)
+            renderer.render()
+        if i % 200 == 199:
+            sim.reset(rng)
+    return steps / (time.perf_counter() - t)
+
+
+def bench_parallel(suite: str, task: str, size: int, steps: int) -> tuple[float, float]:
+    create = functools.partial(make_env, suite, task, image_size=size)
+    single = create()
+    one = bench_torchrl(single, steps)
+    single.close()
+    # spawn, not fork: this process already holds an EGL context, which forked workers cannot reuse
+    penv = ParallelEnv(2, create, mp_start_method="spawn")
+    penv.set_seed(0)
+    penv.rollout(5, break_when_any_done=False)
+    t = time.perf_counter()
+    penv.rollout(steps, break_when_any_done=False)
+    two = 2 * steps / (time.perf_counter() - t)
+    penv.close()
+    return one, two
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--suite", default="spatial")
+    parser.add_argument("--task", default="pick_block_between_bowl_and_plate")
+    parser.add_argument("--steps", type=int, default=300, help="control steps per measurement")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv measurement")
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs/env_throughput"), help="writes DIR/env_throughput.json"
+    )
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    results = {
+        "machine": f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.1f} at start",
+        "sizes": {},
+    }
+    env = make_env(args.suite, args.task, image_size=64, cameras=())
+    rate = bench_torchrl(env, args.steps)
+    print(f"no rendering: torchrl {rate:.0f} steps/s")
+    results["no_render_torchrl"] = rate
+    for size in args.sizes:
+        env = make_env(args.suite, args.task, image_size=size)
+        tr = bench_torchrl(env, args.steps)
+        bare = bench_bare(env, args.steps)
+        env.close()
+        results["sizes"][size] = {"torchrl": tr, "bare": bare, "ratio": tr / bare}
+        print(
+            f"{size:4d}px both cameras: torchrl {tr:7.1f} steps/s | bare mujoco {bare:7.1f} "
+            f"| ratio {tr / bare:.2f}"
+        )
+    if not args.no_parallel:
+        one, two = bench_parallel(args.suite, args.task, args.sizes[0], args.steps)
+        results["parallel"] = {"workers_1": one, "workers_2": two, "speedup": two / one}
+        print(
+            f"ParallelEnv {args.sizes[0]}px: 1 env {one:.1f} steps/s | 2 workers {two:.1f} "
+            f"| speedup {two / one:.2f}x"
+        )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "env_throughput.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Render a contact sheet (PNG) of every task's initial frame from both cameras, and optionally a
+short scripted-expert rollout video (MP4) per suite.
+
+    python examples/render_contact_sheet.py --out outputs/sheet            # all suites
+    python examples/render_contact_sheet.py --out outputs/sheet --videos   # + one expert video per suite
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import cv2
+import imageio.v2 as imageio
+import numpy as np
+import torch
+
+from tclewm_rl.envs import list_suites, list_tasks, make_env, make_expert
+from tclewm_rl.envs.init_states import init_state_path
+
+logger = logging.getLogger("render_contact_sheet")
+
+
+def initial_frames(suite: str, task: str, size: int) -> np.ndarray:
+    """[H, 2W, 3] agentview | wrist of the task's first evaluation state (seed 0 if none)."""
+    env = make_env(suite, task, image_size=size, seed=0)
+    kw = {"init_state_index": 0} if init_state_path(suite, task).exists() else {}
+    td = env.reset(**kw)
+    env.close()
+    views = [td["pixels", c].permute(1, 2, 0).numpy() for c in ("agentview", "wrist")]
+    return np.concatenate(views, axis=1)
+
+
+def label(img: np.ndarray, text: str) -> np.ndarray:
+    bar = np.full((18, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, text[:48], (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([bar, img], axis=0)
+
+
+def contact_sheet(suites: list[str], size: int, cols: int, max_tasks: int | None = None) -> np.ndarray:
+    tiles = []
+    for suite in suites:
+        for task in list_tasks(suite)[:max_tasks]:
+            tiles.append(label(initial_frames(suite, task, size), f"{suite}/{task}"))
+            logger.info("rendered %s/%s", suite, task)
+    if not tiles:
+        raise SystemExit(f"no tasks registered in suites {suites}")
+    blank = np.full_like(tiles[0], 255)
+    tiles += [blank] * (-len(tiles) % cols)
+    rows = [np.concatenate(tiles[i : i + cols], axis=1) for i in range(0, len(tiles), cols)]
+    return np.concatenate(rows, axis=0)
+
+
+def expert_video(suite: str, task: str, size: int, path: Path, seed: int = 0) -> bool:
+    env = make_env(suite, task, image_size=size, seed=seed)
+    td = env.rollout(env.max_steps, make_expert(env, seed=seed))
+    frames = torch.cat([td["next", "pixels", "agentview"], td["next", "pixels", "wrist"]], dim=-1)
+    imageio.mimsave(path, list(frames.permute(0, 2, 3, 1).numpy()), fps=20)
+    env.close()
+    return bool(td["next", "success"].any())
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("outputs/contact_sheet"), help="output directory")
+    parser.add_argument("--suites", nargs="+", default=None, help="suites (default: all benchmark suites)")
+    parser.add_argument("--size", type=int, default=128, help="image size per view")
+    parser.add_argument("--cols", type=int, default=5, help="tasks per row")
+    parser.add_argument("--max-tasks", type=int, default=None, help="at most this many tasks per suite")
+    parser.add_argument("--videos", action="store_true", help="also write one expert rollout MP4 per suite")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(1)
+    suites = args.suites or list_suites()
+    args.out.mkdir(parents=True, exist_ok=True)
+    sheet = contact_sheet(suites, args.size, args.cols, args.max_tasks)
+    imageio.imwrite(args.out / "contact_sheet.png", sheet)
+    print(f"wrote {args.out / 'contact_sheet.png'} ({sheet.shape[1]}x{sheet.shape[0]})")
+    if args.videos:
+        for suite in suites:
+            tasks = list_tasks(suite)
+            if not tasks:
+                continue
+            path = args.out / f"{suite}_expert.mp4"
+            ok = expert_video(suite, tasks[0], args.size, path)
+            print(f"wrote {path} ({suite}/{tasks[0]}, success={ok})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,36 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("script", ["examples/render_contact_sheet.py", "benchmarks/env_throughput.py"])
+def test_help(script):
+    out = subprocess.run(
+        [sys.executable, ROOT / script, "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0 and "--out" in out.stdout
+
+
+def test_contact_sheet_end_to_end(tmp_path):
+    cmd = [sys.executable, ROOT / "examples/render_contact_sheet.py", "--out", tmp_path, "--suites", "smoke",
+           "--size", "64", "--cols", "2", "--max-tasks", "2"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    import imageio.v2 as imageio
+
+    sheet = imageio.imread(tmp_path / "contact_sheet.png")
+    assert sheet.shape[1] == 2 * 2 * 64 and sheet.std() > 10
+
+
+def test_benchmark_end_to_end(tmp_path):
+    cmd = [sys.executable, ROOT / "benchmarks/env_throughput.py", "--out", tmp_path, "--suite", "smoke",
+           "--task", "pick_place_bowl", "--steps", "10", "--sizes", "64", "--no-parallel"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads((tmp_path / "env_throughput.json").read_text())
+    assert res["sizes"]["64"]["torchrl"] > 0 and res["sizes"]["64"]["ratio"] > 0
