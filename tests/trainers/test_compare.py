@@ -14,6 +14,7 @@ from tclewm_rl.trainers.compare import (
     STAGES,
     CompareConfig,
     StageCache,
+    _wm_config,
     make_variants,
     run_comparison,
     stage_key,
@@ -171,9 +172,11 @@ def test_config_validation_and_variants():
     assert labels == ["raw_l0.01", "tc_w2_l0.01", "tc_w4_l0.01", "raw_l0.09", "tc_w2_l0.09", "tc_w4_l0.09"]
     assert [v.display for v in make_variants(cfg)][:2] == ["Raw LeWM (λ=0.01)", "TC-LeWM (W=2, λ=0.01)"]
     assert CompareConfig(suite="goal", preset="paper").resolved("rollouts_per_task") == 50
-    with pytest.raises(ValueError, match="num_frames=4"):
-        CompareConfig(suite=["long"], window=[8])
-    assert make_variants(CompareConfig(suite=["long"], window=[8], num_frames=8))[1].window == 8
+    # A TC window longer than the clip trains that variant on clips of W frames (h stays 3).
+    long_w = CompareConfig(suite=["long"], window=[8])
+    tc8 = make_variants(long_w)[1]
+    assert tc8.window == 8 and _wm_config(long_w, tc8, seed=0).num_frames == 8
+    assert _wm_config(long_w, make_variants(long_w)[0], seed=0).num_frames == 4  # Raw keeps T = 4
     with pytest.raises(ValueError, match="suite"):
         CompareConfig(suite=[])
     with pytest.raises(ValueError, match="stage="):
