@@ -29,7 +29,7 @@ import os
 import re
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -48,10 +48,13 @@ from tclewm_rl.modules.policy import (
     make_bc_policy_from_hparams,
 )
 from tclewm_rl.trainers.common import (
+    CHECKPOINT_NAME,
+    SUMMARY_NAME,
     NonFiniteLossError,
     autocast,
     load_checkpoint,
     make_logger,
+    prepare_run_dir,
     resolve_device,
     resolve_precision,
     rng_state,
@@ -60,6 +63,7 @@ from tclewm_rl.trainers.common import (
     set_rng_state,
     warmup_cosine,
 )
+from tclewm_rl.trainers.common import config_field as _f
 from tclewm_rl.trainers.token_cache import TokenCache, encode_frames, file_digest
 
 log = logging.getLogger(__name__)
@@ -80,8 +84,6 @@ __all__ = [
     "train_bc",
 ]
 
-CHECKPOINT_NAME = "checkpoint.pt"
-SUMMARY_NAME = "summary.json"
 BC_CHECKPOINT_FORMAT = "tclewm-rl/bc-policy/1"
 PAD_MASK = "pad_mask"  # [*, H] bool: chunk step past the episode end (the last action repeated)
 
@@ -92,10 +94,6 @@ BC_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(steps=3000, batch_size=64, lr=3e-4),
     "paper": dict(steps=40_000, batch_size=256, lr=2e-4),
 }
-
-
-def _f(default, help_: str, **kw):
-    return field(default=default, metadata={"help": help_}, **kw)
 
 
 @dataclass
@@ -813,18 +811,7 @@ def load_bc_policy(
 # The recipe
 # ----------------------------------------------------------------------------------------------
 def _prepare_out(cfg: TrainBCConfig) -> Path:
-    out = Path(cfg.out)
-    ckpt = out / CHECKPOINT_NAME
-    if cfg.resume:
-        if not ckpt.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}; start a new run without --resume")
-    elif ckpt.exists() and not cfg.overwrite:
-        raise FileExistsError(
-            f"{out} already holds a run ({ckpt.name}); pass --resume to continue it or --overwrite to "
-            "replace it"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    return prepare_run_dir(cfg.out, resume=cfg.resume, overwrite=cfg.overwrite)
 
 
 def resolve_dataset_path(cfg: TrainBCConfig) -> Path:

@@ -44,6 +44,10 @@ __all__ = [
     "config_parser",
     "config_from_args",
     "setup_logging",
+    "CHECKPOINT_NAME",
+    "SUMMARY_NAME",
+    "config_field",
+    "prepare_run_dir",
 ]
 
 
@@ -336,6 +340,31 @@ def config_from_args(base, args: argparse.Namespace | Mapping[str, Any]):
             v = tuple(v)
         overrides[k] = v
     return dataclasses.replace(base, **overrides)
+
+
+CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "summary.json"
+
+
+def config_field(default, help_: str, **kw):
+    """A dataclass field with a ``--help`` text (read by :func:`config_parser`)."""
+    return dataclasses.field(default=default, metadata={"help": help_}, **kw)
+
+
+def prepare_run_dir(out: str | os.PathLike, *, resume: bool, overwrite: bool) -> Path:
+    """Create the run directory ``out``; refuse to silently replace a run or resume a missing one."""
+    out = Path(out)
+    ckpt = out / CHECKPOINT_NAME
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}; start a new run without --resume")
+    elif ckpt.exists() and not overwrite:
+        raise FileExistsError(
+            f"{out} already holds a run ({ckpt.name}); pass --resume to continue it or --overwrite to "
+            "replace it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def setup_logging(level: int = logging.INFO) -> None:

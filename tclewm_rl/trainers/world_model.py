@@ -24,7 +24,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -35,12 +35,15 @@ from torch import nn
 
 from tclewm_rl import keys
 from tclewm_rl.trainers.common import (
+    CHECKPOINT_NAME,
+    SUMMARY_NAME,
     DistInfo,
     NonFiniteLossError,
     autocast,
     init_distributed,
     load_checkpoint,
     make_logger,
+    prepare_run_dir,
     resolve_device,
     resolve_precision,
     rng_state,
@@ -49,6 +52,7 @@ from tclewm_rl.trainers.common import (
     set_rng_state,
     warmup_cosine,
 )
+from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -62,8 +66,6 @@ __all__ = [
     "WorldModelTrainer",
 ]
 
-CHECKPOINT_NAME = "checkpoint.pt"
-SUMMARY_NAME = "summary.json"
 CHECKPOINT_FORMAT = "tclewm-rl/world-model/1"
 
 # Training defaults per preset. ``paper`` is the paper's / LeWM's recipe; ``cpu`` is sized so that
@@ -73,10 +75,6 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(steps=1500, batch_size=32, lr=3e-4, num_directions=1024),
     "paper": dict(steps=10_000, batch_size=128, lr=5e-5, num_directions=1024),
 }
-
-
-def _f(default, help_: str, **kw):
-    return field(default=default, metadata={"help": help_}, **kw)
 
 
 @dataclass
@@ -457,18 +455,7 @@ class WorldModelTrainer:
 
 
 def _prepare_out(cfg: TrainWMConfig) -> Path:
-    out = Path(cfg.out)
-    ckpt = out / CHECKPOINT_NAME
-    if cfg.resume:
-        if not ckpt.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}; start a new run without --resume")
-    elif ckpt.exists() and not cfg.overwrite:
-        raise FileExistsError(
-            f"{out} already holds a run ({ckpt.name}); pass --resume to continue it or --overwrite to "
-            "replace it"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    return prepare_run_dir(cfg.out, resume=cfg.resume, overwrite=cfg.overwrite)
 
 
 def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
