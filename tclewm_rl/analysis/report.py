@@ -72,7 +72,7 @@ import os
 import re
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +86,7 @@ from tclewm_rl.analysis.decodability import ORDERS, linear_decodability
 from tclewm_rl.analysis.latent_stats import latent_ep, latent_norms
 from tclewm_rl.analysis.plots import plot_attention_overlay, plot_norm_histograms, plot_task_pca
 from tclewm_rl.analysis.variance import variance_allocation
+from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -117,10 +118,6 @@ _TARGET_TITLES = {
     "gripper": "gripper (gripper_qpos)",
     "joints": "joints (joint_pos)",
 }
-
-
-def _f(default, help_: str, **kw):
-    return field(default=default, metadata={"help": help_}, **kw)
 
 
 @dataclass

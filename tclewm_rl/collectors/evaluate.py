@@ -28,7 +28,7 @@ import os
 import statistics
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -40,6 +40,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from tclewm_rl import keys
+from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -60,10 +61,6 @@ EVAL_SLOT = "eval_slot"  # int64 []: position of the episode in the evaluation s
 INIT_STATE_INDEX = "init_state_index"  # the reset entry TableTopEnv reads (tclewm_rl.envs.torchrl_env)
 RESULTS_JSON = "results.json"
 RESULTS_MD = "results.md"
-
-
-def _f(default, help_: str, **kw):
-    return field(default=default, metadata={"help": help_}, **kw)
 
 
 @dataclass

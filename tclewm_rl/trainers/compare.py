@@ -38,9 +38,11 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+
+from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -86,10 +88,6 @@ REPRESENTATION_KEYS: tuple[str, ...] = (
         for o in ("state", "velocity", "acceleration")
     ),
 )
-
-
-def _f(default, help_: str, **kw):
-    return field(default=default, metadata={"help": help_}, **kw)
 
 
 @dataclass
