@@ -40,6 +40,7 @@ __all__ = [
     "seed_everything",
     "DistInfo",
     "init_distributed",
+    "shutdown_distributed",
     "make_logger",
     "config_parser",
     "config_from_args",
@@ -248,6 +249,31 @@ def init_distributed(device: torch.device) -> DistInfo:
     info = DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
     log.info("distributed: rank %d/%d (local %d)", info.rank, info.world_size, info.local_rank)
     return info
+
+
+def shutdown_distributed() -> None:
+    """Tear down ``torch.distributed`` at the end of a run, without gloo's teardown deadlock.
+
+    Call it after the last reference to the ``DistributedDataParallel`` model is gone (``del`` the
+    trainer that holds it first). The order matters: DDP's ``Reducer`` holds a reference to the
+    process group, and when that is the *last* reference, ``~ProcessGroupGloo`` joins its worker
+    threads inside the Reducer's deallocation with the GIL held, while a worker thread may still
+    be freeing a finished collective whose tensors need the GIL: a deadlock (seen here in about 1
+    of 30 two-rank runs, always after training had finished). Freed while the group is still
+    registered, the Reducer drops just one reference; the last one then goes in
+    ``destroy_process_group``, whose destructor releases the GIL.
+
+    Examples:
+        >>> shutdown_distributed()  # not distributed: nothing to do
+    """
+    import gc
+
+    import torch.distributed as dist
+
+    gc.collect()  # a reference cycle may still hold the DDP model
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 # ----------------------------------------------------------------------------------------------

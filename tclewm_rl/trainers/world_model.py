@@ -50,6 +50,7 @@ from tclewm_rl.trainers.common import (
     save_checkpoint,
     seed_everything,
     set_rng_state,
+    shutdown_distributed,
     warmup_cosine,
 )
 from tclewm_rl.trainers.common import config_field as _f
@@ -572,8 +573,8 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
             "val" if val else "train",
         )  # fmt: skip
     if dist.enabled:
-        torch.distributed.barrier()
-        torch.distributed.destroy_process_group()
+        del trainer  # frees the DDP model first (see shutdown_distributed)
+        shutdown_distributed()
     return summary
 
 
