@@ -4,32 +4,36 @@ Every task builds the same scene (:data:`SCENE_OBJECTS`, the same objects at the
 places, each jittered by a few centimetres per episode by :data:`SCENE_LAYOUT`), so only the
 instruction tells the tasks apart — the property LIBERO-Goal tests (a policy must read the goal).
 The goals cover placing (in the bowl, on the plate), stacking, lifting the bowl by its wall,
-pushing and pressing (the drawer of :mod:`tclewm_rl.envs.objects` is not in this scene yet).
+pushing, pressing, and opening and closing the drawer (``close_drawer`` starts with the drawer
+70-100 % open, every other task with it closed: the only difference between the tasks' scenes).
 
 Scene, seen from the robot (base at the origin facing +x; +y is the robot's left):
 
-* left: the ``plate`` (near) and the white ``bowl`` (far);
-* centre: the ``red_block`` (near) and the ``blue_block`` (far);
-* right: the ``yellow_can`` (near), the green ``goal_mat`` it is pushed onto (far) and the
-  ``button`` (at the right edge).
+* left: the ``drawer`` (a small cabinet at the table's left edge, its drawer sliding out
+  towards the table centre, i.e. towards the ``agentview`` camera);
+* near row: the white ``bowl`` (centre) and the ``yellow_can`` (right);
+* middle: the ``red_block`` (left) and the ``blue_block`` (right), the ``button`` at the right edge;
+* far row: the ``plate`` (left) and the green ``goal_mat`` the can is pushed onto (right).
 
-The skills :func:`push_to`, :func:`press`, :func:`pick_rim`/:func:`set_down_on` (bowl by its wall)
-and :func:`pick_place`, the :class:`Mat` target area and its :class:`OnMat` predicate are reused
-by :mod:`tclewm_rl.envs.tasks.long`.
+The drawer's whole travel is kept free (:class:`FixtureLayout`), so opening it never pushes an
+object. The skills :func:`push_to`, :func:`press`, :func:`pick_rim`/:func:`set_down_on` (bowl by
+its wall) and :func:`pick_place`, the :class:`Mat` target area and its :class:`OnMat` predicate
+are reused by :mod:`tclewm_rl.envs.tasks.long`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
 from tclewm_rl.envs import experts
 from tclewm_rl.envs.experts import CLOSE, ExpertObs, Grip, MoveTo, Plan, Primitive, Style
-from tclewm_rl.envs.objects import COLORS, Block, Bowl, Button, Cylinder, Plate, SceneObject
-from tclewm_rl.envs.predicates import In, On, Predicate, Pressed, Stacked, _within_support
-from tclewm_rl.envs.tasks.base import Place, RegionLayout, TaskSpec
+from tclewm_rl.envs.objects import COLORS, Block, Bowl, Button, Cylinder, Drawer, Plate, SceneObject
+from tclewm_rl.envs.predicates import Closed, In, On, Open, Predicate, Pressed, Stacked, _within_support
+from tclewm_rl.envs.tasks.base import Place, Pose2D, RegionLayout, TaskSpec
 
 SUITE = "goal"
 
@@ -74,6 +78,80 @@ class OnMat(Predicate):
 
     def describe(self):
         return f"{self.obj} on {self.mat}"
+
+
+def swept_box(spec: SceneObject) -> tuple[float, float, float, float]:
+    """Area a fixture can ever occupy, ``(x_lo, x_hi, y_lo, y_hi)`` in its own frame: the
+    bounding box, and for a :class:`~tclewm_rl.envs.objects.Drawer` also the fully opened tray.
+
+    Examples:
+        >>> swept_box(Drawer("d", half=(0.07, 0.09, 0.045), travel=0.08))
+        (-0.158, 0.07, -0.09, 0.09)
+    """
+    hx, hy, _ = spec.half_extents
+    x_lo = -hx - (spec.wall + spec.travel if isinstance(spec, Drawer) else 0.0)
+    return (round(x_lo, 6), hx, -hy, hy)
+
+
+def clearance_to_box(pose: Pose2D, box: tuple[float, float, float, float], xy) -> float:
+    """Distance [m] from the point ``xy`` (world) to ``box`` (:func:`swept_box`) placed at ``pose``;
+    0 inside."""
+    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+    dx, dy = xy[0] - pose.x, xy[1] - pose.y
+    u, v = c * dx + s * dy, -s * dx + c * dy  # the point in the box frame
+    x_lo, x_hi, y_lo, y_hi = box
+    return math.hypot(u - min(max(u, x_lo), x_hi), v - min(max(v, y_lo), y_hi))
+
+
+@dataclasses.dataclass(frozen=True)
+class FixtureLayout:
+    """Large fixtures in their own :class:`~tclewm_rl.envs.tasks.base.Place`, the other objects by a
+    :class:`~tclewm_rl.envs.tasks.base.RegionLayout`, every footprint disc ``gap`` clear of each
+    fixture's :func:`swept_box` (a footprint disc would badly over-reserve a cabinet whose drawer
+    slides out of one side only).
+
+    Args:
+        fixtures: fixture name -> :class:`~tclewm_rl.envs.tasks.base.Place` (not in ``movable``).
+        movable: the layout of all other objects.
+        gap: minimum clearance between a footprint disc and a fixture's swept box [m].
+        max_tries: rejection-sampling budget before giving up with an error.
+
+    Examples:
+        >>> lay = FixtureLayout({"d": Place(x=(0.6, 0.6), y=(0.2, 0.2))},
+        ...                     RegionLayout({"b": Place(x=(0.4, 0.6), y=(-0.2, 0.2))}))
+        >>> objs = {"d": Drawer("d"), "b": Block("b")}
+        >>> p = lay.sample(np.random.default_rng(0), objs)
+        >>> clearance_to_box(p["d"], swept_box(objs["d"]), (p["b"].x, p["b"].y)) >= 0.028 + lay.gap
+        True
+    """
+
+    fixtures: Mapping[str, Place]
+    movable: RegionLayout
+    gap: float = 0.02
+    max_tries: int = 1000
+
+    def __post_init__(self):
+        both = sorted(set(self.fixtures) & set(self.movable.regions))
+        if both:
+            raise ValueError(f"FixtureLayout: {both} placed both as fixtures and by movable; name each once")
+        if self.gap < 0 or self.max_tries < 1:
+            raise ValueError(f"FixtureLayout gap={self.gap} must be >= 0 and max_tries={self.max_tries} >= 1")
+
+    def sample(self, rng, objects):
+        for _ in range(self.max_tries):
+            poses = {name: place.sample(rng) for name, place in self.fixtures.items()}
+            loose = self.movable.sample(rng, objects)
+            if all(
+                clearance_to_box(poses[f], swept_box(objects[f]), (p.x, p.y))
+                >= objects[n].footprint_radius + self.gap
+                for f in self.fixtures
+                for n, p in loose.items()
+            ):
+                return {**poses, **loose}
+        raise RuntimeError(
+            f"FixtureLayout could not keep {list(self.movable.regions)} {self.gap} m clear of the fixtures "
+            f"{list(self.fixtures)} in {self.max_tries} tries; move the regions apart or reduce gap"
+        )
 
 
 def press(task, button: str, rng, style: Style | None = None) -> list[Primitive]:
@@ -334,25 +412,32 @@ SCENE_OBJECTS: tuple[SceneObject, ...] = (
     Plate("plate", rgba=COLORS["gray"]),
     Mat("goal_mat", rgba=COLORS["green"], half=(0.05, 0.06)),
     Button("button", rgba=COLORS["gray"]),
+    # a compact cabinet (16 x 14 x 9 cm, 8 cm of travel): the default one leaves no room on this table
+    Drawer("drawer", rgba=COLORS["brown"], half=(0.07, 0.08, 0.045), travel=0.08),
 )
 
-SCENE_LAYOUT = RegionLayout(
-    {
-        "plate": Place(x=(0.38, 0.42), y=(0.19, 0.23)),
-        "bowl": Place(x=(0.61, 0.65), y=(0.17, 0.21)),
-        "red_block": Place(x=(0.41, 0.46), y=(-0.02, 0.03), yaw=(-0.6, 0.6)),
-        "blue_block": Place(x=(0.56, 0.61), y=(-0.02, 0.03), yaw=(-0.6, 0.6)),
-        "yellow_can": Place(x=(0.42, 0.46), y=(-0.17, -0.13)),
-        "goal_mat": Place(x=(0.62, 0.66), y=(-0.17, -0.13)),
-        "button": Place(x=(0.51, 0.55), y=(-0.27, -0.24)),
-    },
-    gap=0.02,
+SCENE_LAYOUT = FixtureLayout(
+    # on the robot's left, opening towards the table centre (-y): the agentview camera faces its front
+    {"drawer": Place(x=(0.42, 0.44), y=(0.265, 0.285), yaw=(math.pi / 2 - 0.05, math.pi / 2 + 0.05))},
+    RegionLayout(
+        {
+            "bowl": Place(x=(0.39, 0.42), y=(-0.025, 0.0)),
+            "plate": Place(x=(0.635, 0.665), y=(0.15, 0.18)),
+            "red_block": Place(x=(0.53, 0.56), y=(0.03, 0.06), yaw=(-0.6, 0.6)),
+            "blue_block": Place(x=(0.52, 0.55), y=(-0.08, -0.05), yaw=(-0.6, 0.6)),
+            "yellow_can": Place(x=(0.42, 0.46), y=(-0.185, -0.15)),
+            "goal_mat": Place(x=(0.61, 0.65), y=(-0.18, -0.15)),
+            "button": Place(x=(0.50, 0.54), y=(-0.27, -0.24)),
+        },
+        gap=0.02,
+    ),
 )
 
 
-def _task(name, language, success, target, max_steps, expert) -> TaskSpec:
+def _task(name, language, success, target, max_steps, expert, joint_init=None) -> TaskSpec:
     return TaskSpec(suite=SUITE, name=name, language=language, objects=SCENE_OBJECTS, layout=SCENE_LAYOUT,
-                    success=success, target=target, max_steps=max_steps, expert=expert)  # fmt: skip
+                    success=success, target=target, max_steps=max_steps, expert=expert,
+                    joint_init=joint_init or {})  # fmt: skip
 
 
 def _placing(name, language, success, obj, dest, max_steps) -> TaskSpec:
@@ -368,12 +453,8 @@ TASKS: list[TaskSpec] = [
              In("blue_block", "bowl"), "blue_block", "bowl", 220),
     _placing("stack_red_block_on_blue_block", "stack the red block on the blue block",
              Stacked("red_block", "blue_block"), "red_block", "blue_block", 220),
-    _placing("stack_blue_block_on_red_block", "stack the blue block on the red block",
-             Stacked("blue_block", "red_block"), "blue_block", "red_block", 220),
     _placing("put_yellow_can_on_plate", "put the yellow can on the plate",
-             On("yellow_can", "plate"), "yellow_can", "plate", 240),
-    _placing("put_yellow_can_in_bowl", "put the yellow can in the bowl",
-             In("yellow_can", "bowl"), "yellow_can", "bowl", 240),
+             On("yellow_can", "plate"), "yellow_can", "plate", 250),
     _task("push_yellow_can_onto_green_mat", "push the yellow can onto the green mat",
           OnMat("yellow_can", "goal_mat"), "yellow_can", 200,
           lambda t, rng: Plan(push_onto_mat(t, "yellow_can", "goal_mat", rng))),
@@ -382,4 +463,10 @@ TASKS: list[TaskSpec] = [
           lambda t, rng: Plan(press(t, "button", rng))),
     _task("put_bowl_on_plate", "put the bowl on the plate", On("bowl", "plate"), "bowl", 240,
           lambda t, rng: Plan(move_bowl_onto(t, "bowl", "plate", rng))),
+    # the drawer is a fixture, never lifted: "grasped" stays False
+    _task("open_drawer", "open the drawer", Open("drawer_slide", 0.6), "drawer", 200,
+          lambda t, rng: Plan(experts.open_drawer(t, "drawer", rng))),
+    _task("close_drawer", "close the drawer", Closed("drawer_slide", 0.1), "drawer", 200,
+          lambda t, rng: Plan(experts.close_drawer(t, "drawer", rng)),
+          joint_init={"drawer_slide": (0.7, 1.0)}),  # the only task starting with the drawer open
 ]  # fmt: skip

@@ -3,8 +3,8 @@
 Success is the conjunction of both stages' predicates at the same time (LIBERO-10's ``&``); the
 experts are the two stages' plans run back to back with one shared demonstrator
 :class:`~tclewm_rl.envs.experts.Style`. The tasks share the ``goal`` scene
-(:data:`tclewm_rl.envs.tasks.goal.SCENE_OBJECTS`), so stage skills transfer between the suites;
-``grasped`` refers to the object grasped first.
+(:data:`tclewm_rl.envs.tasks.goal.SCENE_OBJECTS`, the drawer included and always starting closed),
+so stage skills transfer between the suites; ``grasped`` refers to the object grasped first.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def _task(name, language, success, target, max_steps, *stages) -> TaskSpec:
 TASKS: list[TaskSpec] = [
     _task("put_red_block_in_bowl_and_blue_block_on_plate",
           "put the red block in the bowl and the blue block on the plate",
-          In("red_block", "bowl") & On("blue_block", "plate"), "red_block", 400,
+          In("red_block", "bowl") & On("blue_block", "plate"), "red_block", 430,
           place("red_block", "bowl"), place("blue_block", "plate")),
     _task("press_button_and_put_red_block_in_bowl",
           "press the button and put the red block in the bowl",
@@ -75,7 +75,7 @@ TASKS: list[TaskSpec] = [
           push("yellow_can", "goal_mat"), place("red_block", "bowl")),
     _task("put_bowl_on_plate_and_red_block_in_bowl",
           "put the bowl on the plate and put the red block in the bowl",
-          On("bowl", "plate") & In("red_block", "bowl"), "bowl", 420,
+          On("bowl", "plate") & In("red_block", "bowl"), "bowl", 460,
           bowl_onto("bowl", "plate"), place("red_block", "bowl")),
     _task("stack_blue_block_on_red_block_and_push_can_onto_mat",
           "stack the blue block on the red block and push the yellow can onto the green mat",
@@ -83,11 +83,11 @@ TASKS: list[TaskSpec] = [
           place("blue_block", "red_block"), push("yellow_can", "goal_mat")),
     _task("put_blue_block_on_plate_and_stack_red_block_on_it",
           "put the blue block on the plate and stack the red block on it",
-          On("blue_block", "plate") & Stacked("red_block", "blue_block"), "blue_block", 400,
+          On("blue_block", "plate") & Stacked("red_block", "blue_block"), "blue_block", 410,
           place("blue_block", "plate"), place("red_block", "blue_block")),
     _task("put_blue_block_on_plate_and_press_button",
           "put the blue block on the plate and press the button",
-          On("blue_block", "plate") & Pressed("button_press"), "blue_block", 380,
+          On("blue_block", "plate") & Pressed("button_press"), "blue_block", 400,
           place("blue_block", "plate"), push_button("button")),
     _task("push_can_onto_mat_and_put_bowl_on_plate",
           "push the yellow can onto the green mat and put the bowl on the plate",
