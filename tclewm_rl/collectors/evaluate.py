@@ -93,7 +93,11 @@ class EvalConfig:
     out: str = _f("runs/eval", "output directory: results.json, results.md, videos/")
     overwrite: bool = _f(False, "replace existing results in --out")
     progress: bool = _f(True, "show a progress bar")
-    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+    threads: int = _f(
+        1,
+        "torch intra-op threads of the policy (0: torch's default); 1 by default: a batch-1 policy gains "
+        "little from more, and more oversubscribe the cores the envs and the renderer need",
+    )
 
     def __post_init__(self):
         if not self.policy:

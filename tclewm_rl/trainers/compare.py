@@ -570,8 +570,13 @@ def _eval_stage(
         # evaluation writes results.json only at its end: an unfinished one simply starts over
         dev = "cpu" if cfg.device == "auto" else cfg.device
         run = dataclasses.replace(
-            base, out=str(d), overwrite=True, device=dev, threads=cfg.threads, progress=cfg.progress
-        )
+            base,
+            out=str(d),
+            overwrite=True,
+            device=dev,
+            threads=cfg.threads or base.threads,
+            progress=cfg.progress,
+        )  # --threads 0 keeps the evaluation's own default (1)
         res = evaluate(run)
         o = res["overall"]
         return {
