@@ -7,7 +7,9 @@ For each image size, both cameras rendered every step:
   step with the same inner-loop servo, both cameras through one ``mujoco.Renderer``) — the cost floor;
 * ``ratio`` = torchrl / bare (goal >= 0.8).
 
-Then ``ParallelEnv`` with 2 workers vs 1 env (goal >= 1.6x; needs >= 2 free cores).
+Then ``ParallelEnv`` with 2 workers vs 1 env (goal >= 1.6x), with TorchRL's default shared-memory
+buffers (the parent spin-waits on the workers: it needs a core of its own) and with
+``use_buffers=False`` (the parent blocks on the pipes), and with our ``YieldingParallelEnv``.
 
     python benchmarks/env_throughput.py --steps 300 --out outputs/bench
 """
@@ -28,7 +30,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 
-from tclewm_rl.envs import make_env  # noqa: E402
+from tclewm_rl.envs import YieldingParallelEnv, make_env  # noqa: E402
 from tclewm_rl.envs.scene import CONTROL_SUBSTEPS  # noqa: E402
 
 
@@ -64,20 +66,36 @@ def bench_bare(env, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def bench_parallel(suite: str, task: str, size: int, steps: int) -> tuple[float, float]:
+def bench_parallel(suite: str, task: str, size: int, steps: int) -> dict[str, float]:
+    """1 env in this process vs 2 workers: TorchRL's ``ParallelEnv`` in its two waiting modes and
+    :class:`~tclewm_rl.envs.YieldingParallelEnv`.
+
+    ``use_buffers=True`` (TorchRL's default) exchanges data through shared memory and the parent
+    *spin-polls* shared done flags while the workers step (``ParallelEnv._wait_for_workers``): the
+    parent then occupies a core of its own. ``use_buffers=False`` sends the data through the pipes
+    and the parent blocks on them (``multiprocessing.connection.wait``), leaving the cores to the
+    workers, but pickles every observation. ``YieldingParallelEnv`` keeps the buffers and yields
+    the CPU between polls.
+    """
     create = functools.partial(make_env, suite, task, image_size=size)
     single = create()
-    one = bench_torchrl(single, steps)
+    out = {"workers_1": bench_torchrl(single, steps)}
     single.close()
-    # spawn, not fork: this process already holds an EGL context, which forked workers cannot reuse
-    penv = ParallelEnv(2, create, mp_start_method="spawn")
-    penv.set_seed(0)
-    penv.rollout(5, break_when_any_done=False)
-    t = time.perf_counter()
-    penv.rollout(steps, break_when_any_done=False)
-    two = 2 * steps / (time.perf_counter() - t)
-    penv.close()
-    return one, two
+    variants = {
+        "torchrl_default": (ParallelEnv, {}),
+        "torchrl_use_buffers_false": (ParallelEnv, {"use_buffers": False}),
+        "yielding": (YieldingParallelEnv, {}),
+    }
+    for name, (cls, kw) in variants.items():
+        # spawn, not fork: this process already holds an EGL context, which forked workers cannot reuse
+        penv = cls(2, create, mp_start_method="spawn", **kw)
+        penv.set_seed(0)
+        penv.rollout(5, break_when_any_done=False)
+        t = time.perf_counter()
+        penv.rollout(steps, break_when_any_done=False)
+        out[f"workers_2_{name}"] = 2 * steps / (time.perf_counter() - t)
+        penv.close()
+    return out
 
 
 def main(argv=None) -> dict:
@@ -111,12 +129,18 @@ def main(argv=None) -> dict:
             f"| ratio {tr / bare:.2f}"
         )
     if not args.no_parallel:
-        one, two = bench_parallel(args.suite, args.task, args.sizes[0], args.steps)
-        results["parallel"] = {"workers_1": one, "workers_2": two, "speedup": two / one}
-        print(
-            f"ParallelEnv {args.sizes[0]}px: 1 env {one:.1f} steps/s | 2 workers {two:.1f} "
-            f"| speedup {two / one:.2f}x"
-        )
+        par = bench_parallel(args.suite, args.task, args.sizes[0], args.steps)
+        one = par["workers_1"]
+        results["parallel"] = {
+            **par,
+            **{f"speedup_{k[10:]}": v / one for k, v in par.items() if k != "workers_1"},
+        }
+        for name in ("torchrl_default", "torchrl_use_buffers_false", "yielding"):
+            two = par[f"workers_2_{name}"]
+            print(
+                f"{args.sizes[0]}px, 2 workers {name:26s}: {two:6.1f} steps/s vs 1 env {one:.1f} "
+                f"| speedup {two / one:.2f}x"
+            )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "env_throughput.json").write_text(json.dumps(results, indent=2))
     return results

@@ -14,7 +14,18 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+from tclewm_rl.envs.parallel import YieldingParallelEnv, make_parallel_env
 from tclewm_rl.envs.registry import get_task, list_suites, list_tasks, task_id
 from tclewm_rl.envs.torchrl_env import TableTopEnv, make_env, make_expert
 
-__all__ = ["TableTopEnv", "get_task", "list_suites", "list_tasks", "make_env", "make_expert", "task_id"]
+__all__ = [
+    "TableTopEnv",
+    "YieldingParallelEnv",
+    "get_task",
+    "list_suites",
+    "list_tasks",
+    "make_env",
+    "make_expert",
+    "make_parallel_env",
+    "task_id",
+]
