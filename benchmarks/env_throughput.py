@@ -66,6 +66,28 @@ def bench_bare(env, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
+def _independent_worker(args) -> float:
+    suite, task, size, steps = args
+    torch.set_num_threads(1)
+    env = make_env(suite, task, image_size=size)
+    env.set_seed(0)
+    env.rollout(5, break_when_any_done=False)
+    t = time.perf_counter()
+    env.rollout(steps, break_when_any_done=False)
+    return time.perf_counter() - t
+
+
+def bench_independent(suite: str, task: str, size: int, steps: int, procs: int) -> float:
+    """``procs`` independent env processes (no lock-step parent), total steps/s; with 2, the
+    ceiling for 2 workers; with 1, a baseline in a fresh process (this process has built
+    several envs and renderers by then, which makes its own 1-env figure noisier)."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(procs) as pool:
+        times = pool.map(_independent_worker, [(suite, task, size, steps)] * procs)
+    return procs * steps / max(times)
+
+
 def bench_parallel(suite: str, task: str, size: int, steps: int) -> dict[str, float]:
     """1 env in this process vs 2 workers: TorchRL's ``ParallelEnv`` in its two waiting modes and
     :class:`~tclewm_rl.envs.YieldingParallelEnv`.
@@ -95,6 +117,8 @@ def bench_parallel(suite: str, task: str, size: int, steps: int) -> dict[str, fl
         penv.rollout(steps, break_when_any_done=False)
         out[f"workers_2_{name}"] = 2 * steps / (time.perf_counter() - t)
         penv.close()
+    out["workers_1_fresh_process"] = bench_independent(suite, task, size, steps, 1)
+    out["workers_2_independent_processes"] = bench_independent(suite, task, size, steps, 2)
     return out
 
 
@@ -130,16 +154,16 @@ def main(argv=None) -> dict:
         )
     if not args.no_parallel:
         par = bench_parallel(args.suite, args.task, args.sizes[0], args.steps)
-        one = par["workers_1"]
-        results["parallel"] = {
-            **par,
-            **{f"speedup_{k[10:]}": v / one for k, v in par.items() if k != "workers_1"},
-        }
-        for name in ("torchrl_default", "torchrl_use_buffers_false", "yielding"):
+        one, fresh = par["workers_1"], par["workers_1_fresh_process"]
+        results["parallel"] = par
+        print(f"{args.sizes[0]}px, 1 env: {one:.1f} steps/s in this process, {fresh:.1f} in a fresh process")
+        for name in ("torchrl_default", "torchrl_use_buffers_false", "yielding", "independent_processes"):
             two = par[f"workers_2_{name}"]
+            results["parallel"][f"speedup_{name}"] = two / one
+            results["parallel"][f"speedup_vs_fresh_{name}"] = two / fresh
             print(
-                f"{args.sizes[0]}px, 2 workers {name:26s}: {two:6.1f} steps/s vs 1 env {one:.1f} "
-                f"| speedup {two / one:.2f}x"
+                f"{args.sizes[0]}px, 2 workers {name:26s}: {two:6.1f} steps/s | speedup {two / one:.2f}x "
+                f"(vs the fresh-process env: {two / fresh:.2f}x)"
             )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "env_throughput.json").write_text(json.dumps(results, indent=2))
