@@ -69,12 +69,7 @@ def bench_bare(env, steps: int) -> float:
 def _independent_worker(args) -> float:
     suite, task, size, steps = args
     torch.set_num_threads(1)
-    env = make_env(suite, task, image_size=size)
-    env.set_seed(0)
-    env.rollout(5, break_when_any_done=False)
-    t = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False)
-    return time.perf_counter() - t
+    return bench_torchrl(make_env(suite, task, image_size=size), steps)
 
 
 def bench_independent(suite: str, task: str, size: int, steps: int, procs: int) -> float:
@@ -84,8 +79,8 @@ def bench_independent(suite: str, task: str, size: int, steps: int, procs: int) 
     import multiprocessing as mp
 
     with mp.get_context("spawn").Pool(procs) as pool:
-        times = pool.map(_independent_worker, [(suite, task, size, steps)] * procs)
-    return procs * steps / max(times)
+        rates = pool.map(_independent_worker, [(suite, task, size, steps)] * procs)
+    return procs * min(rates)  # all steps done when the slowest process is
 
 
 def bench_parallel(suite: str, task: str, size: int, steps: int) -> dict[str, float]:
