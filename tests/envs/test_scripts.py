@@ -29,8 +29,32 @@ def test_contact_sheet_end_to_end(tmp_path):
 
 def test_benchmark_end_to_end(tmp_path):
     cmd = [sys.executable, ROOT / "benchmarks/env_throughput.py", "--out", tmp_path, "--suite", "smoke",
-           "--task", "pick_place_bowl", "--steps", "10", "--sizes", "64", "--no-parallel"]  # fmt: skip
+           "--task", "pick_place_bowl", "--steps", "10", "--sizes", "64", "--no-parallel",
+           "--repeats", "1"]  # fmt: skip
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads((tmp_path / "env_throughput.json").read_text())
-    assert res["sizes"]["64"]["torchrl"] > 0 and res["sizes"]["64"]["ratio"] > 0
+    assert res["sizes"]["64"]["torchrl"] > 0 and res["sizes"]["64"]["ratio"]["median"] > 0
+    assert len(res["sizes"]["64"]["rounds"]) == 1
+
+
+def test_benchmark_parallel_end_to_end(tmp_path):
+    """Every 2-worker variant runs and every ratio is formed within each of the interleaved rounds."""
+    cmd = [sys.executable, ROOT / "benchmarks/env_throughput.py", "--out", tmp_path, "--suite", "smoke",
+           "--task", "pick_place_bowl", "--steps", "3", "--sizes", "64", "--repeats", "2"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    par = json.loads((tmp_path / "env_throughput.json").read_text())["parallel"]
+    assert len(par["rounds"]) == 2
+    for name in ("workers_2_torchrl_default", "workers_2_yielding", "workers_2_independent_processes"):
+        assert all(r[name] > 0 for r in par["rounds"])
+        s = par[f"speedup_{name}"]
+        assert s["min"] <= s["median"] <= s["max"]
+    assert par["scaling_yielding_2_vs_1_worker"]["median"] > 0
+
+
+@pytest.mark.parametrize("flag", [["--steps", "0"], ["--repeats", "0"]])
+def test_benchmark_bad_counts(tmp_path, flag):
+    cmd = [sys.executable, ROOT / "benchmarks/env_throughput.py", "--out", tmp_path, *flag]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "must both be >= 1" in out.stderr
