@@ -31,7 +31,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -51,6 +51,7 @@ from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
     NonFiniteLossError,
+    TrainConfig,
     autocast,
     load_checkpoint,
     make_logger,
@@ -97,7 +98,7 @@ BC_PRESETS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class TrainBCConfig:
+class TrainBCConfig(TrainConfig):
     """BC training configuration (every field is a ``--flag`` of ``examples/train_bc.py``).
 
     Build it with :meth:`from_preset` to take a preset's step count, batch size and learning rate.
@@ -107,6 +108,8 @@ class TrainBCConfig:
         >>> cfg.batch_size, cfg.steps, cfg.lr
         (256, 40000, 0.0002)
     """
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = BC_PRESETS
 
     preset: Literal["cpu", "paper"] = _f("cpu", "head size and training defaults: cpu or paper")
     wm_checkpoint: str = _f("", "world-model checkpoint (file or run dir); its encoder is frozen")
@@ -149,8 +152,12 @@ class TrainBCConfig:
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
 
     def __post_init__(self):
-        if self.preset not in BC_PRESETS:
-            raise ValueError(f"preset={self.preset!r} must be one of {sorted(BC_PRESETS)}")
+        self._check(
+            at_least_1=("steps", "batch_size", "horizon", "euler_steps", "grid", "log_every", "ckpt_every",
+                        "oracle_token_dim", "eval_workers"),
+            at_least_0=("val_every", "val_batches", "stop_after", "eval_rollouts", "eval_max_tasks",
+                        "threads"),
+        )  # fmt: skip
         if self.encoder not in ("wm", "random", "oracle"):
             raise ValueError(f"encoder={self.encoder!r} must be 'wm', 'random' or 'oracle'")
         if self.encoder in ("wm", "random") and not self.wm_checkpoint:
@@ -160,27 +167,6 @@ class TrainBCConfig:
             )
         if self.encoder == "oracle" and not (self.data or self.wm_checkpoint):
             raise ValueError("encoder='oracle' needs --data (or --wm-checkpoint to take its dataset)")
-        for name in ("steps", "batch_size", "horizon", "euler_steps", "grid", "log_every", "ckpt_every",
-                     "oracle_token_dim", "eval_workers"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("val_every", "val_batches", "stop_after", "eval_rollouts", "eval_max_tasks", "threads"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr} must be > 0")
-        if self.resume and self.overwrite:
-            raise ValueError("resume=True and overwrite=True contradict each other; pick one")
-
-    @classmethod
-    def from_preset(cls, preset: str = "cpu", **overrides) -> TrainBCConfig:
-        """The preset's training defaults, then ``overrides``."""
-        if preset not in BC_PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(BC_PRESETS)}")
-        return cls(preset=preset, **{**BC_PRESETS[preset], **overrides})
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 # ----------------------------------------------------------------------------------------------

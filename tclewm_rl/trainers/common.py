@@ -19,7 +19,7 @@ import tempfile
 import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -49,6 +49,7 @@ __all__ = [
     "SUMMARY_NAME",
     "config_field",
     "prepare_run_dir",
+    "TrainConfig",
 ]
 
 
@@ -375,6 +376,39 @@ SUMMARY_NAME = "summary.json"
 def config_field(default, help_: str, **kw):
     """A dataclass field with a ``--help`` text (read by :func:`config_parser`)."""
     return dataclasses.field(default=default, metadata={"help": help_}, **kw)
+
+
+class TrainConfig:
+    """What the training configs share (mixed into ``TrainWMConfig`` and ``TrainBCConfig``).
+
+    A subclass is a dataclass with the fields ``preset``, ``lr``, ``resume`` and ``overwrite``,
+    names its presets in ``PRESETS`` and calls :meth:`_check` from its ``__post_init__``.
+    """
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    @classmethod
+    def from_preset(cls, preset: str = "cpu", **overrides):
+        """The preset's training defaults, then ``overrides``."""
+        if preset not in cls.PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(cls.PRESETS)}")
+        return cls(preset=preset, **{**cls.PRESETS[preset], **overrides})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def _check(self, *, at_least_1: Sequence[str] = (), at_least_0: Sequence[str] = ()) -> None:
+        """The preset exists, the named fields are >= 1 / >= 0, lr > 0, not both resume and overwrite."""
+        if self.preset not in self.PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {sorted(self.PRESETS)}")
+        for bound, names in ((1, at_least_1), (0, at_least_0)):
+            for name in names:
+                if getattr(self, name) < bound:
+                    raise ValueError(f"{name}={getattr(self, name)} must be >= {bound}")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
+        if self.resume and self.overwrite:
+            raise ValueError("resume=True and overwrite=True contradict each other; pick one")
 
 
 def prepare_run_dir(out: str | os.PathLike, *, resume: bool, overwrite: bool) -> Path:

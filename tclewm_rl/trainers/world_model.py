@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -39,6 +39,7 @@ from tclewm_rl.trainers.common import (
     SUMMARY_NAME,
     DistInfo,
     NonFiniteLossError,
+    TrainConfig,
     autocast,
     init_distributed,
     load_checkpoint,
@@ -79,11 +80,13 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class TrainWMConfig:
+class TrainWMConfig(TrainConfig):
     """World-model training configuration (every field is a ``--flag`` of ``examples/train_wm.py``).
 
     Build it with :meth:`from_preset` to take a preset's step count, batch size and learning rate.
     """
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = TRAIN_PRESETS
 
     preset: Literal["cpu", "paper"] = _f("cpu", "model size and training defaults: cpu or paper")
     method: Literal["raw", "tc"] = _f("tc", "SIGReg target: raw (latent z) or tc (residual z - mean_W z)")
@@ -122,8 +125,11 @@ class TrainWMConfig:
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
 
     def __post_init__(self):
-        if self.preset not in TRAIN_PRESETS:
-            raise ValueError(f"preset={self.preset!r} must be one of {sorted(TRAIN_PRESETS)}")
+        self._check(
+            at_least_1=("steps", "batch_size", "num_directions", "frame_skip", "demos_per_task",
+                        "collect_workers", "log_every", "ckpt_every"),
+            at_least_0=("val_every", "val_batches", "stop_after", "threads"),
+        )  # fmt: skip
         if self.method not in ("raw", "tc"):
             raise ValueError(f"method={self.method!r} must be 'raw' or 'tc'")
         if self.num_frames < 2:
@@ -133,37 +139,8 @@ class TrainWMConfig:
                 f"window={self.window} must satisfy 2 <= W <= num_frames={self.num_frames}: W = 1 makes the "
                 "residual identically 0 and W > T has no frames to centre over"
             )
-        for name in (
-            "steps",
-            "batch_size",
-            "num_directions",
-            "frame_skip",
-            "demos_per_task",
-            "collect_workers",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("log_every", "ckpt_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.val_every < 0 or self.val_batches < 0:
-            raise ValueError(f"val_every={self.val_every} and val_batches={self.val_batches} must be >= 0")
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr} must be > 0")
         if self.sigreg_weight < 0:
             raise ValueError(f"sigreg_weight={self.sigreg_weight} must be >= 0")
-        if self.resume and self.overwrite:
-            raise ValueError("resume=True and overwrite=True contradict each other; pick one")
-
-    @classmethod
-    def from_preset(cls, preset: str = "cpu", **overrides) -> TrainWMConfig:
-        """The preset's training defaults, then ``overrides``."""
-        if preset not in TRAIN_PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(TRAIN_PRESETS)}")
-        return cls(preset=preset, **{**TRAIN_PRESETS[preset], **overrides})
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 class StackedActionStandardizer(nn.Module):
