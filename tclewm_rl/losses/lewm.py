@@ -15,7 +15,7 @@ from torchrl.objectives.common import LossModule
 from tclewm_rl import keys
 from tclewm_rl.losses.distributed import all_reduce_sum, is_distributed
 from tclewm_rl.losses.prediction import prediction_mse
-from tclewm_rl.losses.sigreg import Centering, SIGRegLoss, sigreg_statistic, window_mean
+from tclewm_rl.losses.sigreg import Centering, SIGRegConfig, SIGRegLoss, sigreg_statistic, window_mean
 
 __all__ = ["LeWMLossConfig", "LeWMLoss"]
 
@@ -61,6 +61,19 @@ class LeWMLossConfig:
                 "Use W = the training clip length (paper: 4)."
             )
         # The remaining fields are validated by SIGRegConfig when the loss is built.
+
+    def sigreg_config(self) -> SIGRegConfig:
+        """The :class:`SIGRegConfig` of this loss's SIGReg term (the method picks its target)."""
+        return SIGRegConfig(
+            target="residual" if self.method == "tc" else "latent",
+            window=self.window,
+            centering=self.centering,
+            num_directions=self.num_directions,
+            knots=self.knots,
+            t_max=self.t_max,
+            seed=self.seed,
+            weight=self.sigreg_weight,
+        )
 
 
 class LeWMLoss(LossModule):
@@ -172,17 +185,7 @@ class LeWMLoss(LossModule):
         )
         self.world_model = world_model
         # Holds the direction stream (its counter is saved in this loss's state_dict).
-        self.sigreg_loss = SIGRegLoss(
-            "residual" if method == "tc" else "latent",
-            window=window,
-            centering=centering,
-            num_directions=num_directions,
-            knots=knots,
-            t_max=t_max,
-            seed=seed,
-            weight=sigreg_weight,
-            group=group,
-        )
+        self.sigreg_loss = SIGRegLoss.from_config(config.sigreg_config(), group=group)
         self.group = group
 
     @classmethod
