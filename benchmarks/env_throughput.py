@@ -151,6 +151,12 @@ def bench_parallel(suite: str, task: str, size: int, steps: int, repeats: int) -
              "workers_2_independent_processes": Independent(suite, task, size, 2)}  # fmt: skip
     rounds = []
     try:
+        # start every worker and renderer before the first round (TorchRL starts the workers lazily
+        # and the pools build their envs in the background, which would slow the first round)
+        for penv in envs.values():
+            penv.rollout(5, break_when_any_done=False)
+        for ind in indep.values():
+            ind.measure(5)
         for r in range(repeats):
             row = {"workers_1": bench_torchrl(single, steps)}
             for name, penv in envs.items():
