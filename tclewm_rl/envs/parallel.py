@@ -3,15 +3,15 @@
 TorchRL's ``ParallelEnv`` (0.15, default ``use_buffers=True``) exchanges observations through
 shared memory and, while the workers step, the parent *spin-polls* shared "done" flags
 (``ParallelEnv._wait_for_workers``). On a machine with as many cores as workers the spinning parent
-takes a core the workers need: on this project's 2-core VM, 2 workers ran at 0.91-1.26x one env,
-although two independent env processes ran at 1.80-2.62x (``benchmarks/env_throughput.py``, 7 runs).
-``use_buffers=False`` blocks on the pipes instead but pickles every observation (0.70-0.91x here).
+takes a core the workers need: on this project's 2-core VM, 2 workers ran at 1.08x one env,
+although two independent env processes ran at 2.13x (``benchmarks/env_throughput.py --repeats 3``).
+``use_buffers=False`` blocks on the pipes instead but pickles every observation (0.89x here).
 
 :class:`YieldingParallelEnv` keeps the shared buffers and the flags and only changes the wait:
 the parent calls ``os.sched_yield()`` between polls, so a runnable worker gets the core at once,
 and the parent still sees the flags within microseconds once it is idle. Measured here at 64 px
-with both cameras: 1.19-1.69x one env, median 1.44x (``ParallelEnv``: median 1.05x in the same runs);
-the rest of the gap to 2x is the parent's serial work per step.
+with both cameras: 1.55x one standalone env and 1.69x its own 1-worker form (medians of 3 rounds);
+the rest of the gap to 2x is the parent's serial work per step (about 2.2 ms of CPU).
 Everything else (specs, seeding, resets, ``rollout``, collectors) is TorchRL's own.
 
 This overrides one private method of the pinned TorchRL (0.15.0); if a TorchRL release renames
