@@ -88,11 +88,11 @@ __all__ = [
 BC_CHECKPOINT_FORMAT = "tclewm-rl/bc-policy/1"
 PAD_MASK = "pad_mask"  # [*, H] bool: chunk step past the episode end (the last action repeated)
 
-# ``paper``: AdamW 2e-4, batch 256, 40k steps (paper appendix). ``cpu``: sized so that BC on a
-# small dataset finishes in a few minutes on a 2-core CPU; a smaller batch trains fine at a
-# slightly larger learning rate.
+# ``paper``: AdamW 2e-4, batch 256, 40k steps (paper appendix). ``cpu``: batch 64 at a slightly
+# larger learning rate, 20k steps (about 20-25 min at 2 threads on this project's 2-core CPU): on
+# spatial, 3k steps left pixel BC at 6-7 % success, 10k at 16 % and 20k at 24 % (README).
 BC_PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": dict(steps=3000, batch_size=64, lr=3e-4),
+    "cpu": dict(steps=20_000, batch_size=64, lr=3e-4),
     "paper": dict(steps=40_000, batch_size=256, lr=2e-4),
 }
 
@@ -120,7 +120,7 @@ class TrainBCConfig(TrainConfig):
     out: str = _f("runs/bc", "output directory: checkpoint.pt, summary.json, logs, eval/")
     cache_dir: str = _f("runs/token_cache", "token cache folder (entries keyed by dataset + encoder)")
     cache_dtype: Literal["float16", "float32"] = _f("float16", "dtype of cached tokens")
-    steps: int = _f(3000, "optimizer steps")
+    steps: int = _f(20_000, "optimizer steps")
     batch_size: int = _f(256, "frames per step")
     lr: float = _f(3e-4, "peak AdamW learning rate")
     weight_decay: float = _f(1e-4, "AdamW weight decay")

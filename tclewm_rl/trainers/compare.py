@@ -66,10 +66,11 @@ PAPER_WINDOW = 4
 
 # Defaults per preset for what CompareConfig leaves unset (None). ``paper``: the paper's protocol
 # (50 demos per task, 50 init states x 3 evaluation seeds; WM/BC steps from their own presets).
-# ``cpu``: small enough that one suite x 3 seeds runs stage by stage on a 2-core CPU.
+# ``cpu``: small enough that one suite x 3 seeds runs stage by stage on a 2-core CPU (about 2.5 h
+# here), so BC gets 3,000 steps instead of the standalone BC cpu preset's 20,000 (6 x 20 min more).
 COMPARE_PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1),
-    "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3),
+    "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1, bc_steps=3000),
+    "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3, bc_steps=None),
 }
 
 # Rows of the representation summary (keys of analyze_checkpoints' report.json "scalars").
@@ -123,7 +124,7 @@ class CompareConfig:
     wm_steps: int | None = _f(None, "world-model optimizer steps (default: the WM preset's)")
     wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
     num_directions: int | None = _f(None, "SIGReg random directions J (default: the WM preset's)")
-    bc_steps: int | None = _f(None, "BC optimizer steps (default: the BC preset's)")
+    bc_steps: int | None = _f(None, "BC optimizer steps (cpu 3000; paper: the BC preset's 40000)")
     bc_batch_size: int | None = _f(None, "BC batch size (default: the BC preset's)")
     rollouts_per_task: int | None = _f(None, "evaluation init states per task (cpu 10, paper 50)")
     eval_seeds: int | None = _f(None, "evaluation repetitions with fresh policy noise (cpu 1, paper 3)")
@@ -518,11 +519,7 @@ def _data_dir(cache: StageCache, data: dict) -> str:
 def _bc_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict, seed: int, label: str) -> dict:
     from tclewm_rl.trainers.bc import CHECKPOINT_NAME, TrainBCConfig, train_bc
 
-    over = {
-        k: getattr(cfg, f)
-        for k, f in (("steps", "bc_steps"), ("batch_size", "bc_batch_size"))
-        if getattr(cfg, f)
-    }
+    over = {k: v for k, v in (("steps", cfg.resolved("bc_steps")), ("batch_size", cfg.bc_batch_size)) if v}
     wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute())
     base = TrainBCConfig.from_preset(
         cfg.preset, wm_checkpoint=wm_ckpt, encoder="wm", seed=seed, eval_rollouts=0, **over
