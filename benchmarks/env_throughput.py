@@ -42,11 +42,13 @@ log = logging.getLogger("env_throughput")
 
 
 def bench_torchrl(env, steps: int) -> float:
+    """Env steps/s of ``env.rollout(steps)`` with random actions (a batched env counts each of its
+    sub-envs' steps)."""
     env.set_seed(0)
     env.rollout(5, break_when_any_done=False)  # warm-up (renderer creation)
     t = time.perf_counter()
     env.rollout(steps, break_when_any_done=False)
-    return steps / (time.perf_counter() - t)
+    return env.batch_size.numel() * steps / (time.perf_counter() - t)
 
 
 def bench_bare(env, steps: int) -> float:
@@ -80,7 +82,6 @@ def _pool_init(suite: str, task: str, size: int) -> None:
     global _POOL_ENV
     torch.set_num_threads(1)
     _POOL_ENV = make_env(suite, task, image_size=size)
-    _POOL_ENV.rollout(5, break_when_any_done=False)
 
 
 def _pool_measure(steps: int) -> float:
@@ -108,14 +109,6 @@ class Independent:
         self.pool.join()
 
 
-def bench_batched(penv, steps: int) -> float:
-    penv.set_seed(0)
-    penv.rollout(5, break_when_any_done=False)
-    t = time.perf_counter()
-    penv.rollout(steps, break_when_any_done=False)
-    return penv.batch_size.numel() * steps / (time.perf_counter() - t)
-
-
 PARALLEL_VARIANTS = {
     # name: (class, workers, kwargs)
     "workers_1_yielding": (YieldingParallelEnv, 1, {}),
@@ -141,7 +134,6 @@ def bench_parallel(suite: str, task: str, size: int, steps: int, repeats: int) -
     """
     create = functools.partial(make_env, suite, task, image_size=size)
     single = create()
-    single.rollout(5, break_when_any_done=False)
     # spawn, not fork: this process already holds an EGL context, which forked workers cannot reuse
     envs = {
         name: cls(n, create, mp_start_method="spawn", **kw)
@@ -160,7 +152,7 @@ def bench_parallel(suite: str, task: str, size: int, steps: int, repeats: int) -
         for r in range(repeats):
             row = {"workers_1": bench_torchrl(single, steps)}
             for name, penv in envs.items():
-                row[name] = bench_batched(penv, steps)
+                row[name] = bench_torchrl(penv, steps)
             for name, ind in indep.items():
                 row[name] = ind.measure(steps)
             rounds.append(row)
@@ -229,9 +221,7 @@ def main(argv=None) -> dict:
         one = statistics.median(r["workers_1"] for r in rs)
         fresh = statistics.median(r["workers_1_fresh_process"] for r in rs)
         print(f"{size}px, 1 env: {one:.1f} steps/s in this process, {fresh:.1f} in a fresh process (medians)")
-        for name in (
-            k for k in rs[0] if k.startswith("workers_") and k not in ("workers_1", "workers_1_fresh_process")
-        ):
+        for name in (*PARALLEL_VARIANTS, "workers_2_independent_processes"):
             sp = _stats([r[name] / r["workers_1"] for r in rs])
             sp_fresh = _stats([r[name] / r["workers_1_fresh_process"] for r in rs])
             par[f"speedup_{name}"], par[f"speedup_vs_fresh_{name}"] = sp, sp_fresh
