@@ -41,6 +41,7 @@ __all__ = [
     "DistInfo",
     "init_distributed",
     "shutdown_distributed",
+    "wrap_data_parallel",
     "make_logger",
     "config_parser",
     "config_from_args",
@@ -250,6 +251,25 @@ def init_distributed(device: torch.device) -> DistInfo:
     info = DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
     log.info("distributed: rank %d/%d (local %d)", info.rank, info.world_size, info.local_rank)
     return info
+
+
+def wrap_data_parallel(model: torch.nn.Module, device: torch.device):
+    """``DistributedDataParallel(model)`` whose BatchNorms pool their batch statistics over ranks.
+
+    DDP alone averages gradients, which makes a step equal the single-process step on the
+    concatenated batch only for per-sample losses with equal per-rank batch sizes. BatchNorm in
+    training mode is not per-sample: it would normalise each rank's shard by its own statistics.
+    So every ``BatchNorm1d`` of ``model`` is first swapped, in place, for
+    :class:`~tclewm_rl.modules.sync_batchnorm.GlobalBatchNorm1d` (global mean/variance through an
+    autograd-aware all-reduce; works under gloo on CPU, where ``torch.nn.SyncBatchNorm`` refuses
+    CPU tensors). Parameters and state-dict keys are unchanged. Dropout masks stay per rank.
+    """
+    from torch.nn.parallel import DistributedDataParallel
+
+    from tclewm_rl.modules.sync_batchnorm import convert_sync_batchnorm
+
+    model = convert_sync_batchnorm(model)
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
 
 def shutdown_distributed() -> None:

@@ -10,10 +10,14 @@
 4. log to a TorchRL logger, checkpoint atomically (weights, optimiser, RNG streams, logger state),
    resume bit-identically on CPU, stop with a clear message on a non-finite loss.
 
-Under ``torchrun`` each rank samples its own windows, the model runs under
-``DistributedDataParallel`` and SIGReg is computed on the global batch (autograd-aware all-reduce
-of the characteristic-function sums inside the loss), so a step equals one on the concatenated
-batch.
+Under ``torchrun`` each rank samples its own windows (``batch_size / world_size`` of them), the
+model runs under ``DistributedDataParallel`` with its BatchNorms pooling batch statistics over
+ranks (:func:`~tclewm_rl.trainers.common.wrap_data_parallel`), and SIGReg is computed on the global
+batch (autograd-aware all-reduce of the characteristic-function sums inside the loss). The
+prediction MSE is a per-rank mean over equal shards, which DDP's gradient averaging turns into the
+global mean. So the loss and every gradient equal those of one process on the concatenated batch
+(tested with 2 gloo ranks on the real world model), except for dropout masks, which each rank
+draws itself. The logged ``loss_pred`` is rank 0's shard; SIGReg and its diagnostics are global.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from tclewm_rl.trainers.common import (
     set_rng_state,
     shutdown_distributed,
     warmup_cosine,
+    wrap_data_parallel,
 )
 from tclewm_rl.trainers.common import config_field as _f
 
@@ -301,16 +306,14 @@ class WorldModelTrainer:
         seed_everything(cfg.seed)  # same initial weights on every rank
         stats = dataset.stats["action"]
         self.world_model = build_world_model(self.model_cfg, stats["mean"], stats["std"]).to(self.device)
-        # Under torchrun the loss runs the model through DDP (gradient averaging over ranks); the
-        # SIGReg inside the loss all-reduces its characteristic functions, so its value and
-        # gradient are those of the global batch.
+        # Under torchrun the loss runs the model through DDP (gradient averaging over ranks) with
+        # the projectors' BatchNorms pooling their statistics over ranks (wrap_data_parallel); the
+        # SIGReg inside the loss all-reduces its characteristic functions. With equal per-rank
+        # batches, the step is then the single-process step on the concatenated batch (up to
+        # dropout masks, which each rank draws itself).
         model_for_loss = self.world_model
         if self.dist.enabled:
-            from torch.nn.parallel import DistributedDataParallel
-
-            model_for_loss = DistributedDataParallel(
-                self.world_model, device_ids=[self.device.index] if self.device.type == "cuda" else None
-            )
+            model_for_loss = wrap_data_parallel(self.world_model, self.device)
         self.loss = LeWMLoss(
             model_for_loss,
             method=cfg.method,

@@ -1,0 +1,162 @@
+"""A 2-rank DDP step on the real world model equals one process on the concatenated batch.
+
+Two gloo ranks (forked), the real ``make_world_model`` network (tiny sizes, dropout 0 so that the
+comparison is exact: dropout masks are per rank by design) wrapped by the trainer's
+``wrap_data_parallel``, the real ``LeWMLoss`` (Raw and TC). Each rank also computes the
+single-process reference on the whole batch (a one-rank process group, so SIGReg does not
+all-reduce) and checks: the loss (DDP's mean of the per-rank prediction MSE + the global SIGReg),
+the gradient of every parameter (after DDP's averaging) and the BatchNorm running statistics.
+A control with plain DDP (per-rank BatchNorm, what the trainer did before) must differ, so the
+comparison is sensitive to exactly what the fix changes.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from tensordict import TensorDict
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from tclewm_rl import keys
+from tclewm_rl.losses import LeWMLoss
+from tclewm_rl.modules import EncoderConfig, PredictorConfig, WorldModelConfig, make_world_model
+from tclewm_rl.modules.sync_batchnorm import GlobalBatchNorm1d
+from tclewm_rl.trainers.common import shutdown_distributed, wrap_data_parallel
+
+WORLD, B, T = 2, 8, 4
+CFG = WorldModelConfig(
+    EncoderConfig(image_size=16, patch_size=8, width=24, depth=1, heads=2, latent_dim=12, proj_hidden=32),
+    PredictorConfig(depth=1, heads=2, dim_head=8, mlp_dim=32, proj_hidden=32, dropout=0.0),
+)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _model() -> nn.Module:
+    torch.manual_seed(0)  # the same initial weights on every rank and for the reference
+    return make_world_model(CFG).train()
+
+
+def _batch() -> TensorDict:
+    """The global [B, T] batch; every rank builds it and keeps its shard."""
+    g = torch.Generator().manual_seed(1)
+    shape = (B, T, 3, 16, 16)
+    pixels = {v: torch.randint(0, 256, shape, dtype=torch.uint8, generator=g) for v in CFG.encoder.views}
+    action = torch.randn(B, T, CFG.predictor.action_dim, generator=g)
+    return TensorDict({keys.PIXELS: pixels, keys.ACTION: action}, batch_size=[B, T])
+
+
+def _loss(model, method, group=None) -> LeWMLoss:
+    return LeWMLoss(model, method=method, num_directions=64, seed=11, group=group)
+
+
+def _step(loss_fn, batch) -> torch.Tensor:
+    out = loss_fn(batch)
+    (out["loss_pred"] + out["loss_sigreg"]).backward()
+    return out["loss_pred"].detach(), out["loss_sigreg"].detach()
+
+
+def _bn_stats(model) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model.state_dict().items() if "running_" in k or "num_batches" in k}
+
+
+def _grad_error(model, ref) -> float:
+    """Largest |grad - ref grad| over all parameters, relative to the largest |ref grad|."""
+    pairs = [(p.grad, q.grad) for p, q in zip(model.parameters(), ref.parameters())]
+    return max(float((g - h).abs().max()) for g, h in pairs) / max(float(h.abs().max()) for _, h in pairs)
+
+
+def _check(method: str, rank: int, solo) -> None:
+    full = _batch()
+    shard = full[rank * B // WORLD : (rank + 1) * B // WORLD]
+
+    # the reference: one process, the concatenated batch, plain BatchNorm1d
+    ref = _model()
+    ref_pred, ref_sig = _step(_loss(ref, method, group=solo), full)
+
+    model = _model()
+    ddp = wrap_data_parallel(model, torch.device("cpu"))
+    assert sum(isinstance(m, GlobalBatchNorm1d) for m in model.modules()) == 2  # both projectors
+    pred, sig = _step(_loss(ddp, method), shard)
+    mean_pred = pred.clone()
+    dist.all_reduce(mean_pred)  # DDP optimises the mean over ranks of the per-rank MSE
+    mean_pred /= WORLD
+    tol = dict(rtol=1e-4, atol=1e-6)  # fp32 (the model casts to it); sums in another order
+    torch.testing.assert_close(mean_pred, ref_pred, **tol, msg=lambda m: f"{method} loss_pred: {m}")
+    torch.testing.assert_close(sig, ref_sig, **tol, msg=lambda m: f"{method} loss_sigreg: {m}")
+    # Tolerance relative to the largest gradient entry of the model: some gradients are
+    # exactly 0 in exact arithmetic (a bias just before a BatchNorm) and hold fp32 noise.
+    # Merely permuting the batch in one process moves gradients by ~2e-5 of that scale;
+    # per-rank BatchNorm moves them by ~0.4.
+    ref_params = dict(ref.named_parameters())
+    scale = max(float(q.grad.abs().max()) for q in ref_params.values())
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(
+            p.grad, ref_params[name].grad, rtol=1e-4, atol=1e-4 * scale,
+            msg=lambda m, n=name: f"{method} grad of {n}: {m}",
+        )  # fmt: skip
+    ref_stats = _bn_stats(ref)
+    for name, buf in _bn_stats(model).items():
+        torch.testing.assert_close(
+            buf, ref_stats[name], **tol, msg=lambda m, n=name: f"{method} BatchNorm {n}: {m}"
+        )
+
+    # control: per-rank BatchNorm (plain DDP) is measurably different
+    plain = _model()
+    _step(_loss(DistributedDataParallel(plain), method), shard)
+    err = _grad_error(plain, ref)
+    assert err > 1e-2, f"{method}: per-rank BatchNorm changed the gradients by only {err:.1e}"
+
+
+def _check_batchnorm_alone(rank: int) -> None:
+    """Unequal shards (5 + 3 rows), [N, C] and [N, C, L], momentum 0.1 and None, float64."""
+    g = torch.Generator().manual_seed(2)
+    for shape, momentum in (((8, 3), 0.1), ((8, 3, 2), None)):
+        x_full = torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 1
+        w = torch.randn(shape, generator=g, dtype=torch.float64)  # a non-trivial upstream gradient
+        part = slice(0, 5) if rank == 0 else slice(5, 8)
+        ref = nn.BatchNorm1d(3, momentum=momentum).double()
+        x_ref = x_full.clone().requires_grad_()
+        for _ in range(2):  # twice: the cumulative average (momentum None) counts steps
+            y_ref = ref(x_ref)
+        (y_ref * w).sum().backward()
+        bn = GlobalBatchNorm1d(3, momentum=momentum).double()
+        x = x_full[part].clone().requires_grad_()
+        for _ in range(2):
+            y = bn(x)
+        (y * w[part]).sum().backward()
+        close = dict(rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(y, y_ref[part], **close)
+        torch.testing.assert_close(x.grad, x_ref.grad[part], **close)  # the sum's backward is exact here
+        for k, v in bn.state_dict().items():
+            torch.testing.assert_close(v, ref.state_dict()[k], **close, msg=lambda m, k=k: f"{k}: {m}")
+        grads = torch.cat([bn.weight.grad, bn.bias.grad])
+        dist.all_reduce(grads)  # what DDP's reduction sums (then divides by the world size)
+        torch.testing.assert_close(grads, torch.cat([ref.weight.grad, ref.bias.grad]), **close)
+
+
+def _worker(rank: int, port: int) -> None:
+    os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    _check_batchnorm_alone(rank)
+    solo = [dist.new_group([r]) for r in range(WORLD)][rank]  # for the single-process reference
+    for method in ("raw", "tc"):
+        _check(method, rank, solo)  # returns with its DDP models freed
+    del solo
+    shutdown_distributed()  # gloo's teardown deadlock otherwise (see its docstring)
+
+
+def test_two_rank_ddp_step_of_the_real_world_model_equals_the_concatenated_batch():
+    # A worker's assertion is re-raised here (ProcessRaisedException). "fork" spares each worker
+    # the re-import of torch + torchrl (see tests/losses/test_sigreg_distributed.py).
+    mp.start_processes(_worker, args=(_free_port(),), nprocs=WORLD, join=True, start_method="fork")
