@@ -4,15 +4,27 @@ attribution").
 PCA keeps the top 8 components of the frozen latents; each component's variance is split, with
 type-I (sequential) sums of squares in the fixed order
 
-    task identity -> within-episode progress stage (10 bins) -> trajectory identity,
+    task identity -> within-episode progress stage (10 bins) -> trajectory identity -> unexplained,
 
 and the per-component shares are averaged with the explained-variance ratios as weights.
 
-Model spaces (all categorical, cumulative): task = one mean per task; + progress = one mean per
-(task, stage) cell, so the progress profile may differ between tasks (a profile shared by all tasks
-is a special case); + trajectory = the cells plus one offset per episode. Trajectory therefore only
-gets the between-episode variation left after task and progress, as the paper intends. Episodes and
-cells are nested in tasks, so the least-squares fits are solved task by task.
+How each factor is modelled (all categorical, cumulative least-squares fits):
+
+- **task**: one mean per task;
+- **progress**: one mean per (task, stage) cell. A frame's stage is
+  ``min(floor(p * n_stages), n_stages - 1)`` with ``p = rank / (length - 1)`` its position in its
+  own episode (:func:`progress_stage`), i.e. progress is *normalised time within the episode*, not
+  a task-phase label (grasped, lifted, ...). The profile over stages may differ between tasks (a
+  profile shared by all tasks is a special case); the progress share is what the cells add over
+  the task means;
+- **trajectory**: the cells plus one offset per episode, so trajectory only gets the between-episode
+  variation left after task and progress, as the paper intends;
+- **unexplained**: ``1 -`` the three shares above, the variance of the component that no task,
+  cell or episode mean captures: variation within a stage bin, and each episode's own departure
+  from its task's stage profile beyond a constant offset. It is *not* the within-window residual
+  ``r = z - z̄`` of TC-LeWM or of the variance allocation, which is a different decomposition.
+
+Episodes and cells are nested in tasks, so the least-squares fits are solved task by task.
 """
 
 from __future__ import annotations
@@ -25,11 +37,16 @@ from tclewm_rl.analysis.variance import _check_frames, as_numpy, normalized_prog
 
 __all__ = ["FACTORS", "progress_stage", "sequential_anova", "ContentAttribution", "content_attribution"]
 
-FACTORS = ("task", "progress", "trajectory", "residual")
+# "unexplained" was "residual" before 2026-12-15 (report.json keys ``attribution/residual`` and
+# ``content_attribution.shares.residual``); renamed so it is not confused with r = z - z̄.
+FACTORS = ("task", "progress", "trajectory", "unexplained")
 
 
 def progress_stage(episode, step, n_stages: int = 10) -> np.ndarray:
     """Ordered progress stage per frame, ``min(floor(progress * n_stages), n_stages - 1)``.
+
+    ``progress = rank / (length - 1)`` is the frame's position in its own episode (frames ordered
+    by ``step``), so every episode spans all stages whatever its length.
 
     Examples:
         >>> progress_stage(np.zeros(5, int), np.arange(5), n_stages=2).tolist()
@@ -53,8 +70,8 @@ def sequential_anova(y, task, stage, episode) -> np.ndarray:
         task, stage, episode: [N] integer factor levels per row.
 
     Returns:
-        shares [C, 4] in the order of :data:`FACTORS` (task, progress, trajectory, residual); each row
-        sums to 1 (rows of a constant column are all 0).
+        shares [C, 4] in the order of :data:`FACTORS` (task, progress, trajectory, unexplained); each
+        row sums to 1 (rows of a constant column are all 0).
 
     Examples:
         >>> task = np.repeat([0, 1], 4); ep = np.repeat([0, 1, 2, 3], 2); stage = np.tile([0, 1], 4)
@@ -111,7 +128,10 @@ class ContentAttribution:
 def content_attribution(
     z, task, episode, step, *, n_components: int = 8, n_stages: int = 10, seed: int = 0
 ) -> ContentAttribution:
-    """How latent variation divides into task, progress stage and trajectory identity.
+    """How latent variation divides into task, progress stage, trajectory identity and the rest.
+
+    ``shares`` has the keys of :data:`FACTORS`; ``"unexplained"`` is what task, (task, stage)
+    cells and episodes leave (see the module docstring for how each factor is modelled).
 
     Args:
         z: latents [N, D]; task, episode, step: [N] (see :mod:`tclewm_rl.analysis.variance`).

@@ -56,9 +56,10 @@ def latent_ep(
     default EP is evaluated on all frames at once (or a seeded subsample of ``max_samples``), i.e.
     on the latent's population marginal. With ``batch_size = B`` the (shuffled) frames are cut into
     batches of B, EP is evaluated per batch as SIGReg does in training, and averaged; ``loss`` then
-    has the finite-sample floor ``ep_null_mean() / B`` (0.41e-2 for B = 256, which is the value the
-    paper's table reports for Raw LeWM, suggesting batch-wise evaluation there; the paper does
-    not state its N).
+    has the finite-sample floor ``ep_null_mean() / B`` (e.g. 0.41e-2 at B = 256, 0.82e-2 at
+    B = 128), so values are comparable only at equal B. Fix B in advance (the representation report
+    uses the checkpoint's training batch size, SIGReg's N in training), never by matching a
+    reference value.
 
     Args:
         z: latents [N, D] (any N >= 2, D >= 1).

@@ -8,22 +8,27 @@ Analysis Details" and "Additional Latent-Space Analysis") on the latents:
   representations ... into windows of four frames"; that literal reading (consecutive stored
   frames, stride 1) is the primary row, and the same statistic with the frames spaced like the
   training windows (stride = the checkpoint's frame skip k) is reported beside it;
-- content attribution: PCA top 8 + sequential ANOVA task -> progress stage (10) -> trajectory;
+- content attribution: PCA top 8 + sequential ANOVA task -> progress stage (10 bins of normalised
+  time within the episode, one mean per (task, stage) cell) -> trajectory -> unexplained (what
+  none of them explains; not the within-window residual r, see :mod:`tclewm_rl.analysis.anova`);
 - linear decodability of end-effector (``ee_pos``), gripper (``gripper_qpos``) and joints
   (``joint_pos``), for state, velocity and acceleration (differences between consecutive stored
   frames), per task with 20 % of the episodes held out, ridge lambda = 0.1;
 - EP loss of the full latent in units of 1e-2 (the paper's table), evaluated batch-wise with
-  B = 256 frames per batch (the paper does not state its N; B = 256 reproduces the Raw value's
-  finite-sample floor ``ep_null_mean() / 256`` = 0.41e-2), plus the population value;
+  N frames per batch, N fixed in advance: the checkpoint's training batch size (what SIGReg saw
+  in training; :data:`DEFAULT_EP_BATCH_SIZE` = 128, the paper's training batch, for a checkpoint
+  that does not record one; ``--ep-batch-size`` overrides both). The paper does not state its N,
+  and N sets the N(0, I) floor ``ep_null_mean() / N``, so N and that floor are reported beside
+  the value; plus the population value;
 - latent norm histograms (all checkpoints on one figure), per-task 3-D PCA coloured by progress,
   attention rollout at the grasp moment on both cameras (middle frame where the dataset has no
   ``("next", "grasped")`` flag, or the episode never grasps; the report says which).
 
 Outputs in ``out``: ``report.md`` (every figure, checkpoints side by side), ``report.json`` and the
-PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/1``)::
+PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/2``)::
 
     {
-      "format": "tclewm-rl/analysis-report/1",
+      "format": "tclewm-rl/analysis-report/2",
       "created": "2026-12-14T22:00:00Z",
       "labels": ["raw", "tc"],                   # column order; Delta = labels[1] - labels[0]
       "delta": {"a": "raw", "b": "tc"} | null,    # set when exactly two checkpoints
@@ -33,7 +38,8 @@ PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/1``)::
       "config": {...},                            # ReportConfig fields, resolved
       "checkpoints": {label: {"path": str, "method": str, "preset": str, "step": int,
                               "latent_dim": int, "frame_skip": int, "window": int,
-                              "image_size": int, "views": [str], "trained_on": str}},
+                              "image_size": int, "views": [str], "trained_on": str,
+                              "train_batch_size": int | null}},
       "metrics": [{"key": str, "section": str, "name": str}],   # table rows, in order
       "scalars": {label: {metric key: float}},   # every table number (NaN written as null)
       "deltas": {metric key: float | null},      # scalars[b] - scalars[a] (only with two)
@@ -41,12 +47,13 @@ PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/1``)::
           "variance_allocation": {"consecutive" | "training_stride":
               {"var_mean", "var_residual", "var_total", "residual_share", "v_c", "v_eps",
                "n_windows", "frame_skip", "window"}},
-          "content_attribution": {"shares": {task, progress, trajectory, residual},
+          "content_attribution": {"shares": {task, progress, trajectory, unexplained},
                                   "per_component": [[4 floats]], "explained_variance_ratio": [...]},
           "decodability": {"ee" | "gripper" | "joints": {"state" | "velocity" | "acceleration":
               {"pearson", "per_task": {"<task id>": float}, "per_dim": [...], "n_fit", "n_test"}}},
-          "ep": {"batch": {"loss_1e2", "null_loss_1e2", "statistic", "batch_size", "num_proj"},
-                 "population": {same fields}},
+          "ep": {"batch": {"loss_1e2", "null_loss_1e2", "statistic", "batch_size", "num_proj",
+                           "batch_size_source"},   # N and where it came from (see above)
+                 "population": {same fields but batch_size_source}},
           "latent_norms": {"dim_normalised" | "mean_normalised": {"mean", "std", "p05", "p50", "p95"}}}},
       "attention": [{"episode": int, "task": int, "frame": int, "moment": "grasp" | "middle",
                      "figure": str}],
@@ -56,10 +63,15 @@ PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/1``)::
     }
 
 Metric keys (``scalars``) are ``variance/{consecutive,training_stride}/{var_mean,var_residual,
-var_total,residual_share}``, ``attribution/{task,progress,trajectory,residual}``,
-``decodability/{ee,gripper,joints}/{state,velocity,acceleration}``, ``ep/loss_1e2``,
-``ep/null_loss_1e2``, ``ep/population_loss_1e2``, ``norms/dim_normalised_{mean,std}``,
-``norms/mean_normalised_std``.
+var_total,residual_share}``, ``attribution/{task,progress,trajectory,unexplained}``,
+``decodability/{ee,gripper,joints}/{state,velocity,acceleration}``, ``ep/batch_size``,
+``ep/loss_1e2``, ``ep/null_loss_1e2``, ``ep/population_loss_1e2``,
+``norms/dim_normalised_{mean,std}``, ``norms/mean_normalised_std``.
+
+Changes from format ``/1`` (2026-12-15): the content-attribution share that task, progress and
+trajectory leave is ``unexplained`` (was ``residual``, easily confused with r = z − z̄); the EP
+batch size N defaults to the checkpoint's training batch size (was a fixed 256) and is recorded as
+``ep/batch_size``, ``details.ep.batch.batch_size_source`` and ``checkpoints.train_batch_size``.
 """
 
 from __future__ import annotations
@@ -92,6 +104,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "REPORT_FORMAT",
+    "DEFAULT_EP_BATCH_SIZE",
     "DECODE_TARGETS",
     "ReportConfig",
     "EncoderCheckpoint",
@@ -104,9 +117,12 @@ __all__ = [
     "analyze_checkpoints",
 ]
 
-REPORT_FORMAT = "tclewm-rl/analysis-report/1"
+REPORT_FORMAT = "tclewm-rl/analysis-report/2"
 REPORT_MD = "report.md"
 REPORT_JSON = "report.json"
+# N of the batch-wise EP for a checkpoint that records no training batch size: the paper's / LeWM's
+# world-model training batch (fixed in advance, like the training batch size it stands in for).
+DEFAULT_EP_BATCH_SIZE = 128
 # Decoding targets of the paper's Fig. 3(c): name -> proprio key.
 DECODE_TARGETS: dict[str, tuple[str, str]] = {
     "ee": keys.EE_POS,
@@ -127,8 +143,8 @@ class ReportConfig:
     Defaults are the paper's protocol; ``max_frames`` and ``attention_episodes`` only bound the work.
 
     Examples:
-        >>> ReportConfig().ep_batch_size, ReportConfig().ridge_alpha
-        (256, 0.1)
+        >>> ReportConfig().ep_batch_size is None, ReportConfig().ridge_alpha  # None: training batch
+        (True, 0.1)
         >>> ReportConfig(window=1)
         Traceback (most recent call last):
         ...
@@ -150,7 +166,11 @@ class ReportConfig:
     targets: tuple[str, ...] = _f(("ee", "gripper", "joints"), "decoded quantities: ee, gripper, joints")
     test_fraction: float = _f(0.2, "share of each task's episodes held out for decodability")
     ridge_alpha: float = _f(0.1, "ridge coefficient lambda of the decodability probe")
-    ep_batch_size: int = _f(256, "frames per batch of the EP loss (paper table: 256)")
+    ep_batch_size: int | None = _f(
+        None,
+        "N, frames per batch of the EP loss (default: each checkpoint's training batch size, "
+        f"{DEFAULT_EP_BATCH_SIZE} if it records none)",
+    )
     ep_num_proj: int = _f(1024, "random directions of the EP loss")
     ep_max_samples: int = _f(16384, "frames subsampled for the population EP")
     pca_max_tasks: int = _f(10, "tasks shown in the per-task PCA figure")
@@ -170,7 +190,7 @@ class ReportConfig:
             raise ValueError(f"window={self.window} must be >= 2 (W = 1 makes the residual identically zero)")
         if self.frame_skip is not None and self.frame_skip < 1:
             raise ValueError(f"frame_skip={self.frame_skip} must be >= 1 (or None: the checkpoint's)")
-        if self.ep_batch_size < 2 or self.ep_max_samples < 2:
+        if (self.ep_batch_size is not None and self.ep_batch_size < 2) or self.ep_max_samples < 2:
             raise ValueError(
                 f"ep_batch_size={self.ep_batch_size} and ep_max_samples={self.ep_max_samples} must be >= 2"
             )
@@ -222,6 +242,7 @@ class EncoderCheckpoint:
     image_size: int
     views: tuple[str, ...]
     trained_on: str = ""
+    train_batch_size: int | None = None  # windows per training step (global), None if unrecorded
 
     def info(self) -> dict:
         d = {
@@ -254,6 +275,7 @@ def load_encoder(path, *, label: str | None = None, device="cpu") -> EncoderChec
         image_size=int(mc["image_size"]),
         views=tuple(mc["views"]),
         trained_on=str(meta.get("dataset", {}).get("path", "")),
+        train_batch_size=int(tc["batch_size"]) if tc.get("batch_size") else None,
     )
 
 
@@ -411,14 +433,32 @@ def _va_dict(va, window: int, frame_skip: int) -> dict:
     }
 
 
-def _ep_dict(res) -> dict:
+def _ep_dict(res, **extra) -> dict:
     return {
         "loss_1e2": 100.0 * res.loss,
         "null_loss_1e2": 100.0 * res.null_loss,
         "statistic": res.statistic,
         "batch_size": res.n_samples,
         "num_proj": res.num_proj,
+        **extra,
     }
+
+
+def ep_batch_size(cfg: ReportConfig, ckpt: EncoderCheckpoint | None = None) -> tuple[int, str]:
+    """N of the batch-wise EP and where it comes from: ``--ep-batch-size``, else the checkpoint's
+    training batch size, else :data:`DEFAULT_EP_BATCH_SIZE`. Never chosen to match a reference.
+
+    Examples:
+        >>> ep_batch_size(ReportConfig())
+        (128, 'default')
+        >>> ep_batch_size(ReportConfig(ep_batch_size=64))
+        (64, 'ep_batch_size option')
+    """
+    if cfg.ep_batch_size is not None:
+        return cfg.ep_batch_size, "ep_batch_size option"
+    if ckpt is not None and ckpt.train_batch_size:
+        return ckpt.train_batch_size, "checkpoint training batch size"
+    return DEFAULT_EP_BATCH_SIZE, "default"
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -441,6 +481,7 @@ def analyze_latents(
     cfg: ReportConfig,
     *,
     frame_skip: int = 4,
+    ep_n: tuple[int, str] | None = None,
 ) -> tuple[dict, list[str]]:
     """Every numeric study of the report on one latent set.
 
@@ -449,6 +490,8 @@ def analyze_latents(
         targets: name -> [N, K] robot quantities to decode (e.g. ``{"ee": ee_pos}``).
         cfg: the protocol.
         frame_skip: stride of the ``training_stride`` variance-allocation windows.
+        ep_n: ``(N, source)`` of the batch-wise EP (default: :func:`ep_batch_size` of ``cfg``
+            without a checkpoint).
 
     Returns:
         ``(details, notes)``: the ``details[label]`` entry of ``report.json`` and notes on fallbacks.
@@ -486,12 +529,12 @@ def analyze_latents(
                 "n_fit": r.n_fit,
                 "n_test": r.n_test,
             }
-    bs = cfg.ep_batch_size
+    bs, source = ep_n or ep_batch_size(cfg)
     if n < bs:
         notes.append(
-            f"EP: only {n} frames < ep_batch_size={bs}; evaluated on one batch of {n} (floor differs)"
+            f"EP: only {n} frames < N = {bs} ({source}); evaluated on one batch of {n} (floor differs)"
         )
-        bs = n
+        bs, source = n, f"all {n} frames (fewer than N = {bs}, {source})"
     ep_b = latent_ep(z, num_proj=cfg.ep_num_proj, batch_size=bs, seed=cfg.seed)
     ep_p = latent_ep(z, num_proj=cfg.ep_num_proj, max_samples=cfg.ep_max_samples, seed=cfg.seed)
     dim_norm, mean_norm = latent_norms(z)
@@ -503,7 +546,7 @@ def analyze_latents(
             "explained_variance_ratio": ca.explained_variance_ratio.tolist(),
         },
         "decodability": dec,
-        "ep": {"batch": _ep_dict(ep_b), "population": _ep_dict(ep_p)},
+        "ep": {"batch": _ep_dict(ep_b, batch_size_source=source), "population": _ep_dict(ep_p)},
         "latent_norms": {"dim_normalised": _summary(dim_norm), "mean_normalised": _summary(mean_norm)},
     }
     return details, notes
@@ -592,6 +635,7 @@ def _metric_rows(targets: Sequence[str]) -> list[dict]:
                 }
             )
     rows += [
+        {"key": "ep/batch_size", "section": "ep", "name": "N, frames per EP batch"},
         {"key": "ep/loss_1e2", "section": "ep", "name": "EP loss of z (x1e-2), batch-wise"},
         {"key": "ep/null_loss_1e2", "section": "ep", "name": "N(0, I) floor at that batch size (x1e-2)"},
         {"key": "ep/population_loss_1e2", "section": "ep", "name": "EP loss of z (x1e-2), population"},
@@ -613,6 +657,7 @@ def _scalars(details: dict) -> dict[str, float]:
         for o, d in by_order.items():
             out[f"decodability/{t}/{o}"] = d["pearson"]
     ep = details["ep"]
+    out["ep/batch_size"] = ep["batch"]["batch_size"]
     out["ep/loss_1e2"] = ep["batch"]["loss_1e2"]
     out["ep/null_loss_1e2"] = ep["batch"]["null_loss_1e2"]
     out["ep/population_loss_1e2"] = ep["population"]["loss_1e2"]
@@ -712,7 +757,10 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
     md += ["", "## Content attribution", ""]
     md += [
         f"PCA top {cfg['n_components']} of z; sequential (type-I) ANOVA per component in the order task → "
-        f"progress stage ({cfg['n_stages']} bins) → trajectory; shares weighted by explained-variance ratio.",
+        f"progress → trajectory → unexplained; shares weighted by explained-variance ratio. *progress*: one "
+        f"mean per (task, stage) cell, the stage being the frame's normalised time in its episode in "
+        f"{cfg['n_stages']} equal bins; *trajectory*: one offset per episode on top; *unexplained*: what "
+        "task, progress and trajectory leave (not the within-window residual r of the variance allocation).",
         "",
         *section("attribution"),
     ]
@@ -728,11 +776,18 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
     md += ["", "## EP loss of the full latent", ""]
     md += [
         f"Epps–Pulley loss of z along {cfg['ep_num_proj']} random unit directions, in units of 1e-2 as "
-        "in the paper's table (its averages over suites: Raw LeWM 0.41, TC-LeWM 2.24). The table value is "
-        f"evaluated batch-wise with **N = {cfg['ep_batch_size']} frames per batch** and averaged over "
-        "batches: the paper does not state N, and N = 256 reproduces its Raw LeWM value, the N(0, I) "
-        f"floor 0.41e-2 at N = 256. The population row evaluates up to {cfg['ep_max_samples']} frames "
-        "at once.",
+        "in the paper's table. The table value is evaluated batch-wise, **N = "
+        + ", ".join(f"{int(scalars[lab]['ep/batch_size'])} ({lab})" for lab in labels)
+        + " frames per batch**, averaged over batches; N is fixed in advance: "
+        + (
+            "the --ep-batch-size option"
+            if cfg["ep_batch_size"] is not None
+            else "each checkpoint's training "
+            f"batch size (SIGReg's N in training; {DEFAULT_EP_BATCH_SIZE} where a checkpoint records none)"
+        )
+        + ". The paper does not state its N, and EP / N has the N(0, I) floor ep_null_mean() / N (next "
+        "row), so compare values at equal N only. "
+        f"The population row evaluates up to {cfg['ep_max_samples']} frames at once.",
         "",
         *section("ep"),
     ]
@@ -904,9 +959,17 @@ def analyze_checkpoints(
     details, scalars = {}, {}
     for c in ckpts:
         k = cfg.frame_skip or c.frame_skip
-        d, n = analyze_latents(latents[c.label], task, episode, step, targets, cfg, frame_skip=k)
+        d, n = analyze_latents(
+            latents[c.label], task, episode, step, targets, cfg, frame_skip=k, ep_n=ep_batch_size(cfg, c)
+        )
         details[c.label], scalars[c.label] = d, _scalars(d)
         notes += [f"{c.label}: {x}" for x in n]
+    ns = {lab: int(s["ep/batch_size"]) for lab, s in scalars.items()}
+    if len(set(ns.values())) > 1:
+        notes.append(
+            f"EP batch sizes differ between checkpoints ({ns}, their training batch sizes): the EP values "
+            "have different N(0, I) floors; pass --ep-batch-size to compare at one N"
+        )
     t_ana = time.perf_counter()
     label_list = [c.label for c in ckpts]
     deltas = None

@@ -81,7 +81,8 @@ REPRESENTATION_KEYS: tuple[str, ...] = (
     "attribution/task",
     "attribution/progress",
     "attribution/trajectory",
-    "attribution/residual",
+    "attribution/unexplained",
+    "ep/batch_size",  # N of the EP below (the training batch size)
     "ep/loss_1e2",
     *(
         f"decodability/{t}/{o}"

@@ -23,6 +23,7 @@ from tclewm_rl.analysis.report import (
 )
 from tclewm_rl.analysis.variance import variance_allocation
 from tclewm_rl.data import DemoDataset
+from tclewm_rl.losses.sigreg import ep_null_mean
 from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,7 +104,7 @@ def test_cli_end_to_end_report(setup, tmp_path):
                "--ep-num-proj", "64", "--attention-episodes", "2", "--threads", "1")  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     rep = json.loads((out / "report.json").read_text())
-    assert rep["format"] == "tclewm-rl/analysis-report/1"
+    assert rep["format"] == "tclewm-rl/analysis-report/2"
     assert rep["labels"] == ["raw", "tc"] and rep["delta"] == {"a": "raw", "b": "tc"}
     assert rep["checkpoints"]["tc"]["method"] == "tc" and rep["checkpoints"]["raw"]["step"] == 2
     assert rep["data"]["frames"] == 12 * LEN and not rep["data"]["subsampled"]
@@ -123,8 +124,15 @@ def test_cli_end_to_end_report(setup, tmp_path):
         )
         shares = rep["details"][lab]["content_attribution"]["shares"]
         assert sum(shares.values()) == pytest.approx(1.0, abs=1e-6)
+        # the ANOVA's remainder is "unexplained" (was "residual", confusable with r = z - z_bar)
+        assert list(shares) == ["task", "progress", "trajectory", "unexplained"]
+        assert isinstance(s["attribution/unexplained"], float) and "attribution/residual" not in s
+        # EP at N = the checkpoint's training batch size (4 here), recorded with its source
+        assert rep["checkpoints"][lab]["train_batch_size"] == 4
         ep = rep["details"][lab]["ep"]["batch"]
-        assert ep["batch_size"] == 256 and ep["null_loss_1e2"] == pytest.approx(0.41, abs=0.01)
+        assert ep["batch_size"] == 4 == s["ep/batch_size"]
+        assert ep["batch_size_source"] == "checkpoint training batch size"
+        assert ep["null_loss_1e2"] == pytest.approx(100 * ep_null_mean() / 4)
         # Brightness is drawn in the images: even a 2-step encoder decodes the gripper state.
         assert s["decodability/gripper/state"] > 0.9, s
     d = rep["deltas"]["ep/loss_1e2"]
@@ -135,7 +143,9 @@ def test_cli_end_to_end_report(setup, tmp_path):
     md = (out / "report.md").read_text()
     for title in ("## Variance allocation", "## Content attribution", "## Linear decodability",
                   "## EP loss of the full latent", "## Latent norms", "## Per-task 3-D PCA",
-                  "## Attention rollout", "N = 256", "Δ (tc − raw)"):  # fmt: skip
+                  "## Attention rollout", "N = 4 (raw), 4 (tc) frames per batch",
+                  "each checkpoint's training batch size", "| unexplained share |",
+                  "Δ (tc − raw)"):  # fmt: skip
         assert title in md, title
     f = rep["figures"]
     figs = [f["summary"], f["norm_histograms"], *f["task_pca"].values(), *f["attention"]]
@@ -153,6 +163,8 @@ def test_library_subsample_labels_and_missing_grasp(setup, tmp_path):
         ep_batch_size=64, attention_episodes=1, progress=False,
     )  # fmt: skip
     assert rep["labels"] == ["Raw LeWM"] and rep["deltas"] is None and rep["delta"] is None
+    ep = rep["details"]["Raw LeWM"]["ep"]["batch"]
+    assert (ep["batch_size"], ep["batch_size_source"]) == (64, "ep_batch_size option")
     assert rep["data"]["subsampled"] and rep["data"]["frames"] <= 5 * LEN and rep["data"]["episodes"] == 5
     assert rep["attention"][0]["moment"] == "middle" and rep["attention"][0]["frame"] == LEN // 2
     assert any("middle frame" in n for n in rep["notes"])

@@ -94,7 +94,23 @@ def test_content_attribution_keeps_eight_components():
     task, episode, step = design(n_tasks=3, eps_per_task=4, length=20)
     res = content_attribution(rng.normal(size=(len(step), 20)), task, episode, step)
     assert res.per_component.shape == (8, 4) and len(res.explained_variance_ratio) == 8
-    assert res.shares["residual"] > 0.5  # pure noise is mostly unexplained
+    assert res.shares["unexplained"] > 0.5  # pure noise is mostly unexplained
+
+
+def test_the_remainder_is_called_unexplained_and_is_not_the_window_residual():
+    # The share that task, progress and trajectory leave is "unexplained" (it was "residual").
+    assert FACTORS == ("task", "progress", "trajectory", "unexplained")
+    task, episode, step = design(n_tasks=2, eps_per_task=6, length=40)
+    # A latent constant within each window of W = 4 frames, with an episode-specific random value
+    # per window: its within-window residual r = z - mean_W z is exactly 0, while no task, (task,
+    # stage) cell or episode offset explains it, so nearly all of it is "unexplained".
+    rng = np.random.default_rng(4)
+    z = np.repeat(rng.normal(size=(len(step) // 4, 2)), 4, axis=0)  # [N, 2]
+    res = content_attribution(z, task, episode, step)
+    assert list(res.shares) == list(FACTORS) and "residual" not in res.shares
+    r = z.reshape(-1, 4, 2) - z.reshape(-1, 4, 2).mean(axis=1, keepdims=True)  # 40-frame episodes
+    assert np.abs(r).max() == 0.0
+    assert res.shares["unexplained"] > 0.6
 
 
 def test_rejects_misaligned_inputs():

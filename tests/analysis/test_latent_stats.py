@@ -52,7 +52,7 @@ def test_norms_of_isotropic_gaussian_concentrate_near_one():
 
 
 def test_batchwise_ep_has_the_per_batch_floor():
-    # Batches of 256 N(0, I) frames: loss ~ ep_null_mean() / 256 = 0.41e-2 (the paper's Raw LeWM value).
+    # Batches of 256 N(0, I) frames: loss ~ ep_null_mean() / 256 = 0.41e-2.
     g = torch.Generator().manual_seed(1)
     res = latent_ep(torch.randn(256 * 16, 8, generator=g), num_proj=64, batch_size=256)
     assert res.n_samples == 256 and res.null_loss == pytest.approx(ep_null_mean() / 256)
