@@ -36,7 +36,8 @@ class GlobalBatchNorm1d(nn.BatchNorm1d):
     or ``[N, C, L]``; every rank must call it in the same order (it runs two collectives).
 
     Args:
-        as ``nn.BatchNorm1d``; ``process_group``: the ranks whose batches are pooled (default: all).
+        num_features, eps, momentum, affine, track_running_stats: as for ``nn.BatchNorm1d``.
+        process_group: the ranks whose batches are pooled (default: all).
 
     Examples:
         >>> bn, ref = GlobalBatchNorm1d(4), nn.BatchNorm1d(4)
