@@ -3,12 +3,15 @@
 For every task, one collector (``Collector`` for one env in this process, ``MultiSyncCollector``
 for ``workers`` env processes, TorchRL's ``RayCollector`` for ``backend="ray"``) runs the policy
 from the task's fixed evaluation init states: ``rollouts_per_task`` init states × ``eval_seeds``
-repetitions (each repetition draws fresh policy noise), ``terminate_on_success`` as in LIBERO.
+repetitions, ``terminate_on_success`` as in LIBERO. Every rollout draws its policy noise from its own
+stream, derived from (seed, task, eval seed, init state) (:class:`RolloutSeeder`), so results are
+reproducible and do not depend on the number of workers.
 Each env is a ``TransformedEnv`` with TorchRL's ``InitTracker`` (the chunk executor re-plans on
 resets) and :class:`EvalInitStates` (which fixed init state each episode starts from).
 
 Outputs (``out/``): ``results.json`` (config, per-rollout records, per-task and overall success
-as mean ± std over the eval seeds, stage-wise grasp / placement-given-grasp rates, throughput),
+as mean ± std over the eval seeds, stage-wise grasp / placement-given-grasp rates over the tasks
+that have a lift stage, throughput),
 ``results.md`` (the same as a table) and a few ``videos/*.mp4`` (both cameras side by side, the
 success flag drawn on every frame).
 
@@ -27,7 +30,7 @@ import math
 import os
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -35,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
@@ -48,10 +52,13 @@ __all__ = [
     "EVAL_SLOT",
     "EvalConfig",
     "EvalInitStates",
+    "RolloutSeeder",
     "check_policy_fits",
+    "derive_seed",
     "evaluate",
     "make_bc_actor",
     "make_eval_env",
+    "make_eval_expert",
     "results_markdown",
     "summarize_rollouts",
     "write_video",
@@ -77,7 +84,7 @@ class EvalConfig:
     suite: str = _f("", "suite to evaluate on (must be the policy's training suite)")
     tasks: list[str] | None = _f(None, "task names (default: every task the policy was trained on)")
     rollouts_per_task: int = _f(50, "fixed evaluation init states per task (at most 50)")
-    eval_seeds: int = _f(3, "repetitions with fresh policy noise; mean ± std over them")
+    eval_seeds: int = _f(3, "repetitions with their own policy-noise streams; mean ± std over them")
     workers: int = _f(1, "env workers per task")
     backend: Literal["auto", "direct", "process", "ray"] = _f(
         "auto", "direct (Collector, 1 env), process (MultiSyncCollector), ray (RayCollector); auto picks"
@@ -87,7 +94,7 @@ class EvalConfig:
     video_scale: int = _f(3, "upscaling of the video frames")
     image_size: int = _f(0, "camera size (0: the policy's training size; 64 for the expert)")
     max_steps: int = _f(0, "episode horizon (0: the task's own)")
-    seed: int = _f(0, "seed of the policy noise and the env workers")
+    seed: int = _f(0, "base seed: each rollout's policy noise and each env worker derive their own from it")
     encoder_checkpoint: str = _f("", "world-model checkpoint to use instead of the path stored in the policy")
     device: str = _f("cpu", "device of the policy")
     out: str = _f("runs/eval", "output directory: results.json, results.md, videos/")
@@ -214,24 +221,140 @@ def make_eval_env(
     return TransformedEnv(env, Compose(InitTracker(), EvalInitStates(slots, num_states)))
 
 
+# Stream ids of derive_seed: the env workers' layout samplers and the rollouts' policy noise never share
+# a seed, whatever the other parts.
+ENV_STREAM, NOISE_STREAM = 0, 1
+
+
+def derive_seed(base: int, stream: int, *parts: int) -> int:
+    """A 31-bit seed from ``(base, stream, *parts)`` through ``numpy.random.SeedSequence``:
+    deterministic across processes and machines, and distinct (up to hash collisions) for
+    distinct inputs, so nearby bases or indices never give overlapping streams.
+
+    Evaluation uses ``derive_seed(seed, ENV_STREAM, task_index, worker)`` for the env of each worker
+    and ``derive_seed(seed, NOISE_STREAM, task_index, eval_seed, init_state)`` for each rollout's
+    policy noise (:class:`RolloutSeeder`).
+
+    Examples:
+        >>> derive_seed(0, NOISE_STREAM, 3, 0, 1) == derive_seed(0, NOISE_STREAM, 3, 0, 1)
+        True
+        >>> len({derive_seed(0, NOISE_STREAM, 3, s, 1) for s in range(3)})
+        3
+    """
+    if any(int(p) < 0 for p in (base, stream, *parts)):
+        raise ValueError(f"seed parts must be >= 0, got base={base}, stream={stream}, parts={parts}")
+    state = np.random.SeedSequence([int(base), int(stream), *map(int, parts)]).generate_state(1)
+    return int(state[0] >> 1)
+
+
+class RolloutSeeder(TensorDictModuleBase):
+    """Gives every evaluation rollout its own policy-noise stream: on the first step of an episode
+    (TorchRL ``InitTracker``'s ``is_init``) it calls ``reseed(seed)`` with
+    ``derive_seed(base_seed, NOISE_STREAM, task_index, eval_seed, init_state)`` of the episode's
+    :data:`EVAL_SLOT`, then runs ``actor``.
+
+    A rollout's noise therefore depends only on (base seed, task, eval seed, init state): not on the
+    worker that runs it, the number of workers or the order of the episodes, so a rerun with the same
+    seeds repeats every rollout, and two eval seeds (or two workers) never repeat each other's noise.
+
+    Args:
+        actor: the per-step policy (reads the env's observation, writes ``keys.ACTION``).
+        reseed: ``reseed(seed: int)`` resets the actor's noise generator(s).
+        base_seed, task_index: the evaluation's seed and the task's index in its suite.
+        rollouts_per_task: R (slot ``s·R + j`` is init state j of eval seed s).
+    """
+
+    def __init__(self, actor, reseed: Callable[[int], None], *, base_seed: int, task_index: int,
+                 rollouts_per_task: int):  # fmt: skip
+        super().__init__()
+        self.actor = actor
+        self.reseed = reseed
+        self.base_seed, self.task_index, self.rollouts = (
+            int(base_seed),
+            int(task_index),
+            int(rollouts_per_task),
+        )
+        self.in_keys = [*getattr(actor, "in_keys", []), EVAL_SLOT, keys.IS_INIT]
+        self.out_keys = list(getattr(actor, "out_keys", [keys.ACTION]))
+        self.seeds: list[int] = []  # the seeds used so far (diagnostics)
+
+    def rollout_seed(self, slot: int) -> int:
+        return derive_seed(self.base_seed, NOISE_STREAM, self.task_index, slot // self.rollouts,
+                           slot % self.rollouts)  # fmt: skip
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        init = tensordict.get(keys.IS_INIT, None)
+        if init is None or EVAL_SLOT not in tensordict.keys():
+            raise KeyError(
+                f"RolloutSeeder needs {keys.IS_INIT!r} and {EVAL_SLOT!r} in the input; build the env with "
+                "make_eval_env (InitTracker + EvalInitStates)"
+            )
+        if bool(init.any()):
+            if tensordict.batch_size.numel() != 1:
+                raise ValueError(
+                    "RolloutSeeder drives one env (one noise stream), got batch "
+                    f"{tuple(tensordict.batch_size)}; give every env its own actor (one per collector worker)"
+                )
+            seed = self.rollout_seed(int(tensordict.get(EVAL_SLOT).reshape(-1)[0]))
+            self.reseed(seed)
+            self.seeds.append(seed)
+        return self.actor(tensordict)
+
+
+def _reseed_flow_policies(module: torch.nn.Module, device: str) -> Callable[[int], None]:
+    """Give every :class:`~tclewm_rl.modules.policy.FlowMatchingPolicy` in ``module`` one own noise
+    generator (instead of torch's global stream); returns ``reseed(seed)``."""
+    from tclewm_rl.modules.policy import FlowMatchingPolicy
+
+    gen = torch.Generator(device=device)
+    flows = [m for m in module.modules() if isinstance(m, FlowMatchingPolicy)]
+    if not flows:
+        raise TypeError(f"{type(module).__name__} holds no FlowMatchingPolicy whose noise could be seeded")
+    for m in flows:
+        m.generator = gen
+    return lambda seed: gen.manual_seed(seed)
+
+
 def make_bc_actor(
     checkpoint: str,
     *,
     execution_horizon: int = 0,
     seed: int = 0,
+    task_index: int = 0,
+    rollouts_per_task: int = 1,
     encoder_checkpoint: str = "",
     device: str = "cpu",
 ):
     """A BC checkpoint as a per-step actor: :func:`~tclewm_rl.trainers.bc.load_bc_policy` inside
     :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` (executes ``execution_horizon`` actions
-    of each chunk; 0 = all H)."""
+    of each chunk; 0 = all H), inside :class:`RolloutSeeder` (per-rollout noise from ``seed``)."""
     from tclewm_rl.modules.policy import ActionChunkExecutor
     from tclewm_rl.trainers.bc import load_bc_policy
 
-    torch.manual_seed(seed)  # the policy's noise stream in this worker
     policy, _ = load_bc_policy(checkpoint, device=device, encoder_checkpoint=encoder_checkpoint or None)
-    return ActionChunkExecutor(
+    reseed = _reseed_flow_policies(policy, device)
+    actor = ActionChunkExecutor(
         policy, execution_horizon=execution_horizon or None, horizon=int(policy.horizon)
+    )
+    return RolloutSeeder(
+        actor, reseed, base_seed=seed, task_index=task_index, rollouts_per_task=rollouts_per_task
+    )
+
+
+def make_eval_expert(
+    suite: str, task: str, *, seed: int = 0, task_index: int = 0, rollouts_per_task: int = 1
+):
+    """The task's scripted expert inside :class:`RolloutSeeder`: each rollout draws its plan
+    (demonstrator style, offsets, noise) from its own generator."""
+    from tclewm_rl.collectors.demos import make_expert_policy
+
+    expert = make_expert_policy(suite, task, seed)
+
+    def reseed(s: int) -> None:
+        expert.module.rng = np.random.default_rng(s)
+
+    return RolloutSeeder(
+        expert, reseed, base_seed=seed, task_index=task_index, rollouts_per_task=rollouts_per_task
     )
 
 
@@ -304,21 +427,47 @@ def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
     return float(statistics.fmean(xs)), float(statistics.pstdev(xs)) if len(xs) > 1 else 0.0
 
 
+def _stage_rates(rs: Sequence[dict]) -> dict[str, Any]:
+    """Grasp rate and placement given grasp over the rollouts ``rs`` of tasks with a lift stage
+    (``grasped`` not ``None``): ``None`` when there are none, ``nan`` placement when none grasped."""
+    staged = [r for r in rs if r["grasped"] is not None]
+    grasped = [r for r in staged if r["grasped"]]
+    return {
+        "grasp_rate": len(grasped) / len(staged) if staged else None,
+        "place_given_grasp": (sum(bool(r["success"]) for r in grasped) / len(grasped))
+        if grasped
+        else (math.nan if staged else None),
+        "grasp_rollouts": len(staged),  # what grasp_rate is over
+        "grasped_rollouts": len(grasped),  # what place_given_grasp is over
+    }
+
+
 def summarize_rollouts(records: Sequence[dict], tasks: Sequence[str], eval_seeds: int) -> dict[str, Any]:
     """Per-task and overall statistics from per-rollout records
     (``{"task", "seed", "success", "grasped", "steps"}``).
 
     Success is the mean over each eval seed's rollouts, then mean ± std (population) over the
-    seeds; ``grasp_rate`` is the fraction of rollouts that lifted a target object,
-    ``place_given_grasp`` the success rate among those (``nan`` when none grasped).
+    seeds. The stage-wise rates (paper) are over the tasks that have a lift stage only: a record of
+    a task without one (pressing, pushing, drawers) has ``grasped=None`` and is left out of them.
+    ``grasp_rate`` is the fraction of those rollouts that lifted a grasp target (over
+    ``grasp_rollouts`` rollouts; overall also ``grasp_tasks`` tasks), ``place_given_grasp`` the
+    success rate among the ``grasped_rollouts`` that did (``nan`` when none grasped); both are
+    ``None`` (n/a) for a task, or a whole selection, without a lift stage.
 
     Examples:
         >>> recs = [{"task": "a", "seed": s, "success": ok, "grasped": g, "steps": 10}
         ...         for s, ok, g in [(0, True, True), (0, False, True), (1, False, False), (1, False, False)]]
-        >>> out = summarize_rollouts(recs, ["a"], 2)
+        >>> recs += [{"task": "press", "seed": s, "success": True, "grasped": None, "steps": 5}
+        ...          for s in (0, 1)]  # a task without a lift stage
+        >>> out = summarize_rollouts(recs, ["a", "press"], 2)
         >>> a = out["tasks"]["a"]
         >>> a["success_mean"], a["success_std"], a["place_given_grasp"]
         (0.25, 0.25, 0.5)
+        >>> out["tasks"]["press"]["grasp_rate"] is None
+        True
+        >>> o = out["overall"]
+        >>> o["grasp_rate"], o["grasp_tasks"], o["grasp_rollouts"], o["success_mean"]
+        (0.5, 1, 4, 0.625)
     """
     per_task = {}
     for t in tasks:
@@ -326,17 +475,13 @@ def summarize_rollouts(records: Sequence[dict], tasks: Sequence[str], eval_seeds
         by_seed = [[r for r in rs if r["seed"] == s] for s in range(eval_seeds)]
         seed_rates = [statistics.fmean(r["success"] for r in b) for b in by_seed if b]
         m, s = _mean_std(seed_rates)
-        grasped = [r for r in rs if r["grasped"]]
         per_task[t] = {
             "rollouts": len(rs),
             "successes": sum(bool(r["success"]) for r in rs),
             "success_mean": m,
             "success_std": s,
             "success_per_seed": seed_rates,
-            "grasp_rate": len(grasped) / len(rs) if rs else math.nan,
-            "place_given_grasp": (sum(bool(r["success"]) for r in grasped) / len(grasped))
-            if grasped
-            else math.nan,
+            **_stage_rates(rs),
             "mean_steps": statistics.fmean(r["steps"] for r in rs) if rs else math.nan,
         }
     # overall: per seed the mean over tasks, then mean ± std over seeds
@@ -346,23 +491,22 @@ def summarize_rollouts(records: Sequence[dict], tasks: Sequence[str], eval_seeds
         if vals:
             seed_means.append(statistics.fmean(vals))
     m, s = _mean_std(seed_means)
-    grasped_all = [r for r in records if r["grasped"]]
     overall = {
         "rollouts": len(records),
         "successes": sum(bool(r["success"]) for r in records),
         "success_mean": m,
         "success_std": s,
         "success_per_seed": seed_means,
-        "grasp_rate": len(grasped_all) / len(records) if records else math.nan,
-        "place_given_grasp": (sum(bool(r["success"]) for r in grasped_all) / len(grasped_all))
-        if grasped_all
-        else math.nan,
+        **_stage_rates(records),
+        "grasp_tasks": sum(per_task[t]["grasp_rollouts"] > 0 for t in tasks),
     }
     return {"tasks": per_task, "overall": overall}
 
 
-def _fmt(x: float, pct: bool = True) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
+def _fmt(x: float | None, pct: bool = True) -> str:
+    if x is None:
+        return "n/a"  # not applicable: no lift stage
+    if isinstance(x, float) and math.isnan(x):
         return "–"
     return f"{100 * x:.1f}" if pct else f"{x:.1f}"
 
@@ -386,6 +530,12 @@ def results_markdown(summary: dict, title: str) -> str:
         f"| **all** | **{_fmt(o['success_mean'])} ± {_fmt(o['success_std'])}** | {_fmt(o['grasp_rate'])} | "
         f"{_fmt(o['place_given_grasp'])} | {o['rollouts']} | |"
     )
+    lines += [
+        "",
+        f"Stage-wise rates are over the tasks with a lift stage only: {o['grasp_tasks']} of "
+        f"{len(summary['tasks'])} tasks, {o['grasp_rollouts']} rollouts (placement given grasp over the "
+        f"{o['grasped_rollouts']} that grasped); n/a = no lift stage.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -435,12 +585,14 @@ def write_video(
 # ----------------------------------------------------------------------------------------------
 # The evaluation
 # ----------------------------------------------------------------------------------------------
-def _episode_record(ep: TensorDictBase, task: str, rollouts: int) -> dict:
+def _episode_record(ep: TensorDictBase, task: str, rollouts: int, lift_stage: bool = True) -> dict:
     slot = int(ep.get(EVAL_SLOT).reshape(-1)[0])
     n = ep.shape[0]
     success = ep.get((keys.NEXT, keys.SUCCESS)).reshape(n, -1).any(-1)
     grasped = ep.get((keys.NEXT, keys.GRASPED), None)
     grasped = bool(grasped.reshape(n, -1).any()) if grasped is not None else bool(success.any())
+    if not lift_stage:
+        grasped = None  # the task lifts nothing: no grasp stage to count (summarize_rollouts)
     return {
         "task": task,
         "seed": slot // rollouts,
@@ -469,9 +621,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     "throughput"}``)."""
     from tqdm.auto import tqdm
 
-    from tclewm_rl.collectors.demos import make_collector, make_expert_policy, split_rollout
+    from tclewm_rl.collectors.demos import make_collector, split_rollout
     from tclewm_rl.envs import list_tasks
     from tclewm_rl.envs.init_states import N_INIT_STATES
+    from tclewm_rl.envs.registry import get_task
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -537,19 +690,27 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                 _check_env_fits(probe, cfg.suite, task, None if expert else meta["env"].get("num_tasks"))
             finally:
                 probe.close()
+            lift_stage = get_task(cfg.suite, task).has_lift_stage
             slots = list(range(R * S))
+            tid = suite_tasks.index(task)
+            # Each worker's env and each rollout's policy noise get their own stream (derive_seed); the
+            # noise is re-seeded per rollout from (seed, task, eval seed, init state), so results do not
+            # depend on the number of workers. The env's own generator only samples random layouts,
+            # which the fixed init states replace.
             env_fns = [
                 functools.partial(
                     make_eval_env, cfg.suite, task, slots=slots[w::W], num_states=R, image_size=image_size,
-                    cameras=cameras, max_steps=cfg.max_steps or None, seed=cfg.seed * 1000 + w,
+                    cameras=cameras, max_steps=cfg.max_steps or None,
+                    seed=derive_seed(cfg.seed, ENV_STREAM, tid, w),
                 )
                 for w in range(W)
             ]  # fmt: skip
+            seeding = dict(seed=cfg.seed, task_index=tid, rollouts_per_task=R)
             if expert:
-                factory = functools.partial(make_expert_policy, cfg.suite, task, cfg.seed)
+                factory = functools.partial(make_eval_expert, cfg.suite, task, **seeding)
             else:
                 factory = functools.partial(
-                    make_bc_actor, cfg.policy, execution_horizon=cfg.execution_horizon, seed=cfg.seed,
+                    make_bc_actor, cfg.policy, execution_horizon=cfg.execution_horizon, **seeding,
                     encoder_checkpoint=cfg.encoder_checkpoint, device=cfg.device,
                 )  # fmt: skip
             collector = make_collector(
@@ -561,7 +722,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                 for batch in collector:
                     for ep in split_rollout(batch):
                         env_steps_total += ep.shape[0]
-                        rec = _episode_record(ep, task, R)
+                        rec = _episode_record(ep, task, R, lift_stage)
+                        rec["noise_seed"] = derive_seed(
+                            cfg.seed, NOISE_STREAM, tid, rec["seed"], rec["init_state"]
+                        )
                         if rec["slot"] not in pending:
                             continue  # a worker started its schedule over: already counted
                         pending.discard(rec["slot"])
@@ -619,9 +783,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     (out / RESULTS_MD).write_text(results_markdown(summary, title))
     o = summary["overall"]
     log.info(
-        "eval %s: success %.3f ± %.3f over %d rollouts (grasp %.3f, place|grasp %.3f); %.0f env steps/s",
-        cfg.suite, o["success_mean"], o["success_std"], o["rollouts"], o["grasp_rate"],
-        o["place_given_grasp"],
+        "eval %s: success %.3f ± %.3f over %d rollouts (grasp %s, place|grasp %s over the %d rollouts of the "
+        "%d tasks with a lift stage); %.0f env steps/s",
+        cfg.suite, o["success_mean"], o["success_std"], o["rollouts"], _fmt(o["grasp_rate"]),
+        _fmt(o["place_given_grasp"]), o["grasp_rollouts"], o["grasp_tasks"],
         results["throughput"]["env_steps_per_s"],
     )  # fmt: skip
     return results

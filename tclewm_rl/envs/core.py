@@ -23,7 +23,7 @@ from tclewm_rl.envs.tasks.base import Pose2D, TaskSpec
 logger = logging.getLogger(__name__)
 
 SUPPORTED_IMAGE_SIZES: tuple[int, ...] = (64, 96, 128, 224, 256)
-GRASP_LIFT = 0.03  # the "grasped" stage: target lifted >= 3 cm above its settled height
+GRASP_LIFT = 0.03  # the "grasped" stage: a grasp target lifted >= 3 cm above its settled height
 
 
 @dataclasses.dataclass
@@ -375,8 +375,10 @@ class TableTopSim:
         return bool(self.task.success(self.view))
 
     def grasped(self) -> bool:
-        t = self.task.target
-        return self.data.xpos[self._body_ids[t], 2] - self.settled_z[t] >= GRASP_LIFT
+        """Any of the task's ``grasp_targets`` lifted >= 3 cm above its settled height (paper's
+        stage-wise analysis); always False for a task without a lift stage."""
+        z = self.data.xpos[:, 2]
+        return any(z[self._body_ids[t]] - self.settled_z[t] >= GRASP_LIFT for t in self.task.grasp_targets)
 
     def observe(self) -> dict:
         d = self.data

@@ -84,6 +84,65 @@ def test_summary_statistics():
     assert out["overall"]["success_per_seed"] == [0.5, 0.25] and out["overall"]["successes"] == 3
 
 
+def test_stage_rates_leave_out_tasks_without_a_lift_stage(tmp_path):
+    # press_button lifts nothing: its rollouts must not dilute the grasp rate (paper: stage-wise
+    # analysis over the tasks that have a lift stage)
+    res = evaluate(_cfg(tmp_path / "stages", tasks=[TASK, "press_button"], rollouts_per_task=1))
+    press = res["tasks"]["press_button"]
+    assert press["successes"] == 1 and press["grasp_rate"] is None and press["place_given_grasp"] is None
+    assert press["grasp_rollouts"] == 0
+    assert [r["grasped"] for r in res["rollouts"]] == [True, None]
+    o = res["overall"]
+    assert (o["grasp_rate"], o["place_given_grasp"], o["grasp_tasks"], o["grasp_rollouts"]) == (
+        1.0,
+        1.0,
+        1,
+        1,
+    )
+    md = (tmp_path / "stages" / "results.md").read_text()
+    assert "| press_button | 100.0 ± 0.0 | n/a | n/a | 1 |" in md and "1 of 2 tasks, 1 rollouts" in md
+    # a selection with no lift stage at all: n/a, not 0 %
+    res = evaluate(_cfg(tmp_path / "none", tasks=["press_button"], rollouts_per_task=1))
+    assert res["overall"]["grasp_rate"] is None and res["overall"]["grasp_tasks"] == 0
+    assert json.loads((tmp_path / "none" / "results.json").read_text())["overall"]["grasp_rate"] is None
+
+
+def test_eval_seeds_and_workers_have_their_own_streams(tmp_path):
+    # 1 init state x 2 eval seeds on 2 workers: each worker runs one eval seed of the same init state.
+    # With one shared seed the two rollouts were the same expert plan; now each has its own stream.
+    kw = dict(rollouts_per_task=1, eval_seeds=2, seed=0)
+    two = evaluate(_cfg(tmp_path / "w2", workers=2, **kw))["rollouts"]
+    assert [r["init_state"] for r in two] == [0, 0]
+    assert two[0]["steps"] != two[1]["steps"]  # different demonstrator plans from the same layout
+    assert two[0]["noise_seed"] != two[1]["noise_seed"]
+    # reproducible: a rerun, and a run on one worker, repeat every rollout
+    again = evaluate(_cfg(tmp_path / "w2b", workers=2, **kw))["rollouts"]
+    one = evaluate(_cfg(tmp_path / "w1", workers=1, **kw))["rollouts"]
+    assert again == two and one == two
+    other = evaluate(_cfg(tmp_path / "s1", workers=1, **{**kw, "seed": 1}))["rollouts"]
+    assert {r["noise_seed"] for r in other}.isdisjoint(r["noise_seed"] for r in two)
+
+
+def test_rollout_seeder_reseeds_per_episode_and_bc_noise_follows():
+    from tclewm_rl.collectors.evaluate import NOISE_STREAM, RolloutSeeder, derive_seed
+
+    seen = []
+    actor = lambda td: td.set(keys.ACTION, torch.zeros(7))  # noqa: E731
+    seeder = RolloutSeeder(actor, seen.append, base_seed=5, task_index=2, rollouts_per_task=3)
+    step = lambda slot, init: TensorDict({EVAL_SLOT: torch.tensor(slot), keys.IS_INIT: torch.tensor([init])})  # noqa: E731
+    for slot, init in [(4, True), (4, False), (0, True)]:
+        seeder(step(slot, init))
+    assert seen == [derive_seed(5, NOISE_STREAM, 2, 1, 1), derive_seed(5, NOISE_STREAM, 2, 0, 0)]
+    with pytest.raises(KeyError, match="make_eval_env"):
+        seeder(TensorDict({keys.IS_INIT: torch.tensor([True])}))
+    with pytest.raises(ValueError, match="one env"):
+        seeder(
+            TensorDict(
+                {EVAL_SLOT: torch.zeros(2, dtype=torch.long), keys.IS_INIT: torch.ones(2, 1).bool()}, [2]
+            )
+        )
+
+
 def test_bad_policy_inputs_are_refused(tmp_path):
     meta = {"kind": "wm", "env": {"suite": SUITE, "tasks": [TASK], "num_tasks": 1, "action_dim": 7},
             "encoder": {"encoder_config": {"image_size": 64}}}  # fmt: skip

@@ -145,11 +145,25 @@ class TaskSpec:
         objects: object/fixture specs (:mod:`tclewm_rl.envs.objects`), names unique.
         layout: initial-placement sampler (:class:`RegionLayout`, :class:`ChoiceLayout` or your own).
         success: :class:`~tclewm_rl.envs.predicates.Predicate` evaluated every step.
-        target: the object whose lift (>= 3 cm above its settled height) is the ``grasped`` stage.
+        target: the task's main object (the one its instruction names first).
         max_steps: episode length limit (truncation) in control steps (20 Hz).
         expert: ``expert(task, rng) -> experts.Plan`` building one episode's scripted plan.
         joint_init: articulated joint (``"<fixture>_<joint>"``) -> (low, high) initial fraction of its
             range, sampled uniformly (default: every fixture joint starts at fraction 0).
+        grasp_targets: the movable objects whose lift (>= 3 cm above its settled height, any one of
+            them) is the task's ``grasped`` stage (paper: stage-wise analysis); ``None`` (default):
+            ``(target,)``; ``()``: the task has no lift stage (pressing, pushing, drawers), so it is
+            left out of the grasp rate and of placement-given-grasp. A fixture is never lifted and is
+            refused.
+
+    Examples:
+        >>> from tclewm_rl.envs.registry import get_task
+        >>> get_task("goal", "put_red_block_in_bowl").grasp_targets
+        ('red_block',)
+        >>> get_task("goal", "press_button").has_lift_stage
+        False
+        >>> get_task("long", "put_red_block_in_bowl_and_blue_block_on_plate").grasp_targets
+        ('red_block', 'blue_block')
     """
 
     suite: str
@@ -162,6 +176,7 @@ class TaskSpec:
     max_steps: int
     expert: ExpertFactory
     joint_init: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    grasp_targets: tuple[str, ...] | None = None
 
     def __post_init__(self):
         names = [o.name for o in self.objects]
@@ -171,12 +186,28 @@ class TaskSpec:
             raise ValueError(f"task {self.name!r}: target={self.target!r} must be one of the objects {names}")
         if self.max_steps < 1:
             raise ValueError(f"task {self.name!r}: max_steps={self.max_steps} must be >= 1")
+        grasp = (self.target,) if self.grasp_targets is None else tuple(self.grasp_targets)
+        object.__setattr__(self, "grasp_targets", grasp)
+        objects = self.object_map
+        for g in grasp:
+            if g not in objects:
+                raise ValueError(f"task {self.name!r}: grasp target {g!r} must be one of the objects {names}")
+            if objects[g].fixed:
+                raise ValueError(
+                    f"task {self.name!r}: grasp target {g!r} is a fixture and is never lifted; name the "
+                    "movable objects the task lifts, or grasp_targets=() for a task without a lift stage"
+                )
         if not self.name.isidentifier():
             raise ValueError(f"task name={self.name!r} must be snake_case (a Python identifier)")
 
     @property
     def object_map(self) -> dict[str, SceneObject]:
         return {o.name: o for o in self.objects}
+
+    @property
+    def has_lift_stage(self) -> bool:
+        """Whether the task lifts an object (its ``grasped`` stage is defined)."""
+        return bool(self.grasp_targets)
 
     @property
     def full_name(self) -> str:

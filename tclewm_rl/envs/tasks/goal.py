@@ -434,10 +434,10 @@ SCENE_LAYOUT = FixtureLayout(
 )
 
 
-def _task(name, language, success, target, max_steps, expert, joint_init=None) -> TaskSpec:
+def _task(name, language, success, target, max_steps, expert, joint_init=None, grasp_targets=None):
     return TaskSpec(suite=SUITE, name=name, language=language, objects=SCENE_OBJECTS, layout=SCENE_LAYOUT,
                     success=success, target=target, max_steps=max_steps, expert=expert,
-                    joint_init=joint_init or {})  # fmt: skip
+                    joint_init=joint_init or {}, grasp_targets=grasp_targets)  # fmt: skip
 
 
 def _placing(name, language, success, obj, dest, max_steps) -> TaskSpec:
@@ -455,18 +455,20 @@ TASKS: list[TaskSpec] = [
              Stacked("red_block", "blue_block"), "red_block", "blue_block", 220),
     _placing("put_yellow_can_on_plate", "put the yellow can on the plate",
              On("yellow_can", "plate"), "yellow_can", "plate", 250),
+    # pushed, never lifted: no lift stage (left out of the grasp rate)
     _task("push_yellow_can_onto_green_mat", "push the yellow can onto the green mat",
           OnMat("yellow_can", "goal_mat"), "yellow_can", 200,
-          lambda t, rng: Plan(push_onto_mat(t, "yellow_can", "goal_mat", rng))),
-    # no object is lifted when pressing: "grasped" stays False (the target is nominal)
+          lambda t, rng: Plan(push_onto_mat(t, "yellow_can", "goal_mat", rng)), grasp_targets=()),
+    # no object is lifted when pressing: no lift stage (the target is nominal)
     _task("press_button", "press the button", Pressed("button_press"), "red_block", 110,
-          lambda t, rng: Plan(press(t, "button", rng))),
+          lambda t, rng: Plan(press(t, "button", rng)), grasp_targets=()),
     _task("put_bowl_on_plate", "put the bowl on the plate", On("bowl", "plate"), "bowl", 240,
           lambda t, rng: Plan(move_bowl_onto(t, "bowl", "plate", rng))),
-    # the drawer is a fixture, never lifted: "grasped" stays False
+    # the drawer is a fixture, never lifted: no lift stage
     _task("open_drawer", "open the drawer", Open("drawer_slide", 0.6), "drawer", 200,
-          lambda t, rng: Plan(experts.open_drawer(t, "drawer", rng))),
+          lambda t, rng: Plan(experts.open_drawer(t, "drawer", rng)), grasp_targets=()),
     _task("close_drawer", "close the drawer", Closed("drawer_slide", 0.1), "drawer", 200,
           lambda t, rng: Plan(experts.close_drawer(t, "drawer", rng)),
-          joint_init={"drawer_slide": (0.7, 1.0)}),  # the only task starting with the drawer open
+          joint_init={"drawer_slide": (0.7, 1.0)},  # the only task starting with the drawer open
+          grasp_targets=()),
 ]  # fmt: skip

@@ -4,7 +4,10 @@ Success is the conjunction of both stages' predicates at the same time (LIBERO-1
 experts are the two stages' plans run back to back with one shared demonstrator
 :class:`~tclewm_rl.envs.experts.Style`. The tasks share the ``goal`` scene
 (:data:`tclewm_rl.envs.tasks.goal.SCENE_OBJECTS`, the drawer included and always starting closed),
-so stage skills transfer between the suites; ``grasped`` refers to the object grasped first.
+so stage skills transfer between the suites. ``grasped`` counts any object that one of the task's
+stages lifts (the paper's "a target object lifted >= 3 cm"): both blocks of
+``put_red_block_in_bowl_and_blue_block_on_plate``, only the bowl of
+``push_can_onto_mat_and_put_bowl_on_plate`` (a pushed can is not lifted).
 """
 
 from __future__ import annotations
@@ -35,25 +38,33 @@ def _chain(*stages):
     return expert
 
 
+def _stage(plan, lifts: tuple[str, ...] = ()):
+    """A stage ``(task, rng, style) -> primitives`` carrying the objects it lifts (``.lifts``)."""
+    plan.lifts = lifts
+    return plan
+
+
 def place(obj, dest):
-    return lambda task, rng, style: pick_place(task, obj, dest, rng, style)
+    return _stage(lambda task, rng, style: pick_place(task, obj, dest, rng, style), lifts=(obj,))
 
 
 def push(obj, mat):
-    return lambda task, rng, style: push_onto_mat(task, obj, mat, rng, style)
+    return _stage(lambda task, rng, style: push_onto_mat(task, obj, mat, rng, style))
 
 
 def push_button(button):
-    return lambda task, rng, style: press(task, button, rng, style)
+    return _stage(lambda task, rng, style: press(task, button, rng, style))
 
 
 def bowl_onto(bowl, dest):
-    return lambda task, rng, style: move_bowl_onto(task, bowl, dest, rng, style)
+    return _stage(lambda task, rng, style: move_bowl_onto(task, bowl, dest, rng, style), lifts=(bowl,))
 
 
 def _task(name, language, success, target, max_steps, *stages) -> TaskSpec:
+    lifted = tuple(dict.fromkeys(o for stage in stages for o in stage.lifts))  # every stage's, in order
     return TaskSpec(suite=SUITE, name=name, language=language, objects=SCENE_OBJECTS, layout=SCENE_LAYOUT,
-                    success=success, target=target, max_steps=max_steps, expert=_chain(*stages))  # fmt: skip
+                    success=success, target=target, max_steps=max_steps, expert=_chain(*stages),
+                    grasp_targets=lifted)  # fmt: skip
 
 
 TASKS: list[TaskSpec] = [

@@ -42,6 +42,7 @@ TASKS += [
         success=Open("drawer_slide", 0.6),
         target="drawer",
         max_steps=260,
+        grasp_targets=(),  # no lift stage
         expert=lambda task, rng: experts.Plan(experts.open_drawer(task, "drawer", rng)),
     ),
     TaskSpec(
@@ -54,6 +55,7 @@ TASKS += [
         target="drawer",
         max_steps=260,
         joint_init={"drawer_slide": (0.7, 1.0)},
+        grasp_targets=(),  # no lift stage
         expert=lambda task, rng: experts.Plan(experts.close_drawer(task, "drawer", rng)),
     ),
     TaskSpec(
@@ -65,6 +67,7 @@ TASKS += [
         success=Pressed("button_press"),
         target="button",
         max_steps=200,
+        grasp_targets=(),  # no lift stage
         expert=lambda task, rng: experts.Plan(experts.press_button(task, "button", rng)),
     ),
     TaskSpec(
@@ -92,6 +95,7 @@ TASKS += [
         success=InRegion("yellow_block", (0.56, -0.25), (0.66, 0.25)),
         target="yellow_block",
         max_steps=220,
+        grasp_targets=(),  # no lift stage
         expert=lambda task, rng: experts.Plan(experts.push_to(task, "yellow_block", (0.62, 0.0), rng)),
     ),
     TaskSpec(
