@@ -202,6 +202,9 @@ class FlowMatchingPolicy(TensorDictModuleBase):
         horizon: chunk length H (default: ``head.cfg.horizon``, else ``keys.ACTION_CHUNK_LEN``).
         action_low, action_high: clamp of the de-normalised actions (the env's bounds).
         generator: optional ``torch.Generator`` for the initial noise.
+        token_dtype: precision of the cached training tokens: tokens computed here from pixels are
+            rounded to it (then cast back to float32), so that evaluation sees the tokens the head was
+            trained on (float32 by default: no rounding).
 
     Token sources, first present wins: ``VISUAL_TOKENS`` [*, N, C] (e.g. from the token cache);
     ``keys.PATCH_TOKENS`` [*, V, P, C] + ``keys.CLS_TOKENS`` [*, V, C] (pooled here); pixels
@@ -233,8 +236,14 @@ class FlowMatchingPolicy(TensorDictModuleBase):
         action_low: float = -1.0,
         action_high: float = 1.0,
         generator: torch.Generator | None = None,
+        token_dtype: torch.dtype | str = torch.float32,
     ):
         super().__init__()
+        token_dtype = getattr(torch, token_dtype) if isinstance(token_dtype, str) else token_dtype
+        if token_dtype not in (torch.float32, torch.float16, torch.bfloat16):
+            raise ValueError(
+                f"token_dtype={token_dtype} must be float32, float16 or bfloat16 (the token cache's)"
+            )
         if num_steps < 1:
             raise ValueError(f"{num_steps=} must be >= 1")
         if not action_low < action_high:
@@ -254,6 +263,7 @@ class FlowMatchingPolicy(TensorDictModuleBase):
         self.action_low = float(action_low)
         self.action_high = float(action_high)
         self.generator = generator
+        self.token_dtype = token_dtype
         if isinstance(encoder, nn.Module):
             encoder.requires_grad_(False)
             encoder.eval()
@@ -299,6 +309,8 @@ class FlowMatchingPolicy(TensorDictModuleBase):
                 f"got {tuple(patch.shape)} and {tuple(cls.shape)}"
             )
         tokens = visual_tokens(patch, cls, grid=self.grid)  # [N, V·(1+grid²), C]
+        # the precision of the training token cache (a no-op for float32): train and eval tokens agree
+        tokens = tokens.to(self.token_dtype).float()
         return tokens.reshape(*batch, *tokens.shape[-2:])
 
     def visual_tokens(self, td: TensorDictBase) -> torch.Tensor:
@@ -384,6 +396,7 @@ class FlowMatchingPolicy(TensorDictModuleBase):
             "cameras": list(self.cameras),
             "action_low": self.action_low,
             "action_high": self.action_high,
+            "token_dtype": str(self.token_dtype).removeprefix("torch."),
         }
 
 
@@ -503,6 +516,7 @@ def make_bc_policy(
     cameras: Sequence[str] = keys.CAMERAS,
     action_low: float = -1.0,
     action_high: float = 1.0,
+    token_dtype: torch.dtype | str = torch.float32,
 ) -> FlowMatchingPolicy:
     """Assemble the BC policy: a :class:`DiTHead` from ``cfg`` and the action statistics.
 
@@ -537,6 +551,7 @@ def make_bc_policy(
         cameras=cameras,
         action_low=action_low,
         action_high=action_high,
+        token_dtype=token_dtype,
     )
     n_head = sum(p.numel() for p in head.parameters())
     log.info(
@@ -576,4 +591,6 @@ def make_bc_policy_from_hparams(
         cameras=tuple(hparams.get("cameras", keys.CAMERAS)),
         action_low=hparams.get("action_low", -1.0),
         action_high=hparams.get("action_high", 1.0),
+        # checkpoints from before the field: float32 (what evaluation fed them)
+        token_dtype=hparams.get("token_dtype", "float32"),
     )

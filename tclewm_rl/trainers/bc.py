@@ -119,7 +119,10 @@ class TrainBCConfig(TrainConfig):
     data: str = _f("", "dataset directory (default: the dataset the world model was trained on)")
     out: str = _f("runs/bc", "output directory: checkpoint.pt, summary.json, logs, eval/")
     cache_dir: str = _f("runs/token_cache", "token cache folder (entries keyed by dataset + encoder)")
-    cache_dtype: Literal["float16", "float32"] = _f("float16", "dtype of cached tokens")
+    cache_dtype: Literal["float16", "float32"] = _f(
+        "float32",
+        "dtype of cached tokens (float16 halves the cache; evaluation then rounds its tokens the same way)",
+    )
     steps: int = _f(20_000, "optimizer steps")
     batch_size: int = _f(256, "frames per step")
     lr: float = _f(3e-4, "peak AdamW learning rate")
@@ -510,7 +513,7 @@ class BCTrainer:
             seed_everything(cfg.seed)  # head init independent of whether the cache was hit
             self.policy = make_bc_policy(
                 head_cfg, action_mean=stats["mean"], action_std=stats["std"], num_steps=cfg.euler_steps,
-                grid=cfg.grid,
+                grid=cfg.grid, token_dtype=cfg.cache_dtype,
             )  # fmt: skip
         self.head_cfg = head_cfg
         self.policy.to(self.device)

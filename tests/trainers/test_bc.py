@@ -157,7 +157,48 @@ def test_token_cache_hit_and_invalidated_by_new_encoder(setup, tmp_path):
     from tclewm_rl.modules.dit_policy import visual_tokens
 
     want = visual_tokens(*enc.encode_tokens(pix))
-    torch.testing.assert_close(c[:3].float(), want, atol=2e-2, rtol=1e-2)  # float16 cache
+    torch.testing.assert_close(c[:3], want, atol=1e-5, rtol=1e-5)  # float32 cache (the default)
+
+
+@pytest.mark.parametrize("cache_dtype", ["float32", "float16"])
+def test_eval_tokens_equal_the_cached_training_tokens(setup, tmp_path, cache_dtype):
+    # The head trains on cached tokens and is evaluated on tokens the policy computes from the env's
+    # pixels, one frame at a time: the two must be the same numbers (a float16 cache used to meet
+    # float32 tokens at evaluation). float32 is the default.
+    kw = {} if cache_dtype == "float32" else {"cache_dtype": cache_dtype}
+    cfg = _cfg(
+        setup, tmp_path / "run", steps=1, val_every=0, ckpt_every=1, cache_dir=str(tmp_path / "c"), **kw
+    )
+    train_bc(cfg)
+    ds = DemoDataset.open(setup["data"])
+    cached = BCTrainer(cfg, ds, cache=TokenCache(tmp_path / "c")).data.inputs  # a hit: what training read
+    policy, _ = load_bc_policy(tmp_path / "run")
+    rows = [0, 7, int(ds.episode_offsets[2]), ds.num_frames - 1]
+    for r in rows:
+        obs = TensorDict({keys.PIXELS: {c: ds.data[keys.PIXELS, c][r] for c in keys.CAMERAS},
+                          keys.TASK_ID: ds.data[keys.TASK_ID][r]}, [])  # fmt: skip
+        got, want = policy.visual_tokens(obs), cached[r].float()
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        if cache_dtype == "float16":  # rounded the same way: equal up to a float32 wobble across a tie
+            torch.testing.assert_close(got, want, rtol=2**-10, atol=2**-24)
+            assert (got == want).float().mean() > 0.99
+        else:  # batch 1 vs the cache's batches: float32 rounding only
+            eps = torch.finfo(torch.float32).eps
+            assert (got - want).abs().max() <= 16 * eps * want.abs().max(), (got - want).abs().max()
+    assert cached.dtype == getattr(torch, cache_dtype)
+
+
+def test_default_cache_is_float32_and_old_float16_entries_are_not_reused(setup, tmp_path):
+    cache = TokenCache(tmp_path / "cache")
+    ds = DemoDataset.open(setup["data"])
+    old = BCTrainer(_cfg(setup, tmp_path / "a", cache_dtype="float16"), ds, cache=cache).data.inputs
+    new = BCTrainer(_cfg(setup, tmp_path / "b"), ds, cache=cache).data.inputs
+    assert (cache.hits, cache.misses) == (0, 2)  # the float16 entry was not served to a float32 run
+    assert old.dtype == torch.float16 and new.dtype == torch.float32
+    (entry,) = cache.entries()  # the float16 entry of this dataset was evicted
+    assert (
+        (entry / "data.memmap").stat().st_size == 4 * new.numel() == 2 * (2 * old.numel())
+    )  # twice the size
 
 
 @pytest.mark.parametrize("encoder", ["wm", "oracle"])
@@ -214,6 +255,65 @@ def test_random_encoder_and_oracle_baselines(setup, tmp_path):
     assert oracle(obs)[keys.ACTION_CHUNK].shape == (2, 8, 7)
     with pytest.raises(KeyError, match="cube_pose"):
         oracle(obs.exclude((keys.PRIVILEGED, "cube_pose")))
+
+
+def _seed(policy, seed: int):
+    for m in policy.modules():
+        if isinstance(m, FlowMatchingPolicy):
+            m.generator = torch.Generator().manual_seed(seed)
+
+
+def _actions(policy, obs, seed=0):
+    """Action chunks of ``policy`` on ``obs`` with its noise generator seeded with ``seed``."""
+    _seed(policy, seed)
+    return policy(obs.clone())[keys.ACTION_CHUNK]
+
+
+def _garbage_privileged(obs, how: str, gen):
+    """``obs`` with every ("privileged", ...) entry replaced by garbage (and one garbage entry more)."""
+    out = obs.clone()
+    priv = out.get(keys.PRIVILEGED)
+    for k in list(priv.keys(True, True)):
+        v = priv.get(k)
+        priv.set(
+            k, torch.full_like(v, float("nan")) if how == "nan" else torch.randn(v.shape, generator=gen) * 1e3
+        )
+    priv.set("extra_pose", torch.randn(*obs.batch_size, 7, generator=gen))
+    return out
+
+
+def test_pixel_policies_never_read_privileged_state(setup, tmp_path):
+    # A pixel policy must act on pixels (+ task id) only: privileged object poses are for the experts
+    # and the analyses. Garbage in every privileged entry must leave its actions bitwise unchanged.
+    train_bc(_cfg(setup, tmp_path / "wm", steps=2))
+    train_bc(_cfg(setup, tmp_path / "random", encoder="random", steps=2))
+    train_bc(_cfg(setup, tmp_path / "oracle", encoder="oracle", steps=2))
+    ep = DemoDataset.open(setup["data"]).episode(1)[:4]
+    obs = ep.select(keys.PIXELS, keys.TASK_ID, keys.EE_POS, keys.PRIVILEGED)
+    assert (keys.PRIVILEGED, "cube_pose") in obs.keys(True, True)
+    gen = torch.Generator().manual_seed(0)
+    for kind in ("wm", "random"):
+        policy, meta = load_bc_policy(tmp_path / kind)
+        assert meta["kind"] == kind
+        clean = _actions(policy, obs)
+        assert not torch.equal(clean, _actions(policy, obs, seed=1))  # the noise seed matters...
+        for how in ("nan", "random"):
+            bad = _garbage_privileged(obs, how, gen)
+            assert torch.equal(_actions(policy, bad), clean), (kind, how)  # ...privileged state does not
+            assert torch.equal(_actions(policy, bad.exclude(keys.PRIVILEGED)), clean)
+        # the same through the per-step executor that evaluation runs
+        from tclewm_rl.modules.policy import ActionChunkExecutor
+
+        step = obs[0].clone().set(keys.IS_INIT, torch.tensor([True]))
+        a = ActionChunkExecutor(policy)
+        b = ActionChunkExecutor(policy)
+        _seed(policy, 0)
+        first = a(step.clone())[keys.ACTION]
+        _seed(policy, 0)
+        assert torch.equal(b(_garbage_privileged(step, "nan", gen))[keys.ACTION], first)
+    # the check can fail: the oracle reads the privileged state, and garbage changes its actions
+    oracle, _ = load_bc_policy(tmp_path / "oracle")
+    assert not torch.equal(_actions(oracle, _garbage_privileged(obs, "random", gen)), _actions(oracle, obs))
 
 
 def test_bad_inputs(setup, tmp_path):
