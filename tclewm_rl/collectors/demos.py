@@ -8,6 +8,12 @@ ones are appended to the dataset, failed ones are dropped and counted. The datas
 committed after every batch, so a killed run resumes where it stopped: it recounts the committed
 episodes per task and only collects what is missing, with fresh seeds derived from
 ``(seed, task, attempts so far)``.
+
+A demonstration never starts at one of the task's fixed evaluation init states
+(:class:`EvalLayoutGuard`): an episode whose initial object layout coincides with one (every
+object within 5 mm) is skipped, logged and counted as ``skipped_eval_init`` in the manifest's
+collection record (it uses up an attempt, so a seed stream that reproduces the evaluation states
+cannot stall the collection).
 """
 
 from __future__ import annotations
@@ -136,6 +142,52 @@ def make_expert_policy(suite: str, task: str, seed: int, env_kwargs: dict | None
         return make_expert(env, seed=seed)
     finally:
         env.close()
+
+
+class EvalLayoutGuard:
+    """Tells whether an episode starts at one of ``suite/task``'s fixed evaluation init states.
+
+    The initial layout (every object's position in the episode's first privileged observation) is
+    compared with the settled layouts of the evaluation states
+    (:func:`~tclewm_rl.envs.init_states.eval_layouts`), within ``tol`` metres per coordinate. A task
+    without stored evaluation states has nothing to collide with (a warning says so).
+
+    Examples:
+        >>> from tclewm_rl.envs import make_env
+        >>> guard = EvalLayoutGuard("smoke", "pick_place_bowl")
+        >>> env = make_env("smoke", "pick_place_bowl", cameras=(), seed=0)
+        >>> guard.match(env.reset(init_state_index=7)), guard.match(env.reset())
+        (7, None)
+    """
+
+    def __init__(self, suite: str, task: str, tol: float | None = None):
+        from tclewm_rl.envs import registry
+        from tclewm_rl.envs.init_states import LAYOUT_TOL, eval_layouts
+
+        self.task = f"{suite}/{task}"
+        self.objects = [o.name for o in registry.get_task(suite, task).objects]
+        self.tol = LAYOUT_TOL if tol is None else float(tol)
+        try:
+            self.layouts = eval_layouts(suite, task)
+        except FileNotFoundError as e:
+            logger.warning("%s; demonstrations of %s are not checked against evaluation states", e, self.task)
+            self.layouts = None
+
+    def match(self, episode: TensorDictBase) -> int | None:
+        """The evaluation init state ``episode`` (a trajectory [T] or one observation []) starts at."""
+        from tclewm_rl.envs.init_states import matching_init_state, object_positions
+
+        if self.layouts is None:
+            return None
+        first = episode[0] if episode.batch_dims else episode
+        priv = first.get(K.PRIVILEGED, None)
+        if priv is None:
+            raise KeyError(
+                f"the episode of {self.task} has no {K.PRIVILEGED!r} observations, so its initial layout "
+                "cannot be checked against the evaluation init states; collect with privileged state"
+            )
+        pos = object_positions({k: priv.get(k).cpu().numpy() for k in priv.keys()}, self.objects)
+        return matching_init_state(pos, self.layouts, self.tol)
 
 
 def _derive_seed(base: int, task_index: int, attempt: int) -> int:
@@ -393,6 +445,8 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
             if counts[task] >= cfg.demos_per_task:
                 continue
             stats = record["per_task"].setdefault(task, {"attempts": 0, "successes": 0, "failures": 0})
+            stats.setdefault("skipped_eval_init", 0)
+            guard = EvalLayoutGuard(cfg.suite, task)
             max_attempts = cfg.max_attempts_per_task or 3 * cfg.demos_per_task + 10
             seed = _derive_seed(cfg.seed, task_ids[task], stats["attempts"])
             run = {
@@ -429,6 +483,16 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
                         if counts[task] + len(keep) >= cfg.demos_per_task:
                             continue  # surplus episode of the last batch (other workers): not an attempt
                         stats["attempts"] += 1
+                        hit = guard.match(ep)
+                        if hit is not None:
+                            # never train on an evaluation start: a seed stream reproduced the state
+                            stats["skipped_eval_init"] += 1
+                            logger.warning(
+                                "task %s: an episode of run seed %d starts at evaluation init state %d; "
+                                "skipped (demonstrations never start at an evaluation init state)",
+                                task, seed, hit,
+                            )  # fmt: skip
+                            continue
                         if episode_succeeded(ep):
                             keep.append(pad_privileged(ep, env_config["privileged"]))
                             infos.append({"task": task, "run_seed": seed, "attempt": stats["attempts"]})
@@ -504,6 +568,8 @@ def _new_record(cfg: CollectConfig, tasks: list[str]) -> dict:
 def _update_totals(record: dict) -> None:
     attempts = sum(s["attempts"] for s in record["per_task"].values())
     successes = sum(s["successes"] for s in record["per_task"].values())
+    skipped = sum(s.get("skipped_eval_init", 0) for s in record["per_task"].values())
     record["attempts"] = attempts
-    record["failures"] = attempts - successes
-    record["expert_success_rate"] = successes / attempts if attempts else 0.0
+    record["skipped_eval_init"] = skipped  # attempts dropped before the expert counted: not failures
+    record["failures"] = attempts - skipped - successes
+    record["expert_success_rate"] = successes / (attempts - skipped) if attempts > skipped else 0.0

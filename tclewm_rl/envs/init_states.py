@@ -6,6 +6,11 @@ derived from ``"<suite>/<task>/v<INIT_STATES_VERSION>"`` and stored in the packa
 ``mocap_quat`` plus metadata ``version``, ``suite``, ``task``, ``objects``). Resetting to such a state is
 exact: :meth:`~tclewm_rl.envs.core.TableTopSim.reset` applies it and settles deterministically.
 
+Demonstrations must never start where an evaluation starts: :func:`eval_layouts` gives the settled
+object positions of every evaluation state and :func:`matching_init_state` says whether a layout
+coincides with one of them (every object within ``LAYOUT_TOL``); demonstration collection skips such
+episodes (:class:`tclewm_rl.collectors.demos.EvalLayoutGuard`).
+
 Regenerate (only when a task's scene changes; bump ``INIT_STATES_VERSION`` then)::
 
     python -m tclewm_rl.envs.init_states                  # every registered task, missing files only
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import logging
 import zlib
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +35,11 @@ logger = logging.getLogger(__name__)
 INIT_STATES_VERSION = 1
 N_INIT_STATES = 50
 INIT_STATES_DIR = Path(__file__).parent / "init_state_files"
+# Two layouts coincide when every object's settled position agrees within this [m]. Layouts are drawn
+# from continuous regions several cm wide, so an independent draw comes this close to a stored state
+# with negligible probability; a hit means the same generator stream (e.g. a collection seed equal to
+# the evaluation seed) or a copy of the state.
+LAYOUT_TOL = 0.005
 
 
 def init_state_path(suite: str, task: str, root: Path | None = None) -> Path:
@@ -87,6 +98,59 @@ def load_init_states(suite: str, task: str, *, root: Path | None = None) -> list
             f"`python -m tclewm_rl.envs.init_states --suite {suite} --task {task} --force`"
         )
     return [SimState(q.copy(), mp.copy(), mq.copy()) for q, mp, mq in zip(*arrays)]
+
+
+def object_positions(privileged: Mapping[str, np.ndarray], objects: Sequence[str]) -> np.ndarray:
+    """Positions [n_objects, 3] of ``objects`` from privileged observations ``{"<object>_pose": [7]}``
+    (position + quaternion, as :meth:`~tclewm_rl.envs.core.TableTopSim.privileged` writes them)."""
+    missing = [o for o in objects if f"{o}_pose" not in privileged]
+    if missing:
+        raise KeyError(
+            f"privileged state lacks the poses of {missing} (have {sorted(privileged)}); the layout check "
+            "needs every object's '<object>_pose'"
+        )
+    return np.stack([np.asarray(privileged[f"{o}_pose"], dtype=np.float64).reshape(-1)[:3] for o in objects])
+
+
+def eval_layouts(suite: str, task: str, *, root: Path | None = None) -> np.ndarray:
+    """Settled positions [n_states, n_objects, 3] of the task's objects (``TaskSpec.objects`` order)
+    after a reset to each evaluation init state: what the first observation of such an episode shows.
+
+    Examples:
+        >>> eval_layouts("smoke", "pick_place_bowl").shape  # 50 states x (red_block, bowl) x xyz
+        (50, 2, 3)
+    """
+    spec = registry.get_task(suite, task)
+    states = load_init_states(suite, task, root=root)
+    sim = TableTopSim(spec, cameras=())
+    names = [o.name for o in spec.objects]
+    try:
+        out = []
+        for state in states:
+            sim.reset(state=state)
+            out.append(object_positions(sim.privileged(), names))
+    finally:
+        sim.close()
+    return np.stack(out)
+
+
+def matching_init_state(positions: np.ndarray, layouts: np.ndarray, tol: float = LAYOUT_TOL) -> int | None:
+    """Index of the evaluation layout in ``layouts`` [n_states, n_objects, 3] that ``positions``
+    [n_objects, 3] coincides with (every coordinate within ``tol``), or ``None``.
+
+    Examples:
+        >>> layouts = np.zeros((3, 2, 3)); layouts[1] += 0.1
+        >>> matching_init_state(layouts[1] + 0.001, layouts), matching_init_state(layouts[1] + 0.05, layouts)
+        (1, None)
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    if layouts.ndim != 3 or positions.shape != layouts.shape[1:]:
+        raise ValueError(
+            f"positions {positions.shape} must be [n_objects, 3] matching layouts {layouts.shape}"
+        )
+    dist = np.abs(layouts - positions).max(axis=(1, 2))  # [n_states]
+    i = int(dist.argmin())
+    return i if dist[i] <= tol else None
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -89,6 +89,39 @@ def test_failed_expert_episodes_are_dropped_and_counted(tmp_path):
     assert rec["attempts"] >= 2 and rec["failures"] == rec["attempts"] and rec["expert_success_rate"] == 0.0
 
 
+def test_demos_never_start_at_an_evaluation_init_state(tmp_path, caplog):
+    from tclewm_rl.collectors.demos import _derive_seed
+    from tclewm_rl.envs.init_states import init_state_seed
+
+    # Force the collision: a collection seed whose first env stream is the one the evaluation init
+    # states were drawn from, so the env's first layouts are evaluation states 0, 1, 2, ...
+    p, target = 2**31 - 1, init_state_seed(SUITE, TASK)
+    seed = target * pow(1_000_003, -1, p) % p
+    assert _derive_seed(seed, 0, 0) == target  # task 0, attempt 0, worker 0
+    with caplog.at_level("WARNING", logger="tclewm_rl.collectors.demos"):
+        ds = collect_demonstrations(
+            _cfg(tmp_path / "forced", seed=seed, demos_per_task=1, max_attempts_per_task=2)
+        )
+    assert ds.num_episodes == 0 and ds.manifest["status"] == "incomplete"  # both starts were skipped
+    rec = ds.manifest["collection"]
+    assert rec["per_task"][TASK]["skipped_eval_init"] == 2 and rec["skipped_eval_init"] == 2
+    assert rec["failures"] == 0  # skipped before the expert's outcome counted
+    assert "starts at evaluation init state 0" in caplog.text and "state 1" in caplog.text
+    # an ordinary seed: the demonstration is kept, and its start is no evaluation state
+    from tclewm_rl.collectors.demos import EvalLayoutGuard
+
+    ds = collect_demonstrations(_cfg(tmp_path / "ok", demos_per_task=1))
+    assert ds.num_episodes == 1 and ds.manifest["collection"]["skipped_eval_init"] == 0
+    guard = EvalLayoutGuard(SUITE, TASK)
+    assert guard.match(ds.episode(0)) is None
+    # the guard on real resets: exactly the evaluation state an env was reset to
+    from tclewm_rl.envs import make_env
+
+    env = make_env(SUITE, TASK, cameras=(), seed=0)
+    assert [guard.match(env.reset(init_state_index=i)) for i in (0, 13, 49)] == [0, 13, 49]
+    env.close()
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="workers=0"):
         CollectConfig(workers=0)
