@@ -145,7 +145,8 @@ class TaskSpec:
         objects: object/fixture specs (:mod:`tclewm_rl.envs.objects`), names unique.
         layout: initial-placement sampler (:class:`RegionLayout`, :class:`ChoiceLayout` or your own).
         success: :class:`~tclewm_rl.envs.predicates.Predicate` evaluated every step.
-        target: the task's main object (the one its instruction names first).
+        target: the task's main object (nominal for a task that moves none, e.g. pressing); the
+            ``grasped`` stage is defined by ``grasp_targets``, which defaults to it.
         max_steps: episode length limit (truncation) in control steps (20 Hz).
         expert: ``expert(task, rng) -> experts.Plan`` building one episode's scripted plan.
         joint_init: articulated joint (``"<fixture>_<joint>"``) -> (low, high) initial fraction of its
