@@ -5,8 +5,10 @@
         --rollouts-per-task 10 --eval-seeds 1 --workers 2 --out runs/eval_quick
     python examples/evaluate.py --policy expert --suite smoke --rollouts-per-task 5 --out runs/eval_expert
 
-Writes results.json, results.md (per-task success mean ± std over eval seeds, grasp rate,
-placement given grasp) and --videos mp4s per task. Every option is a field of
+Writes results.json, results.md (per-task success mean ± std over eval seeds; grasp rate and
+placement given grasp over the tasks with a lift stage, n/a for the others) and --videos mp4s per
+task. Each rollout's policy noise is seeded from (--seed, task, eval seed, init state), so reruns
+repeat every rollout whatever --workers is. Every option is a field of
 ``tclewm_rl.collectors.evaluate.EvalConfig``.
 """
 
