@@ -1,7 +1,8 @@
-"""Import demonstrations into the tclewm dataset format: LIBERO/robomimic HDF5 or tclewm MCAP.
+"""Import demonstrations into the tclewm dataset format: LIBERO/robomimic HDF5, tclewm MCAP or LeRobot v3.
 
 python examples/import_demos.py --hdf5 libero_goal/*.hdf5 --out data/libero_goal --image-size 64
 python examples/import_demos.py --mcap data/goal.mcap --out data/goal_from_mcap
+python examples/import_demos.py --lerobot ~/lerobot/libero --out data/libero --camera-map image=agentview
 """
 
 from __future__ import annotations
@@ -17,9 +18,25 @@ def main(argv=None) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--hdf5", nargs="+", help="HDF5 files (one task each) or a directory of them")
     src.add_argument("--mcap", nargs="+", help="MCAP file(s) from export_mcap.py, or a directory of them")
+    src.add_argument("--lerobot", help="LeRobot v3.0 dataset folder (holding meta/info.json)")
     parser.add_argument("--out", required=True, help="dataset directory to create")
-    parser.add_argument("--image-size", type=int, default=64, help="HDF5: resize frames to this size")
-    parser.add_argument("--suite", default="libero", help="HDF5: suite name recorded in the manifest")
+    parser.add_argument("--image-size", type=int, default=64, help="HDF5/LeRobot: resize frames to this size")
+    parser.add_argument(
+        "--suite", default=None, help="HDF5 (default libero)/LeRobot: suite name in the manifest"
+    )
+    parser.add_argument(
+        "--camera-map",
+        nargs="+",
+        default=[],
+        metavar="THEIRS=OURS",
+        help="LeRobot: camera observation.images.THEIRS becomes our view OURS (agentview, wrist)",
+    )
+    parser.add_argument(
+        "--image-flip",
+        choices=["none", "vertical", "horizontal", "both"],
+        default="none",
+        help="LeRobot: flip frames (LIBERO's are stored upside down: both)",
+    )
     parser.add_argument(
         "--image-convention",
         choices=["auto", "opengl", "opencv"],
@@ -30,16 +47,34 @@ def main(argv=None) -> None:
     parser.add_argument("--val-fraction", type=float, default=0.1)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     args = parser.parse_args(argv)
+    if args.camera_map and not args.lerobot:
+        parser.error("--camera-map applies to --lerobot only")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import import_hdf5, import_mcap  # after argparse: --help stays instant
 
-    if args.hdf5:
+    if args.lerobot:
+        from tclewm_rl.data.lerobot import import_lerobot
+
+        bad = [m for m in args.camera_map if m.count("=") != 1 or not all(m.split("="))]
+        if bad:
+            parser.error(f"--camera-map entries {bad} must read THEIRS=OURS, e.g. front=agentview")
+        ds = import_lerobot(
+            args.lerobot,
+            args.out,
+            image_size=args.image_size,
+            camera_map=dict(m.split("=") for m in args.camera_map),
+            image_flip=args.image_flip,
+            suite=args.suite,
+            overwrite=args.overwrite,
+            val_fraction=args.val_fraction,
+        )
+    elif args.hdf5:
         paths = args.hdf5[0] if len(args.hdf5) == 1 else args.hdf5
         ds = import_hdf5(
             paths,
             args.out,
             image_size=args.image_size,
-            suite=args.suite,
+            suite=args.suite or "libero",
             image_convention=args.image_convention,
             max_demos_per_file=args.max_demos_per_file,
             overwrite=args.overwrite,

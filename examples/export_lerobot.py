@@ -1,0 +1,63 @@
+"""Export a demonstration dataset to the LeRobot v3.0 format (parquet tables + MP4 videos).
+
+    python examples/export_lerobot.py data/goal --out data/goal_lerobot
+    python examples/export_lerobot.py data/goal --out data/goal_lerobot --video-codec lossless
+
+Train a LeRobot policy on it (lerobot-train --dataset.repo_id=tclewm/goal --dataset.root=DIR), open it
+with TorchRL's LeRobotExperienceReplay, or import it back with
+examples/import_demos.py --lerobot DIR --out data/goal_back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+CODECS = ("h264", "av1", "hevc", "lossless")  # tclewm_rl.data.lerobot.VIDEO_CODECS (not imported: --help)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    parser.add_argument("--out", required=True, help="LeRobot dataset folder to create")
+    parser.add_argument("--repo-id", default="tclewm/demos", help="dataset name recorded in meta/tclewm.json")
+    parser.add_argument("--fps", type=float, default=None, help="frame rate (default: the dataset's, 20 Hz)")
+    parser.add_argument(
+        "--video-codec",
+        choices=CODECS,
+        default="h264",
+        help="h264 (default), av1 (LeRobot's default encoder), hevc, or lossless (exact frames)",
+    )
+    parser.add_argument("--crf", type=int, default=None, help="quality override (lower is better)")
+    parser.add_argument("--gop", type=int, default=2, help="frames between key frames (LeRobot: 2)")
+    parser.add_argument("--task-text", choices=["instruction", "name"], default="instruction")
+    parser.add_argument("--no-privileged", action="store_true", help="leave out privileged/* entries")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing LeRobot dataset")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from tclewm_rl.data.lerobot import LeRobotExportConfig, export_lerobot  # after argparse
+
+    cfg = LeRobotExportConfig(
+        repo_id=args.repo_id,
+        fps=args.fps,
+        video_codec=args.video_codec,
+        crf=args.crf,
+        gop=args.gop,
+        task_text=args.task_text,
+        privileged=not args.no_privileged,
+    )
+    out = export_lerobot(
+        args.dataset, args.out, config=cfg, overwrite=args.overwrite, progress=not args.no_progress
+    )
+    print(f"wrote LeRobot v3.0 dataset {out}")
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as e:
+        sys.exit(f"error: {e}")
