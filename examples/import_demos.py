@@ -35,7 +35,7 @@ def main(argv=None) -> None:
         "--image-flip",
         choices=["none", "vertical", "horizontal", "both"],
         default="none",
-        help="LeRobot: flip frames (LIBERO's are stored upside down: both)",
+        help="LeRobot: flip frames (LeRobot's LIBERO releases are upright: none)",
     )
     parser.add_argument(
         "--image-convention",

@@ -403,9 +403,6 @@ def _column(pa, x: np.ndarray):
     return pa.FixedSizeListArray.from_arrays(flat, x.shape[1])
 
 
-_DTYPES = {torch.float32: "float32", torch.float64: "float64", torch.bool: "bool", torch.int64: "int64"}
-
-
 def export_lerobot(
     dataset: DemoDataset | str | os.PathLike,
     out: str | os.PathLike,
@@ -984,8 +981,9 @@ def import_lerobot(
         src: the LeRobot dataset folder (holding ``meta/info.json``), e.g. a Hugging Face snapshot.
         image_size: frames are resized to ``image_size x image_size`` (``cv2.INTER_AREA``).
         camera_map: ``{dataset camera: our view}`` (see :func:`resolve_camera_map`).
-        image_flip: ``"none"``, ``"vertical"``, ``"horizontal"`` or ``"both"`` (LIBERO's frames are
-            stored as robosuite renders them, upside down: ``"both"`` turns them upright).
+        image_flip: ``"none"``, ``"vertical"``, ``"horizontal"`` or ``"both"``. LeRobot's LIBERO
+            releases are already upright (LeRobot turns the simulator's frames by 180 degrees to
+            match them: ``processor/env_processor.py``), so they need ``"none"``.
         suite: suite name for the manifest (default: the exporter's, else ``"lerobot"``).
 
     Raises:

@@ -123,17 +123,16 @@ def test_layout_follows_lerobot_v3(tmp_path, smooth):
         assert c.streams.video[0].frames in (0, 45) and sum(1 for _ in c.decode(video=0)) == 45
 
 
-def test_torchrl_reader_opens_the_export_offline(tmp_path, monkeypatch, dataset):
-    """TorchRL's LeRobotExperienceReplay, pointed at a local Hugging Face cache, reads our export."""
+def _torchrl_reader(out: Path, tmp_path: Path, monkeypatch, repo_id: str):
+    """TorchRL's LeRobotExperienceReplay on ``out``, through a local Hugging Face cache, offline."""
     hub = pytest.importorskip("huggingface_hub")
     datasets = pytest.importorskip("datasets")
     pytest.importorskip("torchcodec")  # frame decoding of TorchRL's VideoClipRef
     from torchrl.data.datasets import LeRobotExperienceReplay
 
-    out = export_lerobot(dataset, tmp_path / "lr", config=L.LeRobotExportConfig(video_codec="lossless"))
     # the cache layout snapshot_download resolves offline: refs/main -> snapshots/<commit>/
     cache = tmp_path / "hf" / "hub"
-    repo = cache / "datasets--local--toy"
+    repo = cache / ("datasets--" + repo_id.replace("/", "--"))
     commit = "0" * 40
     (repo / "refs").mkdir(parents=True)
     (repo / "refs" / "main").write_text(commit)
@@ -144,7 +143,13 @@ def test_torchrl_reader_opens_the_export_offline(tmp_path, monkeypatch, dataset)
     monkeypatch.setattr(hub.constants, "HF_HUB_CACHE", str(cache))
     monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", tmp_path / "hf" / "datasets")
     monkeypatch.setattr(datasets.config, "HF_HUB_OFFLINE", True)
-    rb = LeRobotExperienceReplay("local/toy", root=tmp_path / "torchrl", download=True, batch_size=4)
+    return LeRobotExperienceReplay(repo_id, root=tmp_path / "torchrl", download=True, batch_size=4)
+
+
+def test_torchrl_reader_opens_the_export_offline(tmp_path, monkeypatch, dataset):
+    """An independent reader: TorchRL's LeRobotExperienceReplay gets our actions, boundaries, frames."""
+    out = export_lerobot(dataset, tmp_path / "lr", config=L.LeRobotExportConfig(video_codec="lossless"))
+    rb = _torchrl_reader(out, tmp_path, monkeypatch, "local/toy")
     data = rb.storage._storage
     assert len(rb) == dataset.num_frames
     assert torch.equal(data["action"], dataset.data[K.ACTION])
@@ -157,6 +162,23 @@ def test_torchrl_reader_opens_the_export_offline(tmp_path, monkeypatch, dataset)
         frames = data["observation", "image", view].decode()  # torchcodec, uint8 [N, 3, H, W]
         assert torch.equal(frames, dataset.data[K.PIXELS, view])
     assert data.get("language_instruction").tolist()[:1] == ["a"]  # task strings joined on task_index
+    assert rb.sample()["action"].shape == (4, 7)
+
+
+def test_files_roll_over_at_their_size_limits(tmp_path, monkeypatch, dataset):
+    cfg = L.LeRobotExportConfig(video_codec="lossless", chunks_size=2)
+    cfg.data_files_size_in_mb = cfg.video_files_size_in_mb = 1e-6  # a new file for every episode
+    out = export_lerobot(dataset, tmp_path / "lr", config=cfg, progress=False)
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    locs = [(e["data/chunk_index"], e["data/file_index"]) for e in eps]
+    assert locs == [(i // 2, i % 2) for i in range(dataset.num_episodes)]  # chunks of chunks_size files
+    assert all(e["videos/observation.images.wrist/from_timestamp"] == 0.0 for e in eps)
+    assert len(list((out / "videos/observation.images.wrist").rglob("*.mp4"))) == dataset.num_episodes
+    back = import_lerobot(out, tmp_path / "back", image_size=16, progress=False)
+    _assert_same(dataset, back, [*NON_PIXEL, K.PIXELS_AGENTVIEW, K.PIXELS_WRIST])
+    data = _torchrl_reader(out, tmp_path, monkeypatch, "local/rolled").storage._storage
+    assert torch.equal(data["action"], dataset.data[K.ACTION])
+    assert torch.equal(data["observation", "image", "wrist"].decode(), dataset.data[K.PIXELS_WRIST])
 
 
 # ---------------------------------------------------------------------------- a dataset in LeRobot's layout
