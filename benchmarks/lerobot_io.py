@@ -3,8 +3,8 @@
     python examples/collect_demos.py --suite spatial --demos-per-task 2 --out data/spatial_small
     python benchmarks/lerobot_io.py data/spatial_small
 
-For one dataset, measured one after another in this process (each writer and reader once; a shared
-machine makes single timings noisy, so the load average is printed with them):
+For one dataset, in this process, in interleaved rounds (median over --repeats; a shared machine
+makes timings noisy, so the load average is printed with them):
   ours                 the dataset's own folder (manifest + memory maps; du, i.e. blocks in use)
   mcap (png)           export_mcap / import_mcap, lossless PNG images
   lerobot <codec>      export_lerobot / import_lerobot for the h264 (default) and lossless codecs,
@@ -18,6 +18,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import argparse  # noqa: E402
+import shutil  # noqa: E402
+import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -39,7 +41,8 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("dataset", help="a DemoDataset directory")
-    parser.add_argument("--codecs", nargs="+", default=["h264", "lossless"])
+    parser.add_argument("--codecs", nargs="+", default=["h264", "av1", "lossless"])
+    parser.add_argument("--repeats", type=int, default=3, help="rounds; the median time is printed")
     args = parser.parse_args()
     import tclewm_rl.envs  # noqa: F401  (the export reads task instructions from it: not timed)
     from tclewm_rl import keys as K
@@ -55,34 +58,42 @@ def main() -> None:
         f"{'format':18s} {'export fr/s':>11s} {'import fr/s':>11s} {'size MB':>8s} {'x ours':>7s}  pixel err"
     )
     print(f"{'ours':18s} {'':>11s} {'':>11s} {ours / 1e6:8.1f} {1.0:7.2f}")
+    px = ds.schema["pixels/agentview"]["shape"][1]
+    contenders = {"mcap (png)": None, **{f"lerobot {c}": c for c in args.codecs}}
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in contenders}
+    sizes, errors = {}, {}
     with tempfile.TemporaryDirectory(dir=Path(args.dataset).parent) as tmp:
         tmp = Path(tmp)
-        t = time.perf_counter()
-        (mcap,) = export_mcap(ds, tmp / "x.mcap", progress=False)
-        t_exp = time.perf_counter() - t
-        t = time.perf_counter()
-        import_mcap(mcap, tmp / "mcap_back")
-        t_imp = time.perf_counter() - t
-        size = du(mcap)
-        print(
-            f"{'mcap (png)':18s} {n / t_exp:11.0f} {n / t_imp:11.0f} {size / 1e6:8.1f} {size / ours:7.2f}  0"
-        )
-        for codec in args.codecs:
-            out = tmp / f"lr_{codec}"
-            t = time.perf_counter()
-            export_lerobot(ds, out, config=LeRobotExportConfig(video_codec=codec), progress=False)
-            t_exp = time.perf_counter() - t
-            t = time.perf_counter()
-            size_px = ds.schema["pixels/agentview"]["shape"][1]
-            back = import_lerobot(out, tmp / f"back_{codec}", image_size=size_px, progress=False)
-            t_imp = time.perf_counter() - t
-            err = max(
-                float((ds.data[k].float() - back.data[k].float()).abs().mean())
-                for k in (K.PIXELS_AGENTVIEW, K.PIXELS_WRIST)
-            )
-            size = du(out)
-            print(f"{'lerobot ' + codec:18s} {n / t_exp:11.0f} {n / t_imp:11.0f} {size / 1e6:8.1f} "
-                  f"{size / ours:7.2f}  {err:.2f}")  # fmt: skip
+        for r in range(args.repeats):  # interleaved rounds spread a shared machine's load evenly
+            for name, codec in contenders.items():
+                out, back_dir = (
+                    tmp / f"{name.replace(' ', '_')}_{r}",
+                    tmp / f"back_{name.replace(' ', '_')}_{r}",
+                )
+                t0 = time.perf_counter()
+                if codec is None:
+                    (out,) = export_mcap(ds, out.with_suffix(".mcap"), progress=False)
+                else:
+                    export_lerobot(ds, out, config=LeRobotExportConfig(video_codec=codec), progress=False)
+                t1 = time.perf_counter()
+                if codec is None:
+                    back = import_mcap(out, back_dir)
+                else:
+                    back = import_lerobot(out, back_dir, image_size=px, progress=False)
+                t2 = time.perf_counter()
+                times[name].append((t1 - t0, t2 - t1))
+                sizes[name] = du(out)
+                errors[name] = max(
+                    float((ds.data[k].float() - back.data[k].float()).abs().mean())
+                    for k in (K.PIXELS_AGENTVIEW, K.PIXELS_WRIST)
+                )
+                shutil.rmtree(back_dir)
+                shutil.rmtree(out) if out.is_dir() else out.unlink()
+    for name in contenders:
+        t_exp = statistics.median(t for t, _ in times[name])
+        t_imp = statistics.median(t for _, t in times[name])
+        print(f"{name:18s} {n / t_exp:11.0f} {n / t_imp:11.0f} {sizes[name] / 1e6:8.1f} "
+              f"{sizes[name] / ours:7.2f}  {errors[name]:.2f}")  # fmt: skip
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

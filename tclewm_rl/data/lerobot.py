@@ -331,6 +331,7 @@ class _VideoFileWriter:
 
     def __init__(self, path: Path, codec: VideoCodec, fps: Fraction, gop: int, height: int, width: int):
         av = _av()
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its config banner on stderr otherwise
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.container = av.open(str(path), "w")
