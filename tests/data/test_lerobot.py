@@ -229,6 +229,7 @@ def write_lerobot_dataset(root: Path, *, task_column="task", storage="video", ve
         "observation.state": {"dtype": "float32", "shape": [10], "names": names},
         "action": {"dtype": "float32", "shape": [7], "names": None},
         "next.success": {"dtype": "bool", "shape": [1], "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": [3], "names": None},
         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
         "frame_index": {"dtype": "int64", "shape": [1], "names": None},
         "episode_index": {"dtype": "int64", "shape": [1], "names": None},
@@ -249,6 +250,7 @@ def write_lerobot_dataset(root: Path, *, task_column="task", storage="video", ve
         "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), 10),
         "action": pa.array(list(action)),  # a variable-length list column, as older writers made
         "next.success": pa.array(frame_index == np.repeat(np.array(lengths) - 1, lengths)),
+        "observation.environment_state": pa.array(list(state[:, :3] * 2)),
         "timestamp": pa.array((frame_index / fps).astype(np.float32)),
         "frame_index": pa.array(frame_index),
         "episode_index": pa.array(ep_index),
@@ -304,6 +306,9 @@ def test_import_handwritten_lerobot_dataset(tmp_path, task_column, storage):
         ds.data[K.GRIPPER_QPOS], state[:, 3:5]
     )
     assert torch.equal(ds.data[K.PROPRIO, "state"], state[:, 5:])  # unmatched names: kept under their own key
+    assert torch.equal(
+        ds.data[K.PRIVILEGED, "environment_state"], state[:, :3] * 2
+    )  # sim state: not an input
     done = ds.data[K.NEXT, K.DONE].flatten().tolist()
     assert done == [False] * 4 + [True] + [False] * 6 + [True]
     assert ds.data[K.NEXT, K.SUCCESS].flatten().tolist() == done
@@ -417,6 +422,10 @@ def test_cli_export_then_import(tmp_path, monkeypatch, smooth):
     with pytest.raises(SystemExit) as exc:
         runpy.run_path(str(ROOT / "examples" / "export_lerobot.py"), run_name="__main__")
     assert str(exc.value.code).startswith("error:") and "--overwrite" in str(exc.value.code)
+    monkeypatch.setattr(sys, "argv", ["export_lerobot.py", "--help"])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_path(str(ROOT / "examples" / "export_lerobot.py"), run_name="__main__")
+    assert exc.value.code == 0
 
 
 def test_helpers_and_config_validation():
