@@ -119,6 +119,22 @@ def test_layout_follows_lerobot_v3(tmp_path, smooth):
     pd = pytest.importorskip("pandas")
     tasks = pd.read_parquet(out / "meta/tasks.parquet")
     assert list(tasks.index) == ["reach the cube", "push it"] and tasks.loc["push it"].task_index == 1
+    # data/ as LeRobot loads it: datasets' parquet loader cast to the features of info.json
+    # (lerobot.datasets.feature_utils.get_hf_features_from_features)
+    hf = pytest.importorskip("datasets")
+    hf_features = hf.Features(
+        {
+            k: hf.Value(ft["dtype"])
+            if ft["shape"] == [1]
+            else hf.Sequence(hf.Value(ft["dtype"]), length=ft["shape"][0])
+            for k, ft in feats.items()
+            if ft["dtype"] != "video"
+        }
+    )
+    files = [str(out / "data/chunk-000/file-000.parquet")]
+    frames = hf.load_dataset("parquet", data_files=files, features=hf_features, split="train",
+                             cache_dir=str(tmp_path / "hf_cache"))  # fmt: skip
+    assert frames.num_rows == 45 and frames[0]["action"] == smooth.data[K.ACTION][0].tolist()
     with av.open(str(out / "videos/observation.images.wrist/chunk-000/file-000.mp4")) as c:
         assert c.streams.video[0].frames in (0, 45) and sum(1 for _ in c.decode(video=0)) == 45
 
