@@ -86,7 +86,7 @@ from tclewm_rl.analysis.decodability import ORDERS, linear_decodability
 from tclewm_rl.analysis.latent_stats import latent_ep, latent_norms
 from tclewm_rl.analysis.plots import plot_attention_overlay, plot_norm_histograms, plot_task_pca
 from tclewm_rl.analysis.variance import variance_allocation
-from tclewm_rl.trainers.common import config_field as _f
+from tclewm_rl.config import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +235,7 @@ class EncoderCheckpoint:
 
 def load_encoder(path, *, label: str | None = None, device="cpu") -> EncoderCheckpoint:
     """The frozen encoder of a world-model checkpoint (``checkpoint.pt`` or its run directory)."""
-    from tclewm_rl.trainers.world_model import load_world_model
+    from tclewm_rl.checkpoints import load_world_model
 
     wm, meta = load_world_model(path, device=device)
     enc = wm["encoder"].module
@@ -809,8 +809,8 @@ def analyze_checkpoints(
     Returns:
         the ``report.json`` content (see the module docstring).
     """
+    from tclewm_rl.config import resolve_device
     from tclewm_rl.data import DemoDataset
-    from tclewm_rl.trainers.common import resolve_device
 
     t0 = time.perf_counter()
     unknown = sorted(set(options) - {f.name for f in dataclasses.fields(ReportConfig)})

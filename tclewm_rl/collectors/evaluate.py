@@ -12,7 +12,7 @@ as mean ± std over the eval seeds, stage-wise grasp / placement-given-grasp rat
 ``results.md`` (the same as a table) and a few ``videos/*.mp4`` (both cameras side by side, the
 success flag drawn on every frame).
 
-Policies: a BC checkpoint (:func:`tclewm_rl.trainers.bc.load_bc_policy`, wrapped in
+Policies: a BC checkpoint (:func:`tclewm_rl.checkpoints.load_bc_policy`, wrapped in
 :class:`~tclewm_rl.modules.policy.ActionChunkExecutor`) or ``"expert"``, the task's scripted
 expert (so that success counting can be checked against a policy whose behaviour is known).
 """
@@ -40,7 +40,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from tclewm_rl import keys
-from tclewm_rl.trainers.common import config_field as _f
+from tclewm_rl.config import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -222,11 +222,11 @@ def make_bc_actor(
     encoder_checkpoint: str = "",
     device: str = "cpu",
 ):
-    """A BC checkpoint as a per-step actor: :func:`~tclewm_rl.trainers.bc.load_bc_policy` inside
+    """A BC checkpoint as a per-step actor: :func:`~tclewm_rl.checkpoints.load_bc_policy` inside
     :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` (executes ``execution_horizon`` actions
     of each chunk; 0 = all H)."""
+    from tclewm_rl.checkpoints import load_bc_policy
     from tclewm_rl.modules.policy import ActionChunkExecutor
-    from tclewm_rl.trainers.bc import load_bc_policy
 
     torch.manual_seed(seed)  # the policy's noise stream in this worker
     policy, _ = load_bc_policy(checkpoint, device=device, encoder_checkpoint=encoder_checkpoint or None)
@@ -242,7 +242,7 @@ def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: 
     """Refuse a policy trained for another suite, task set, action space or image size.
 
     Args:
-        meta: the ``meta`` of :func:`~tclewm_rl.trainers.bc.load_bc_policy`.
+        meta: the ``meta`` of :func:`~tclewm_rl.checkpoints.load_bc_policy`.
         suite, tasks: what is to be evaluated.
         image_size: the env's camera size.
 
@@ -492,7 +492,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     expert = cfg.policy == "expert"
     meta: dict[str, Any] = {"kind": "expert"}
     if not expert:
-        from tclewm_rl.trainers.bc import load_bc_policy
+        from tclewm_rl.checkpoints import load_bc_policy
 
         # Load once here: bad checkpoints, a missing encoder checkpoint or a mismatch fail before
         # any worker starts.

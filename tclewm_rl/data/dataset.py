@@ -38,6 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from tclewm_rl import keys as K
+from tclewm_rl.errors import TclewmError
 
 logger = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ REQUIRED_KEYS: tuple = (K.ACTION, K.TASK_ID, K.EPISODE, K.STEP, (K.NEXT, K.DONE)
 _VERSIONED_PACKAGES = ("tclewm-rl", "torch", "torchrl", "tensordict", "numpy", "mujoco", "dm-control")
 
 
-class DatasetError(RuntimeError):
+class DatasetError(TclewmError, RuntimeError):
     """A dataset on disk is missing, inconsistent with its manifest, or cannot be written."""
 
 

@@ -14,6 +14,7 @@ import importlib
 import logging
 
 from tclewm_rl.envs.tasks.base import TaskSpec
+from tclewm_rl.errors import TclewmError, UnknownNameError
 
 logger = logging.getLogger(__name__)
 
@@ -21,14 +22,14 @@ SUITES: tuple[str, ...] = ("spatial", "object", "goal", "long")
 EXTRA_SUITES: tuple[str, ...] = ("smoke",)
 
 
-class SuiteNotAvailable(LookupError):
+class SuiteNotAvailable(TclewmError, LookupError):
     """A known suite whose task module has not been written yet."""
 
 
 @functools.cache
 def _load(suite: str) -> tuple[TaskSpec, ...]:
     if suite not in SUITES + EXTRA_SUITES:
-        raise KeyError(
+        raise UnknownNameError(
             f"unknown suite {suite!r}; valid suites: {list(SUITES)} (and dev: {list(EXTRA_SUITES)})"
         )
     module_name = f"tclewm_rl.envs.tasks.{suite}"
@@ -82,7 +83,7 @@ def get_task(suite: str, task: str) -> TaskSpec:
     for t in tasks:
         if t.name == task:
             return t
-    raise KeyError(f"unknown task {task!r} in suite {suite!r}; valid tasks: {[t.name for t in tasks]}")
+    raise UnknownNameError(f"unknown task {task!r} in suite {suite!r}; valid tasks: {[t.name for t in tasks]}")
 
 
 def task_id(suite: str, task: str) -> int:

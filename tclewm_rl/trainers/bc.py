@@ -25,27 +25,30 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import re
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torch import nn
 
 from tclewm_rl import keys
-from tclewm_rl.modules.dit_policy import DiTHead, DiTHeadConfig, visual_tokens
+from tclewm_rl.checkpoints import (
+    BC_CHECKPOINT_FORMAT,
+    WM_CHECKPOINT_FORMAT,
+    _wm_checkpoint_file,
+    build_frozen_encoder,
+    load_bc_policy,
+)
+from tclewm_rl.config import config_field as _f
+from tclewm_rl.modules.dit_policy import DiTHeadConfig, visual_tokens
+from tclewm_rl.modules.oracle import OracleStateHead, StateFeatures
 from tclewm_rl.modules.policy import (
     ActionNormalizer,
     FlowMatchingPolicy,
-    ViewTokensAdapter,
     make_bc_policy,
-    make_bc_policy_from_hparams,
 )
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
@@ -64,7 +67,6 @@ from tclewm_rl.trainers.common import (
     set_rng_state,
     warmup_cosine,
 )
-from tclewm_rl.trainers.common import config_field as _f
 from tclewm_rl.trainers.token_cache import TokenCache, encode_frames, file_digest
 
 log = logging.getLogger(__name__)
@@ -85,7 +87,6 @@ __all__ = [
     "train_bc",
 ]
 
-BC_CHECKPOINT_FORMAT = "tclewm-rl/bc-policy/1"
 PAD_MASK = "pad_mask"  # [*, H] bool: chunk step past the episode end (the last action repeated)
 
 # ``paper``: AdamW 2e-4, batch 256, 40k steps (paper appendix). ``cpu``: batch 64 at a slightly
@@ -273,165 +274,8 @@ class BCData:
 
 
 # ----------------------------------------------------------------------------------------------
-# Oracle-state baseline
-# ----------------------------------------------------------------------------------------------
-class StateFeatures(TensorDictModuleBase):
-    """Concatenates state entries (proprio + privileged) into one "token" ``VISUAL_TOKENS`` [*, 1, F]
-    for the oracle-state policy (normalisation and tokenisation happen in :class:`OracleStateHead`).
-
-    Examples:
-        >>> f = StateFeatures([keys.EE_POS, keys.GRIPPER_QPOS])
-        >>> td = TensorDict({keys.EE_POS: torch.zeros(4, 3), keys.GRIPPER_QPOS: torch.ones(4, 2)}, [4])
-        >>> f(td)[keys.VISUAL_TOKENS].shape
-        torch.Size([4, 1, 5])
-    """
-
-    def __init__(self, state_keys: Sequence):
-        super().__init__()
-        self.state_keys = [tuple(k) if isinstance(k, list) else k for k in state_keys]
-        self.in_keys = list(self.state_keys)
-        self.out_keys = [keys.VISUAL_TOKENS]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [k for k in self.state_keys if k not in tensordict.keys(True, True)]
-        if missing:
-            raise KeyError(
-                f"the oracle-state policy needs {missing}, which the input lacks; it was trained on a "
-                "dataset with these proprio/privileged entries: evaluate it on the same suite's envs"
-            )
-        batch = tensordict.batch_size
-        parts = [tensordict.get(k).to(torch.float32).reshape(*batch, -1) for k in self.state_keys]
-        tensordict.set(keys.VISUAL_TOKENS, torch.cat(parts, -1).unsqueeze(-2))
-        return tensordict
-
-
-class OracleStateHead(nn.Module):
-    """The DiT head on ground-truth state: z-scores the state vector [*, 1, F] with the dataset
-    statistics (buffers), maps each state entry (a slice of F) by its own linear layer to one token
-    of width C, and runs :class:`DiTHead` over those K tokens. Trains end to end with the head
-    (the projection is part of the head, so ``FlowMatchingBCLoss`` updates it).
-
-    Args:
-        cfg: the DiT head config (``num_visual_tokens`` = number of state entries K, ``token_dim`` = C).
-        dims: size of each state entry (sum = F).
-        mean, std: [F] state statistics.
-
-    Examples:
-        >>> cfg = DiTHeadConfig(token_dim=8, num_tasks=2, num_visual_tokens=2, width=16, depth=1, heads=2)
-        >>> head = OracleStateHead(cfg, [3, 2], torch.zeros(5), torch.ones(5))
-        >>> x, g, task = torch.randn(4, 8, 7), torch.rand(4), torch.zeros(4, dtype=torch.long)
-        >>> head(x, g, torch.randn(4, 1, 5), task).shape  # state [*, 1, F=5] -> 2 tokens
-        torch.Size([4, 8, 7])
-    """
-
-    def __init__(self, cfg: DiTHeadConfig, dims: Sequence[int], mean: torch.Tensor, std: torch.Tensor):
-        super().__init__()
-        dims = [int(d) for d in dims]
-        if len(dims) != cfg.num_visual_tokens:
-            raise ValueError(f"{len(dims)} state entries but cfg.num_visual_tokens={cfg.num_visual_tokens}")
-        self.cfg = cfg
-        self.dims = dims
-        self.dit = DiTHead(cfg)
-        self.proj = nn.ModuleList(nn.Linear(d, cfg.token_dim) for d in dims)
-        std = torch.as_tensor(std, dtype=torch.float32)
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("std", torch.where(std < 1e-6, torch.ones_like(std), std))
-
-    def tokenize(self, state: torch.Tensor) -> torch.Tensor:
-        """[*, 1, F] → [*, K, C]."""
-        if state.shape[-2:] != (1, sum(self.dims)):
-            raise ValueError(f"oracle state must be [*, 1, {sum(self.dims)}], got {tuple(state.shape)}")
-        x = ((state.squeeze(-2) - self.mean) / self.std).split(self.dims, dim=-1)
-        return torch.stack([p(xi) for p, xi in zip(self.proj, x)], dim=-2)
-
-    def prepare(self, tokens: torch.Tensor, task_id: torch.Tensor, *, gammas=None) -> dict:
-        return self.dit.prepare(self.tokenize(tokens), task_id, gammas=gammas)
-
-    def velocity(self, noisy_actions: torch.Tensor, gamma: torch.Tensor, ctx: dict) -> torch.Tensor:
-        return self.dit.velocity(noisy_actions, gamma, ctx)
-
-    def forward(self, noisy_actions, gamma, tokens, task_id) -> torch.Tensor:
-        return self.dit(noisy_actions, gamma, self.tokenize(tokens), task_id)
-
-
-# ----------------------------------------------------------------------------------------------
 # Encoders
 # ----------------------------------------------------------------------------------------------
-def _wm_checkpoint_file(path: str | os.PathLike) -> Path:
-    p = Path(path)
-    if p.is_dir():
-        p = p / CHECKPOINT_NAME
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"world-model checkpoint {str(path)!r} does not exist; train one with examples/train_wm.py "
-            "or pass the right --wm-checkpoint"
-        )
-    return p
-
-
-def _state_digest(module: nn.Module) -> str:
-    """SHA-256 of a module's state dict (names, shapes and bytes), e.g. of a random encoder."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for name, t in sorted(module.state_dict().items()):
-        h.update(name.encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def build_frozen_encoder(
-    kind: str,
-    wm_checkpoint: str | os.PathLike | None = None,
-    *,
-    encoder_config: dict | None = None,
-    seed: int = 0,
-    device="cpu",
-):
-    """The frozen multi-view encoder of a world-model checkpoint (``kind="wm"``) or a randomly
-    initialised one of the same architecture (``kind="random"``: the architecture comes from
-    ``wm_checkpoint`` or from ``encoder_config``; the weights from ``seed``).
-
-    Returns:
-        ``(encoder, info)``: a :class:`~tclewm_rl.modules.policy.ViewTokensAdapter` around the
-        ``MultiViewEncoder`` (eval mode, ``requires_grad=False``) and a dict with ``kind``,
-        ``checkpoint`` (resolved path, ``wm`` only), ``digest`` (SHA-256 of the checkpoint file for
-        ``wm``, of the weights for ``random``), ``encoder_config`` and ``seed``.
-    """
-    from tclewm_rl.modules.factories import make_encoder
-    from tclewm_rl.modules.presets import EncoderConfig, WorldModelConfig
-    from tclewm_rl.trainers.world_model import load_world_model
-
-    if kind == "wm":
-        if wm_checkpoint is None:
-            raise ValueError("kind='wm' needs the world-model checkpoint")
-        path = _wm_checkpoint_file(wm_checkpoint)
-        wm, meta = load_world_model(path, device=device)
-        net = wm["encoder"].module
-        enc_cfg = WorldModelConfig(**meta["model_config"]).encoder
-        info = {"checkpoint": str(path.resolve()), "digest": file_digest(path)}
-    elif kind == "random":
-        if encoder_config is not None:
-            enc_cfg = EncoderConfig(**encoder_config)
-        elif wm_checkpoint is not None:
-            state = load_checkpoint(_wm_checkpoint_file(wm_checkpoint))
-            enc_cfg = WorldModelConfig(**state["model_config"]).encoder
-        else:
-            raise ValueError("kind='random' needs wm_checkpoint or encoder_config for the architecture")
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            net = make_encoder(enc_cfg)
-        net.to(device)
-        info = {"checkpoint": None, "digest": _state_digest(net)}
-    else:
-        raise ValueError(f"{kind=} must be 'wm' or 'random'")
-    net.requires_grad_(False)
-    net.eval()
-    info.update(kind=kind, encoder_config=dataclasses.asdict(enc_cfg), seed=seed)
-    return ViewTokensAdapter(net, cameras=enc_cfg.views), info
-
-
 def _cache_name(path: Path, kind: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", f"{path.name}-{kind}")[:80]
 
@@ -671,7 +515,7 @@ class BCTrainer:
             else None,
             "dataset": {"path": str(self.dataset.path), "manifest_digest": _dataset_digest(self.dataset)},
             "action_stats": {k: v.tolist() for k, v in self.dataset.stats[keys.ACTION].items()},
-            "versions": {"torch": torch.__version__},
+            "versions": {"torch": str(torch.__version__)},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -706,94 +550,6 @@ class BCTrainer:
 
 
 # ----------------------------------------------------------------------------------------------
-# Loading a trained policy (evaluation, benchmarks)
-# ----------------------------------------------------------------------------------------------
-def load_bc_policy(
-    path: str | os.PathLike, *, device="cpu", encoder_checkpoint: str | os.PathLike | None = None
-) -> tuple[TensorDictModuleBase, dict[str, Any]]:
-    """Rebuild a trained BC policy for rollouts from ``checkpoint.pt`` (or a run directory).
-
-    The returned module reads env observations (pixels through the frozen encoder, or proprio +
-    privileged state for the oracle) and ``keys.TASK_ID`` and writes ``keys.ACTION_CHUNK``
-    [*, H, 7]; wrap it in :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` for an env. It has
-    ``.horizon``.
-
-    Args:
-        path: the BC checkpoint.
-        device: where the policy runs.
-        encoder_checkpoint: override the world-model checkpoint path stored in the BC checkpoint
-            (e.g. after moving files); its SHA-256 must still match.
-
-    Returns:
-        ``(policy, meta)`` with ``meta = {"kind", "env", "step", "encoder", "train_config"}``.
-
-    Raises:
-        FileNotFoundError: the BC checkpoint or the world-model checkpoint it needs is missing.
-        ValueError: not a BC checkpoint, or the encoder checkpoint changed since training.
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / CHECKPOINT_NAME
-    state = load_checkpoint(p, map_location=device)
-    if state.get("format") != BC_CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{p} is not a BC policy checkpoint (format={state.get('format')!r}, expected "
-            f"{BC_CHECKPOINT_FORMAT!r}); train one with examples/train_bc.py"
-        )
-    rec = state["policy"]
-    kind = rec["kind"]
-    hp = rec["hparams"]
-    enc = rec["encoder"]
-    if kind == "oracle":
-        cfg = DiTHeadConfig(**hp["head"])
-        dims = enc["dims"]
-        head = OracleStateHead(cfg, dims, torch.zeros(sum(dims)), torch.ones(sum(dims)))
-        head.load_state_dict(rec["head"])
-        core = FlowMatchingPolicy(
-            head, ActionNormalizer(torch.zeros(cfg.action_dim), torch.ones(cfg.action_dim)),
-            num_steps=hp["num_steps"], grid=hp["grid"], action_low=hp["action_low"],
-            action_high=hp["action_high"],
-        )  # fmt: skip
-        core.normalizer.load_state_dict(rec["normalizer"])
-        policy = TensorDictSequential(StateFeatures([tuple(k) for k in enc["state_keys"]]), core)
-        policy.horizon = core.horizon
-    else:
-        if kind == "random":
-            # the weights come from the seed; the digest proves they are the ones trained on
-            encoder, info = build_frozen_encoder(
-                "random", encoder_config=enc["encoder_config"], seed=enc.get("seed", 0), device=device
-            )
-        else:
-            ckpt = Path(encoder_checkpoint) if encoder_checkpoint else Path(enc["checkpoint"])
-            if not (ckpt.is_file() or (ckpt / CHECKPOINT_NAME).is_file()):
-                raise FileNotFoundError(
-                    f"the policy {p} reads the frozen encoder of the world-model checkpoint {str(ckpt)!r}, "
-                    "which does not exist; restore it or pass its new location (--encoder-checkpoint)"
-                )
-            encoder, info = build_frozen_encoder("wm", ckpt, device=device)
-        if info["digest"] != enc["digest"]:
-            what = "world-model checkpoint " + str(info["checkpoint"]) if kind == "wm" else "random encoder"
-            raise ValueError(
-                f"the {what} changed since the policy was trained (SHA-256 {info['digest'][:12]} != "
-                f"{enc['digest'][:12]}); the policy only works with the encoder it was trained on"
-            )
-        hp = {**hp, "cameras": list(info["encoder_config"]["views"])}
-        policy = make_bc_policy_from_hparams(hp, encoder=encoder)
-        policy.head.load_state_dict(rec["head"])
-        policy.normalizer.load_state_dict(rec["normalizer"])
-    policy.to(device).eval()
-    meta = {
-        "kind": kind,
-        "env": rec["env"],
-        "step": state["step"],
-        "encoder": enc,
-        "train_config": state["train_config"],
-        "checkpoint": str(p),
-    }
-    return policy, meta
-
-
-# ----------------------------------------------------------------------------------------------
 # The recipe
 # ----------------------------------------------------------------------------------------------
 def _prepare_out(cfg: TrainBCConfig) -> Path:
@@ -804,7 +560,7 @@ def resolve_dataset_path(cfg: TrainBCConfig) -> Path:
     """``cfg.data``, or the dataset recorded in the world-model checkpoint."""
     if cfg.data:
         return Path(cfg.data)
-    state = load_checkpoint(_wm_checkpoint_file(cfg.wm_checkpoint))
+    state = load_checkpoint(_wm_checkpoint_file(cfg.wm_checkpoint), expect_format=WM_CHECKPOINT_FORMAT)
     return Path(state["dataset"]["path"])
 
 
@@ -853,7 +609,7 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     ckpt_path = out / CHECKPOINT_NAME
     logger_state = None
     if cfg.resume:
-        state = load_checkpoint(ckpt_path)
+        state = load_checkpoint(ckpt_path, expect_format=BC_CHECKPOINT_FORMAT)
         saved = TrainBCConfig(**state["train_config"])
         changed = {
             k: (getattr(saved, k), getattr(cfg, k))

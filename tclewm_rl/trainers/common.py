@@ -1,5 +1,7 @@
 """Pieces every training loop here shares: precision, devices, distributed set-up, schedules,
-atomic checkpoints with RNG state (for bit-identical resume), loggers and a typed-config CLI.
+RNG state for checkpoints (for bit-identical resume), loggers and the run directory. Checkpoint
+files and the typed-config CLI live below the trainers (:mod:`tclewm_rl.checkpoints`,
+:mod:`tclewm_rl.config`) and are re-exported here.
 
 Kept free of any model or dataset so that world-model and BC training (and a user's own loop)
 reuse them unchanged.
@@ -7,7 +9,6 @@ reuse them unchanged.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import logging
@@ -15,14 +16,17 @@ import math
 import os
 import random
 import sys
-import tempfile
-import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
+
+# Moved below trainers (evaluation and analysis use them too); re-exported here for old imports.
+from tclewm_rl.checkpoints import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from tclewm_rl.config import config_field, config_from_args, config_parser, resolve_device
+from tclewm_rl.errors import TclewmError
 
 log = logging.getLogger(__name__)
 
@@ -56,28 +60,6 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # Devices and precision
 # ----------------------------------------------------------------------------------------------
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """``"auto"`` → CUDA when available (the local rank's GPU under torchrun), else CPU.
-
-    Examples:
-        >>> resolve_device("cpu")
-        device(type='cpu')
-    """
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        return torch.device("cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise ValueError(f"{device=} is not a torch device; use 'auto', 'cpu' or 'cuda[:N]'") from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"{device=} asked for CUDA but torch.cuda.is_available() is False; use 'cpu'")
-    return dev
-
-
 def cpu_supports_bf16() -> bool:
     """Whether this CPU has native bf16 matrix units (AMX-BF16 or AVX512-BF16).
 
@@ -153,7 +135,7 @@ def warmup_cosine(total_steps: int, warmup_frac: float = 0.01, min_ratio: float 
 # ----------------------------------------------------------------------------------------------
 # Reproducibility and checkpoints
 # ----------------------------------------------------------------------------------------------
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(TclewmError, RuntimeError):
     """Raised when a loss turns NaN/inf; training stops and no checkpoint is written."""
 
 
@@ -164,10 +146,19 @@ def seed_everything(seed: int) -> None:
 
 
 def rng_state() -> dict[str, Any]:
-    """All global RNG states (python, numpy, torch CPU and CUDA) for a checkpoint."""
+    """All global RNG states (python, numpy, torch CPU and CUDA) for a checkpoint, as tensors and
+    plain Python values (so that the checkpoint loads with ``weights_only=True``)."""
+    version, internal, gauss_next = random.getstate()
+    np_state = np.random.get_state(legacy=False)  # {"bit_generator", "state": {"key", "pos"}, ...}
     state = {
-        "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        "python": {"version": version, "state": list(internal), "gauss_next": gauss_next},
+        "numpy": {
+            "bit_generator": np_state["bit_generator"],
+            "key": torch.from_numpy(np_state["state"]["key"].astype(np.int64)),
+            "pos": int(np_state["state"]["pos"]),
+            "has_gauss": int(np_state["has_gauss"]),
+            "gauss": float(np_state["gauss"]),
+        },
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available():
@@ -176,48 +167,21 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: Mapping[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    """Restore the RNG states of :func:`rng_state`."""
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["state"]), py["gauss_next"]))
+    n = state["numpy"]
+    np.random.set_state(
+        {
+            "bit_generator": n["bit_generator"],
+            "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]},
+            "has_gauss": n["has_gauss"],
+            "gauss": n["gauss"],
+        }
+    )
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
-    """Write ``state`` with ``torch.save`` atomically: a temporary file in the same folder, fsync,
-    then ``os.replace``. A kill at any moment leaves either the old checkpoint or the new one,
-    never a truncated file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(dict(state), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def load_checkpoint(path: str | os.PathLike, *, map_location="cpu") -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint`, with a clear error when it is missing
-    or unreadable."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist; check the path or train one first")
-    try:
-        # Our checkpoints hold configs, RNG states and numpy arrays, not only tensors.
-        return torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as e:  # noqa: BLE001 - re-raised with context
-        raise ValueError(
-            f"checkpoint {str(path)!r} could not be read ({type(e).__name__}: {e}); it may be truncated "
-            "or not a tclewm-rl checkpoint"
-        ) from e
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,80 +266,7 @@ def make_logger(kind: str, out_dir: str | os.PathLike, exp_name: str, state_dict
 # ----------------------------------------------------------------------------------------------
 # Typed config <-> CLI
 # ----------------------------------------------------------------------------------------------
-def _field_type(tp):
-    """Map a dataclass annotation to (argparse type, nargs, choices)."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union or (origin is not None and type(None) in args):
-        non_none = [a for a in args if a is not type(None)]
-        return _field_type(non_none[0])
-    if origin is typing.Literal:
-        return type(args[0]), None, list(args)
-    if origin in (list, tuple, Sequence):
-        inner = args[0] if args else str
-        return inner, "+", None
-    return tp, None, None
-
-
-def config_parser(cls, *, description: str = "", skip: Sequence[str] = ()) -> argparse.ArgumentParser:
-    """An ``argparse`` parser with one ``--option`` per field of dataclass ``cls``.
-
-    Help texts come from each field's ``metadata["help"]``; defaults are shown but parsed as
-    ``None`` so that :func:`config_from_args` can tell "given on the command line" from "default"
-    (presets fill the rest). Unknown options are errors (argparse's own behaviour).
-    """
-    p = argparse.ArgumentParser(
-        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False
-    )
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name in skip or not f.init:
-            continue
-        tp, nargs, choices = _field_type(hints[f.name])
-        default = f.default if f.default is not dataclasses.MISSING else None
-        if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
-        help_ = f.metadata.get("help", "") + (f" (default: {default})" if default is not None else "")
-        kw = dict(default=None, help=help_, dest=f.name)
-        if tp is bool:
-            kw.update(action=argparse.BooleanOptionalAction)  # --flag / --no-flag
-        else:
-            kw.update(type=tp)
-            if nargs:
-                kw["nargs"] = nargs
-            if choices:
-                kw["choices"] = choices
-        p.add_argument("--" + f.name.replace("_", "-"), **kw)
-    # ArgumentDefaultsHelpFormatter would print "(default: None)"; we put the real default in help.
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    return p
-
-
-def config_from_args(base, args: argparse.Namespace | Mapping[str, Any]):
-    """Return ``base`` (a dataclass instance, e.g. a preset) with the options that were given
-    replaced; ``__post_init__`` validation runs again on the result."""
-    given = vars(args) if isinstance(args, argparse.Namespace) else dict(args)
-    names = {f.name for f in dataclasses.fields(base)}
-    overrides = {}
-    for k, v in given.items():
-        if v is None:
-            continue
-        if k not in names:
-            raise ValueError(f"unknown config key {k!r}; valid keys: {sorted(names)}")
-        cur = getattr(base, k)
-        if isinstance(cur, tuple) and isinstance(v, list):
-            v = tuple(v)
-        overrides[k] = v
-    return dataclasses.replace(base, **overrides)
-
-
-CHECKPOINT_NAME = "checkpoint.pt"
 SUMMARY_NAME = "summary.json"
-
-
-def config_field(default, help_: str, **kw):
-    """A dataclass field with a ``--help`` text (read by :func:`config_parser`)."""
-    return dataclasses.field(default=default, metadata={"help": help_}, **kw)
 
 
 class TrainConfig:

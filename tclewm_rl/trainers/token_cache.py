@@ -26,31 +26,14 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
+from tclewm_rl.checkpoints import file_digest  # moved below the trainers; re-exported here
+
 log = logging.getLogger(__name__)
 
 __all__ = ["TokenCache", "encode_frames", "file_digest", "key_digest"]
 
 _META = "meta.json"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
-
-
-def file_digest(path: str | os.PathLike, *, chunk_size: int = 1 << 20) -> str:
-    """SHA-256 (hex) of a file's bytes, e.g. an encoder checkpoint or a dataset manifest.
-
-    Examples:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.bin"; _ = p.write_bytes(b"abc")
-        >>> file_digest(p)[:12]
-        'ba7816bf8f01'
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"cannot hash {str(path)!r}: not a file")
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk_size):
-            h.update(block)
-    return h.hexdigest()
 
 
 def key_digest(key_parts: Mapping[str, Any]) -> str:

@@ -22,7 +22,6 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,10 +29,11 @@ from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
 
 from tclewm_rl import keys
+from tclewm_rl.checkpoints import WM_CHECKPOINT_FORMAT, build_world_model, load_world_model
+from tclewm_rl.config import config_field as _f
+from tclewm_rl.modules.action_norm import StackedActionStandardizer
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -54,7 +54,6 @@ from tclewm_rl.trainers.common import (
     shutdown_distributed,
     warmup_cosine,
 )
-from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +67,7 @@ __all__ = [
     "WorldModelTrainer",
 ]
 
-CHECKPOINT_FORMAT = "tclewm-rl/world-model/1"
+CHECKPOINT_FORMAT = WM_CHECKPOINT_FORMAT
 
 # Training defaults per preset. ``paper`` is the paper's / LeWM's recipe; ``cpu`` is sized so that
 # ``python examples/train_wm.py`` (collection included) finishes in ~15 min on a 2-core CPU. The
@@ -141,55 +140,6 @@ class TrainWMConfig(TrainConfig):
             )
         if self.sigreg_weight < 0:
             raise ValueError(f"sigreg_weight={self.sigreg_weight} must be >= 0")
-
-
-class StackedActionStandardizer(nn.Module):
-    """Z-scores frame-skip-stacked actions ``[*, T, k·A]`` with per-dimension stats ``[A]``.
-
-    The statistics are buffers, so they live in the checkpoint beside the weights and training,
-    evaluation and analysis standardise identically (STYLE: statistics travel with the weights).
-
-    Examples:
-        >>> norm = StackedActionStandardizer(torch.zeros(7), 2 * torch.ones(7))
-        >>> norm(torch.full((2, 4, 28), 4.0)).unique()
-        tensor([2.])
-    """
-
-    mean: torch.Tensor
-    std: torch.Tensor
-
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor, *, min_std: float = 1e-6):
-        super().__init__()
-        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
-        std = torch.as_tensor(std, dtype=torch.float32).reshape(-1)
-        if mean.shape != std.shape:
-            raise ValueError(f"mean {tuple(mean.shape)} and std {tuple(std.shape)} must match")
-        self.register_buffer("mean", mean)
-        self.register_buffer("std", torch.where(std < min_std, torch.ones_like(std), std))
-
-    def forward(self, action: torch.Tensor) -> torch.Tensor:
-        a = self.mean.numel()
-        if action.shape[-1] % a:
-            raise ValueError(f"action last dim {action.shape[-1]} is not a multiple of the {a}-D action")
-        shaped = action.unflatten(-1, (-1, a))  # [*, T, k, A]
-        return ((shaped - self.mean) / self.std).flatten(-2)
-
-
-def build_world_model(model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor) -> TensorDictSequential:
-    """Action standardiser → encoder → predictor, as one TensorDictSequential.
-
-    ``wm["encoder"]`` and ``wm["predictor"]`` are the TensorDictModules of
-    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``.
-    """
-    from tclewm_rl.modules import make_world_model
-
-    core = make_world_model(model_cfg)
-    norm = TensorDictModule(
-        StackedActionStandardizer(action_mean, action_std), in_keys=[keys.ACTION], out_keys=[keys.ACTION]
-    )
-    return TensorDictSequential(
-        {"action_norm": norm, "encoder": core["encoder"], "predictor": core["predictor"]}
-    )
 
 
 def _model_config(cfg: TrainWMConfig):
@@ -403,7 +353,7 @@ class WorldModelTrainer:
             else None,
             "dataset": {"path": str(self.dataset.path), "fingerprint": _dataset_fingerprint(self.dataset)},
             "action_stats": {k: v.tolist() for k, v in self.dataset.stats["action"].items()},
-            "versions": {"torch": torch.__version__},
+            "versions": {"torch": str(torch.__version__)},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -454,7 +404,7 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
     ckpt_path = out / CHECKPOINT_NAME
     logger_state = None
     if cfg.resume:
-        state = load_checkpoint(ckpt_path)
+        state = load_checkpoint(ckpt_path, expect_format=CHECKPOINT_FORMAT)
         saved = TrainWMConfig(**state["train_config"])
         changed = {
             k: (getattr(saved, k), getattr(cfg, k))
@@ -553,23 +503,3 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
         del trainer  # frees the DDP model first (see shutdown_distributed)
         shutdown_distributed()
     return summary
-
-
-def load_world_model(path: str | os.PathLike, *, device="cpu") -> tuple[TensorDictSequential, dict[str, Any]]:
-    """Load a trained world model (eval mode) and its checkpoint metadata from ``checkpoint.pt``
-    (or a run directory holding one)."""
-    from tclewm_rl.modules.presets import WorldModelConfig
-
-    path = Path(path)
-    if path.is_dir():
-        path = path / CHECKPOINT_NAME
-    state = load_checkpoint(path, map_location=device)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a world-model checkpoint (format={state.get('format')!r})")
-    mc = WorldModelConfig(**state["model_config"])
-    stats = state["action_stats"]
-    wm = build_world_model(mc, torch.tensor(stats["mean"]), torch.tensor(stats["std"]))
-    wm.load_state_dict(state["world_model"])
-    wm.to(device).eval()
-    meta = {k: state[k] for k in ("step", "train_config", "model_config", "dataset", "action_stats")}
-    return wm, meta
