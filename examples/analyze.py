@@ -14,11 +14,9 @@ checkpoints side by side, a Delta column for two), ``OUT/report.json`` (all numb
 
 from __future__ import annotations
 
-import sys
-
 from tclewm_rl.analysis.report import ReportConfig, analyze_checkpoints
-from tclewm_rl.data import DatasetError
-from tclewm_rl.trainers.common import config_from_args, config_parser, setup_logging
+from tclewm_rl.cli import run, setup_logging
+from tclewm_rl.config import config_from_args, config_parser
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -45,7 +43,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError, DatasetError) as e:
-        sys.exit(f"error: {e}")
+    run(main)

@@ -21,6 +21,8 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 
+from tclewm_rl.cli import run  # noqa: E402
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
@@ -78,4 +80,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from tclewm_rl.cli import run
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
@@ -53,4 +55,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

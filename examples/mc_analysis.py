@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from tclewm_rl.analysis import MonteCarloConfig, plot_mc_delta_ep, plot_mc_heatmap, run_monte_carlo
+from tclewm_rl.cli import run
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -81,4 +82,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -16,6 +16,7 @@ import imageio.v2 as imageio
 import numpy as np
 import torch
 
+from tclewm_rl.cli import run
 from tclewm_rl.envs import list_suites, list_tasks, make_env, make_expert
 from tclewm_rl.envs.init_states import init_state_path
 
@@ -88,4 +89,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

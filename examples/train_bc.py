@@ -16,13 +16,13 @@ which options given here then override.
 from __future__ import annotations
 
 import os
-import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+from tclewm_rl.cli import run, setup_logging  # noqa: E402
+from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.trainers.bc import TrainBCConfig, train_bc  # noqa: E402
-from tclewm_rl.trainers.common import config_from_args, config_parser, setup_logging  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -40,7 +40,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
-        sys.exit(f"error: {e}")
+    run(main)

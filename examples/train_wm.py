@@ -11,9 +11,8 @@ size and the step count, batch size and learning rate that options given here th
 
 from __future__ import annotations
 
-import sys
-
-from tclewm_rl.trainers.common import config_from_args, config_parser, setup_logging
+from tclewm_rl.cli import run, setup_logging
+from tclewm_rl.config import config_from_args, config_parser
 from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
 
 
@@ -28,7 +27,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        sys.exit(f"error: {e}")
+    run(main)

@@ -66,7 +66,7 @@ BC_CHECKPOINT_FORMAT = "tclewm-rl/bc-policy/1"
 
 # What torch.load(weights_only=True) rebuilds without running code, besides containers and tensors.
 _PLAIN_LEAVES = (str, int, float, bool, type(None), bytes, torch.Tensor, torch.nn.Parameter, torch.Size,
-                 torch.dtype, torch.device)
+                 torch.dtype, torch.device)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------

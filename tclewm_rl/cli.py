@@ -16,13 +16,14 @@ Kept free of torch and every other heavy import, so that ``--help`` stays instan
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import Callable
 from typing import Any
 
 from tclewm_rl.errors import TclewmError
 
-__all__ = ["USER_ERRORS", "run"]
+__all__ = ["USER_ERRORS", "run", "setup_logging"]
 
 USER_ERRORS: tuple[type[BaseException], ...] = (TclewmError, ValueError, FileNotFoundError, FileExistsError)
 
@@ -45,3 +46,13 @@ def run(main: Callable[..., Any], argv: list[str] | None = None) -> Any:
         sys.stderr.write(f"error: {e}\n")
         sys.stderr.flush()
         raise SystemExit(1) from None
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Console logging for the example scripts (the library itself only creates loggers)."""
+    logging.basicConfig(
+        level=level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )

@@ -12,6 +12,7 @@ episodes per task and only collects what is missing, with fresh seeds derived fr
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib.util
 import logging
@@ -20,6 +21,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -213,6 +215,29 @@ def _ray_init(cfg: CollectConfig) -> tuple[str, str | None]:
     return str(tmp), link_dir
 
 
+# TorchRL 0.15 defines its legacy weight updaters (VanillaWeightUpdater, MultiProcessedWeightUpdater,
+# RemoteModuleWeightUpdater, RayWeightUpdater, ...) as subclasses of the deprecated WeightUpdaterBase,
+# whose __init_subclass__ warns once per class when torchrl.collectors (or its distributed part) is
+# first imported, whatever API the caller uses: we never create a weight updater (our policies are
+# built in the worker by policy_factory and never synced), so no current API avoids the import.
+# Only exactly these warnings are silenced, and only around that import.
+_WEIGHT_UPDATER_DEPRECATION = r"Creating \w+ which inherits from WeightUpdaterBase is deprecated"
+
+
+@contextlib.contextmanager
+def _quiet_weight_updater_deprecation():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_WEIGHT_UPDATER_DEPRECATION, category=DeprecationWarning)
+        yield
+
+
+def _torchrl_collectors():
+    """``(Collector, MultiSyncCollector)``, imported without TorchRL's WeightUpdaterBase warnings."""
+    with _quiet_weight_updater_deprecation():
+        from torchrl.collectors import Collector, MultiSyncCollector
+    return Collector, MultiSyncCollector
+
+
 def make_collector(
     env_fns: Sequence[Callable],
     policy_factory: Callable | Sequence[Callable],
@@ -229,7 +254,7 @@ def make_collector(
     ``backend="direct"`` -> ``Collector``; ``"process"`` -> ``MultiSyncCollector`` (one env process
     per entry of ``env_fns``); ``"ray"`` -> ``RayCollector`` (one actor per entry).
     """
-    from torchrl.collectors import Collector, MultiSyncCollector
+    Collector, MultiSyncCollector = _torchrl_collectors()
 
     # the expert is stateless per step (no recurrent state), so no policy transforms are needed
     local = dict(traj_format="cat", auto_register_policy_transforms=False)
@@ -253,15 +278,16 @@ def make_collector(
         # RayCollector loops while collected_frames < total_frames, so -1 ("endless") would yield
         # nothing; a practically endless budget instead (we stop the loop ourselves).
         common["total_frames"] = frames_per_batch * 10**12
-        return Collector(
-            list(env_fns),
-            backend="ray",
-            num_collectors=len(env_fns),
-            policy_factory=policy_factory,
-            collector_kwargs=local,
-            remote_configs={"num_cpus": 1, "memory": 1024**3},
-            **common,
-        )
+        with _quiet_weight_updater_deprecation():  # imports torchrl's distributed collectors
+            return Collector(
+                list(env_fns),
+                backend="ray",
+                num_collectors=len(env_fns),
+                policy_factory=policy_factory,
+                collector_kwargs=local,
+                remote_configs={"num_cpus": 1, "memory": 1024**3},
+                **common,
+            )
     raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS[1:]}")
 
 

@@ -83,7 +83,9 @@ def get_task(suite: str, task: str) -> TaskSpec:
     for t in tasks:
         if t.name == task:
             return t
-    raise UnknownNameError(f"unknown task {task!r} in suite {suite!r}; valid tasks: {[t.name for t in tasks]}")
+    raise UnknownNameError(
+        f"unknown task {task!r} in suite {suite!r}; valid tasks: {[t.name for t in tasks]}"
+    )
 
 
 def task_id(suite: str, task: str) -> int:

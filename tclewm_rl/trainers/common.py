@@ -15,7 +15,6 @@ import logging
 import math
 import os
 import random
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -25,6 +24,7 @@ import torch
 
 # Moved below trainers (evaluation and analysis use them too); re-exported here for old imports.
 from tclewm_rl.checkpoints import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from tclewm_rl.cli import setup_logging
 from tclewm_rl.config import config_field, config_from_args, config_parser, resolve_device
 from tclewm_rl.errors import TclewmError
 
@@ -316,13 +316,3 @@ def prepare_run_dir(out: str | os.PathLike, *, resume: bool, overwrite: bool) ->
         )
     out.mkdir(parents=True, exist_ok=True)
     return out
-
-
-def setup_logging(level: int = logging.INFO) -> None:
-    """Console logging for the example scripts (the library itself only creates loggers)."""
-    logging.basicConfig(
-        level=level,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        datefmt="%H:%M:%S",
-        stream=sys.stderr,
-    )
