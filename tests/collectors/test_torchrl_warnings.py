@@ -1,0 +1,31 @@
+"""A collection prints none of TorchRL 0.15's ``WeightUpdaterBase`` deprecation warnings (emitted
+when ``torchrl.collectors`` is first imported, so checked in a fresh interpreter)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+CODE = """
+import json, sys, warnings
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from tclewm_rl.collectors import CollectConfig, collect_demonstrations
+    ds = collect_demonstrations(CollectConfig(
+        suite="smoke", tasks=["press_button"], demos_per_task=1, out=sys.argv[1], image_size=64,
+        progress=False))
+    assert "torchrl.collectors" in sys.modules and ds.num_episodes == 1
+print(json.dumps([f"{w.category.__name__}: {w.message}" for w in caught]))
+"""
+
+
+def test_a_tiny_collection_emits_no_weight_updater_deprecation(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-c", CODE, str(tmp_path / "demos")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    caught = json.loads(res.stdout.splitlines()[-1])
+    assert [w for w in caught if "WeightUpdaterBase" in w] == []
+    assert "WeightUpdaterBase" not in res.stderr  # nor printed by a worker
