@@ -16,19 +16,15 @@ from tensordict import TensorDict
 
 from tclewm_rl import keys
 from tclewm_rl.analysis.report import analyze_checkpoints, load_encoder
-from tclewm_rl.checkpoints import (
-    BC_CHECKPOINT_FORMAT,
-    WM_CHECKPOINT_FORMAT,
-    load_bc_policy,
-    load_checkpoint,
-    load_world_model,
-    save_checkpoint,
-)
 from tclewm_rl.collectors.evaluate import EvalConfig, evaluate
 from tclewm_rl.data import DemoDataset
-from tclewm_rl.errors import UnsafeCheckpointError
-from tclewm_rl.trainers.bc import TrainBCConfig, train_bc
-from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+
+# The names trainers have always exported (re-exported from tclewm_rl.checkpoints), so that these
+# tests also run, and fail, on the code before the fix.
+from tclewm_rl.trainers.bc import BC_CHECKPOINT_FORMAT, TrainBCConfig, load_bc_policy, train_bc
+from tclewm_rl.trainers.common import load_checkpoint, save_checkpoint
+from tclewm_rl.trainers.world_model import CHECKPOINT_FORMAT as WM_CHECKPOINT_FORMAT
+from tclewm_rl.trainers.world_model import TrainWMConfig, load_world_model, train_world_model
 
 ROOT = Path(__file__).resolve().parents[1]
 REFUSED = "is not a safe tclewm-rl checkpoint"
@@ -155,8 +151,9 @@ def test_every_entry_point_refuses_a_crafted_checkpoint_without_running_it(real,
     fmt, where, call = ENTRY_POINTS[entry]
     marker = tmp_path / "marker"
     evil = write_crafted(tmp_path / where, marker, fmt)
-    with pytest.raises(UnsafeCheckpointError, match=re.escape(REFUSED)) as info:
+    with pytest.raises(ValueError, match=re.escape(REFUSED)) as info:
         call(real, evil, tmp_path)
+    assert type(info.value).__name__ == "UnsafeCheckpointError"
     assert str(evil) in str(info.value)  # names the file
     assert "re-created" in str(info.value)  # says what to do with an old checkpoint
     assert "(it asks for exec)" in str(info.value)  # and what it asked for
@@ -201,7 +198,7 @@ def test_a_checkpoint_from_before_plain_values_is_refused_with_what_to_do(real, 
     state["rng"]["numpy"] = np.random.get_state()
     old = tmp_path / "old.pt"
     torch.save(state, old)
-    with pytest.raises(UnsafeCheckpointError, match="must be re-created") as info:
+    with pytest.raises(ValueError, match="must be re-created") as info:
         load_world_model(old)
     assert str(old) in str(info.value)
 

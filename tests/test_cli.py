@@ -10,9 +10,6 @@ from pathlib import Path
 
 import pytest
 
-from tclewm_rl.cli import USER_ERRORS, run
-from tclewm_rl.errors import TclewmError, UnknownNameError
-
 ROOT = Path(__file__).resolve().parents[1]
 UNKNOWN_SUITE = "error: unknown suite 'nosuch'; valid suites: ['spatial', 'object', 'goal', 'long']"
 
@@ -55,6 +52,9 @@ def test_a_real_bug_keeps_its_traceback():
 
 
 def test_user_errors_are_the_package_errors_and_bad_values():
+    from tclewm_rl.cli import USER_ERRORS, run
+    from tclewm_rl.errors import TclewmError, UnknownNameError
+
     assert issubclass(UnknownNameError, TclewmError) and issubclass(UnknownNameError, KeyError)
     assert str(UnknownNameError("unknown task 'x'")) == "unknown task 'x'"  # not quoted like KeyError
     from tclewm_rl.data import DatasetError
