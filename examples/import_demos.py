@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from tclewm_rl.cli import run
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
@@ -88,4 +90,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)
