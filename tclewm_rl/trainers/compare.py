@@ -118,7 +118,9 @@ class CompareConfig:
     out: str = _f("runs/compare", "output directory: stages/, results.md, results.json")
     window: list[int] = _f(None, "TC centering windows W (one TC run per W; default: 4)")
     sigreg_weight: list[float] = _f(None, "SIGReg weights lambda (Raw and TC per lambda; default: 0.09)")
-    num_frames: int = _f(4, "T, frames per world-model training clip (a TC window W > T trains on W frames)")
+    num_frames: int | None = _f(
+        None, "T, frames per world-model training clip of every arm (default: max(4, largest --window))"
+    )
     demos_per_task: int | None = _f(None, "expert demonstrations per task (cpu 10, paper 50)")
     collect_workers: int = _f(1, "env workers of the demonstration collection")
     data_seed: int = _f(0, "seed of the demonstration collection (shared by every run)")
@@ -168,7 +170,7 @@ class CompareConfig:
             raise ValueError(f"preset={self.preset!r} must be one of {sorted(COMPARE_PRESETS)}")
         if self.stage not in (*STAGES, "all"):
             raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
-        for name in ("seeds", "num_frames", "collect_workers", "eval_workers"):
+        for name in ("seeds", "collect_workers", "eval_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in (
@@ -187,6 +189,28 @@ class CompareConfig:
         for name in ("eval_max_steps", "videos", "attention_episodes", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        t = self.clip_frames
+        if self.num_frames is not None and self.num_frames < max(self.window):
+            raise ValueError(
+                f"num_frames={self.num_frames} is shorter than the largest window {max(self.window)}: every "
+                "arm trains on the same clips, so T must be >= every W; raise --num-frames or omit it"
+            )
+        bad = [w for w in self.window if t % w]
+        if bad:
+            raise ValueError(
+                f"window={self.window}: W = {bad} do not divide the clip length T = {t} (TC centres on "
+                "non-overlapping blocks of W frames within the clip); pass --num-frames a common multiple "
+                f"of the windows (e.g. {math.lcm(*self.window)}) or windows that divide T"
+            )
+
+    @property
+    def clip_frames(self) -> int:
+        """T, the clip length of every arm's world-model training: ``num_frames`` or max(4, max W).
+
+        One T for all arms (Raw included) keeps the prediction pairs, SIGReg time steps and time
+        span equal across a window ablation, so that only W differs (issue 11).
+        """
+        return self.num_frames if self.num_frames is not None else max(PAPER_WINDOW, *self.window)
 
     def resolved(self, name: str):
         """The value of ``name``, or the preset's when it is unset."""
@@ -422,9 +446,9 @@ def _wm_config(cfg: CompareConfig, v: Variant, seed: int):
         window=v.window,
         sigreg_weight=v.sigreg_weight,
         seed=seed,
-        # A TC window longer than the clip trains that variant on clips of W frames; the
-        # predictor's context stays h = 3 (the trainer slides it), as in the paper's ablation.
-        num_frames=max(cfg.num_frames, v.window),
+        # Every arm trains on clips of the same T >= every W (Raw included), so an ablation changes
+        # W alone; the predictor's context stays the preset's h = 3 (the trainer slides it).
+        num_frames=cfg.clip_frames,
         collect_if_missing=False,
         **over,
     )

@@ -172,11 +172,28 @@ def test_config_validation_and_variants():
     assert labels == ["raw_l0.01", "tc_w2_l0.01", "tc_w4_l0.01", "raw_l0.09", "tc_w2_l0.09", "tc_w4_l0.09"]
     assert [v.display for v in make_variants(cfg)][:2] == ["Raw LeWM (λ=0.01)", "TC-LeWM (W=2, λ=0.01)"]
     assert CompareConfig(suite="goal", preset="paper").resolved("rollouts_per_task") == 50
-    # A TC window longer than the clip trains that variant on clips of W frames (h stays 3).
-    long_w = CompareConfig(suite=["long"], window=[8])
-    tc8 = make_variants(long_w)[1]
-    assert tc8.window == 8 and _wm_config(long_w, tc8, seed=0).num_frames == 8
-    assert _wm_config(long_w, make_variants(long_w)[0], seed=0).num_frames == 4  # Raw keeps T = 4
+    # The default comparison keeps the paper's clips (T = W = 4)
+    assert _wm_config(CompareConfig(suite=["long"]), make_variants(cfg)[0], seed=0).num_frames == 4
+    with pytest.raises(ValueError, match="shorter than the largest window"):
+        CompareConfig(suite=["long"], window=[8], num_frames=4)
+    with pytest.raises(ValueError, match="do not divide"):
+        CompareConfig(suite=["long"], window=[3, 4])
+    assert CompareConfig(suite=["long"], window=[3, 4], num_frames=12).clip_frames == 12
+
+
+@pytest.mark.parametrize("windows", [[4, 8, 16], [2, 4]])
+def test_window_ablation_arms_differ_only_in_window_and_method(windows):
+    """Issue 11: every arm of a window ablation (Raw included) trains on the same clips (T, hence the
+    prediction pairs, SIGReg time steps and time span); only W (and the method) differ."""
+    cfg = CompareConfig(suite=["long"], window=windows)
+    variants = make_variants(cfg)
+    confs = {v.label: _wm_config(cfg, v, seed=0).to_dict() for v in variants}
+    ref = confs["raw"]
+    for lab, c in confs.items():
+        diff = {k for k in ref if c[k] != ref[k]}
+        assert diff <= {"method", "window"}, (lab, {k: (ref[k], c[k]) for k in diff})
+    assert {c["num_frames"] for c in confs.values()} == {max(4, *windows)}
+    assert sorted(c["window"] for lab, c in confs.items() if lab != "raw") == windows
     with pytest.raises(ValueError, match="suite"):
         CompareConfig(suite=[])
     with pytest.raises(ValueError, match="stage="):
