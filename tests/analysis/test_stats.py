@@ -1,0 +1,94 @@
+"""Success statistics: bootstrap CIs against known answers, coverage, and Fisher's test by hand."""
+
+import itertools
+import math
+import statistics
+
+import numpy as np
+import pytest
+
+from tclewm_rl.analysis.stats import Arm, arm_summary, bootstrap_success, compare_arms, fisher_exact_p
+
+
+def _arm(successes, rollouts):
+    return Arm.from_counts([np.asarray(successes)], [np.asarray(rollouts)])
+
+
+def test_ci_of_two_binomials_matches_the_normal_approximation_at_large_n():
+    n, pa, pb = 4000, 0.40, 0.30
+    a, b = _arm([[int(pa * n)]], [[n]]), _arm([[int(pb * n)]], [[n]])  # 1 seed, 1 task
+    d = compare_arms(a, b, n_boot=10_000, seed=1)["suites"][0]
+    half = 1.959964 * math.sqrt(pa * (1 - pa) / n + pb * (1 - pb) / n)
+    assert d["delta"] == pytest.approx(0.10)
+    assert d["ci"][0] == pytest.approx(0.10 - half, abs=0.0015)
+    assert d["ci"][1] == pytest.approx(0.10 + half, abs=0.0015)
+
+
+def test_seed_level_resampling_matches_the_exact_bootstrap_distribution():
+    # With (practically) infinite rollouts the only randomness is which seeds are drawn: the
+    # bootstrap distribution of the mean over 3 seeds is that of 27 equally likely resamples.
+    rates, n = [0.1, 0.5, 0.9], 10**9
+    arm = _arm([[int(r * n)] for r in rates], [[n]] * 3)
+    reps = bootstrap_success(arm, 0, 20_000, np.random.default_rng(0))
+    exact = np.sort([np.mean(c) for c in itertools.product(rates, repeat=3)])
+    for q in (0.025, 0.5, 0.975):
+        assert np.quantile(reps, q) == pytest.approx(np.quantile(exact, q, method="inverted_cdf"), abs=1e-3)
+    assert reps.mean() == pytest.approx(0.5, abs=0.005)
+
+
+def test_coverage_is_roughly_nominal_on_simulated_evaluations():
+    rng = np.random.default_rng(0)
+    pa, pb, n = np.array([0.2, 0.6]), np.array([0.3, 0.6]), 60  # 2 tasks, 60 rollouts each, 1 seed
+    truth, hits, trials = float((pa - pb).mean()), 0, 200
+    for t in range(trials):
+        a = _arm(rng.binomial(n, pa)[None], np.full((1, 2), n))
+        b = _arm(rng.binomial(n, pb)[None], np.full((1, 2), n))
+        lo, hi = compare_arms(a, b, n_boot=1000, seed=t)["avg"]["ci"]
+        hits += lo <= truth <= hi
+    assert 0.90 <= hits / trials <= 0.99, hits / trials
+
+
+def test_seed_variance_widens_the_interval():
+    # same pooled counts, but spread over seeds that disagree: the CI must be wider than the
+    # rollout-only interval of seeds that agree
+    agree = _arm([[10], [10], [10]], [[40]] * 3)
+    disagree = _arm([[1], [10], [19]], [[40]] * 3)
+    ref = _arm([[10], [10], [10]], [[40]] * 3)
+    w = [np.diff(compare_arms(x, ref, n_boot=4000, seed=0)["avg"]["ci"])[0] for x in (agree, disagree)]
+    assert w[1] > 1.5 * w[0]
+
+
+def _fisher_by_hand(a, na, b, nb):
+    # two-sided: sum of hypergeometric probabilities <= that of the observed table
+    k, n = a + b, na + nb
+
+    def prob(x):
+        return math.comb(na, x) * math.comb(nb, k - x) / math.comb(n, k)
+
+    obs = prob(a)
+    return sum(prob(x) for x in range(max(0, k - nb), min(k, na) + 1) if prob(x) <= obs * (1 + 1e-7))
+
+
+@pytest.mark.parametrize("case", [(10, 300, 5, 300), (30, 200, 12, 200), (0, 20, 4, 20), (7, 9, 7, 9)])
+def test_fisher_exact_matches_the_hypergeometric_sum(case):
+    assert fisher_exact_p(*case) == pytest.approx(_fisher_by_hand(*case), rel=1e-9)
+
+
+def test_summary_mean_std_over_seeds_and_rollouts():
+    arm = Arm.from_counts([[[2, 3], [5, 5]], [[1, 0], [0, 0]]], [[[10, 10], [10, 10]]] * 2)
+    s = arm_summary(arm)
+    assert s["suites"][0]["per_seed"] == [0.25, 0.5] and s["suites"][0]["rollouts"] == 40
+    assert s["suites"][0]["std"] == pytest.approx(statistics.stdev([0.25, 0.5]))
+    assert s["avg"]["per_seed"] == pytest.approx([(0.25 + 0.05) / 2, 0.25]) and s["avg"]["rollouts"] == 80
+    d = compare_arms(arm, arm, n_boot=500, seed=0)
+    assert d["avg"]["delta"] == 0 and d["avg"]["p"] == 1.0
+    assert d == compare_arms(arm, arm, n_boot=500, seed=0)  # seeded: reproducible
+
+
+def test_bad_counts_are_refused_with_what_arrived():
+    with pytest.raises(ValueError, match="successes <= rollouts"):
+        Arm.from_counts([[[11]]], [[[10]]])
+    with pytest.raises(ValueError, match=r"\[seeds, tasks\]"):
+        Arm.from_counts([[1, 2]], [[3, 4]])
+    with pytest.raises(ValueError, match="same suites"):
+        compare_arms(_arm([[1]], [[2]]), Arm.from_counts([[[1]], [[1]]], [[[2]], [[2]]]))
