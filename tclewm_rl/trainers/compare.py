@@ -51,27 +51,39 @@ __all__ = [
     "STAGES",
     "CompareConfig",
     "StageCache",
+    "Baseline",
     "Variant",
+    "make_baselines",
     "make_variants",
     "run_comparison",
 ]
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
-RESULTS_FORMAT = "tclewm-rl/compare/1"
+RESULTS_FORMAT = "tclewm-rl/compare/2"
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
 DONE_NAME = "done.json"
 EVENTS_NAME = "stages.jsonl"
 PAPER_SIGREG_WEIGHT = 0.09
 PAPER_WINDOW = 4
+BASELINES: tuple[str, ...] = ("random", "oracle")
 
 # Defaults per preset for what CompareConfig leaves unset (None). ``paper``: the paper's protocol
 # (50 demos per task, 50 init states x 3 evaluation seeds; WM/BC steps from their own presets).
 # ``cpu``: small enough that one suite x 3 seeds runs stage by stage on a 2-core CPU (about 2.5 h
 # here), so BC gets 3,000 steps instead of the standalone BC cpu preset's 20,000 (6 x 20 min more).
+# ``decisive``: the comparison of issue 14, on the cpu model sizes. Its demonstrations per task and
+# WM / BC steps are not set here: they are read from the budget.json that the pilot
+# (examples/pilot_budget.py, :mod:`tclewm_rl.trainers.pilot`) writes after choosing the smallest
+# budget at which a trained encoder beats a random one (see README). 20 init states per task give
+# 200 rollouts per policy per 10-task suite, 600 per method per suite over 3 seeds.
 COMPARE_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1, bc_steps=3000),
     "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3, bc_steps=None),
+    "decisive": dict(rollouts_per_task=20, eval_seeds=1),
 }
+MODEL_PRESETS = {"cpu": "cpu", "paper": "paper", "decisive": "cpu"}  # model sizes per compare preset
+BUDGET_KEYS: tuple[str, ...] = ("demos_per_task", "wm_steps", "bc_steps")  # what the pilot chooses
+BUDGET_FORMAT = "tclewm-rl/pilot-budget/1"
 
 # Rows of the representation summary (keys of analyze_checkpoints' report.json "scalars").
 REPRESENTATION_KEYS: tuple[str, ...] = (
@@ -114,7 +126,12 @@ class CompareConfig:
     suite: list[str] = _f(None, "suites to compare (repeat --suite or give several)")
     tasks: list[str] | None = _f(None, "restrict every suite to these tasks (default: all tasks)")
     seeds: int = _f(3, "training seeds 0..N-1 of the world models and BC heads")
-    preset: Literal["cpu", "paper"] = _f("cpu", "model sizes and training defaults: cpu or paper")
+    preset: Literal["cpu", "paper", "decisive"] = _f(
+        "cpu", "cpu, paper, or decisive (cpu model sizes, budget from the pilot's --budget file)"
+    )
+    budget: str | None = _f(
+        None, "budget.json of examples/pilot_budget.py: demos per task, WM and BC steps (preset decisive)"
+    )
     out: str = _f("runs/compare", "output directory: stages/, results.md, results.json")
     window: list[int] = _f(None, "TC centering windows W (one TC run per W; default: 4)")
     sigreg_weight: list[float] = _f(None, "SIGReg weights lambda (Raw and TC per lambda; default: 0.09)")
@@ -134,6 +151,13 @@ class CompareConfig:
     eval_max_steps: int = _f(0, "evaluation episode horizon (0: each task's own)")
     eval_workers: int = _f(1, "env workers per task of the evaluation")
     videos: int = _f(1, "rollout videos per task and policy")
+    baselines: list[str] = _f(
+        None,
+        "BC baselines evaluated beside the methods, one per training seed: random (untrained frozen "
+        "encoder of the same architecture), oracle (proprio + privileged state); none for neither "
+        "(default: random oracle)",
+    )
+    n_boot: int = _f(10_000, "bootstrap resamples of the confidence intervals in the results")
     analysis_max_frames: int | None = _f(None, "frames analysed per report (default: the whole dataset)")
     attention_episodes: int = _f(3, "episodes shown in the attention-rollout figures")
     stage: Literal["collect", "wm", "bc", "eval", "analyze", "report", "all"] = _f(
@@ -154,6 +178,16 @@ class CompareConfig:
             if not self.tasks:
                 raise ValueError("tasks=[] selects nothing; omit --tasks to use every task")
         self.window = list(self.window or [PAPER_WINDOW])
+        self.baselines = list(BASELINES if self.baselines is None else self.baselines)
+        if self.baselines == ["none"]:
+            self.baselines = []
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad or len(set(self.baselines)) != len(self.baselines):
+            raise ValueError(
+                f"baselines={self.baselines}: choose distinct entries of {list(BASELINES)}, or 'none'"
+            )
+        if self.n_boot < 100:
+            raise ValueError(f"n_boot={self.n_boot} is too few for a 95 % percentile interval; use >= 100")
         self.sigreg_weight = [float(x) for x in (self.sigreg_weight or [PAPER_SIGREG_WEIGHT])]
         if any(w < 2 for w in self.window):
             raise ValueError(
@@ -168,6 +202,13 @@ class CompareConfig:
             raise ValueError(f"sigreg_weight={self.sigreg_weight} must all be >= 0")
         if self.preset not in COMPARE_PRESETS:
             raise ValueError(f"preset={self.preset!r} must be one of {sorted(COMPARE_PRESETS)}")
+        if self.preset == "decisive" and not self.budget:
+            raise ValueError(
+                "preset='decisive' takes its demonstrations per task and WM / BC steps from the pilot: "
+                "pass --budget DIR/budget.json as written by examples/pilot_budget.py (see README)"
+            )
+        if self.budget:
+            read_budget(self.budget)  # fail early on a missing or malformed file
         if self.stage not in (*STAGES, "all"):
             raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
         for name in ("seeds", "collect_workers", "eval_workers"):
@@ -213,9 +254,19 @@ class CompareConfig:
         return self.num_frames if self.num_frames is not None else max(PAPER_WINDOW, *self.window)
 
     def resolved(self, name: str):
-        """The value of ``name``, or the preset's when it is unset."""
+        """The value of ``name``; when unset, the pilot's budget file's (``--budget``), else the preset's
+        (None: the WM / BC trainers' own preset decides)."""
         v = getattr(self, name)
-        return COMPARE_PRESETS[self.preset][name] if v is None else v
+        if v is not None:
+            return v
+        if self.budget and name in BUDGET_KEYS:
+            return read_budget(self.budget)[name]
+        return COMPARE_PRESETS[self.preset].get(name)
+
+    @property
+    def model_preset(self) -> str:
+        """The model-size / trainer preset (cpu or paper) of the WM and BC stages."""
+        return MODEL_PRESETS[self.preset]
 
     @property
     def last_stage(self) -> int:
@@ -223,6 +274,26 @@ class CompareConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def read_budget(path: str | os.PathLike) -> dict[str, int]:
+    """The budget (``demos_per_task``, ``wm_steps``, ``bc_steps``) of a pilot's ``budget.json``."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"budget file {str(p)!r} does not exist; run the pilot first (examples/pilot_budget.py "
+            "--out DIR writes DIR/budget.json) and pass that file"
+        )
+    try:
+        rec = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"budget file {p} is not JSON ({e}); pass the budget.json the pilot wrote") from e
+    if not isinstance(rec, dict) or rec.get("format") != BUDGET_FORMAT:
+        raise ValueError(f"{p} is not a pilot budget file (expected format {BUDGET_FORMAT!r})")
+    bad = {k: rec.get(k) for k in BUDGET_KEYS if not (isinstance(rec.get(k), int) and rec[k] >= 1)}
+    if bad:
+        raise ValueError(f"budget file {p}: {bad} must be integers >= 1 (keys {list(BUDGET_KEYS)})")
+    return {k: int(rec[k]) for k in BUDGET_KEYS}
 
 
 @dataclass(frozen=True)
@@ -256,6 +327,28 @@ def make_variants(cfg: CompareConfig) -> list[Variant]:
         for w in cfg.window:
             out.append(Variant(f"tc{f'_w{w}' if many_w else ''}{sl}", "tc", w, lam))
     return out
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A BC baseline row: ``random`` (an untrained frozen encoder of the methods' architecture, seeded
+    with the training seed: the lower bound) or ``oracle`` (proprio + privileged state: the upper
+    bound). Same data, BC budget, seeds and evaluation protocol as the methods."""
+
+    label: Literal["random", "oracle"]
+
+    @property
+    def method(self) -> str:
+        return self.label
+
+    @property
+    def display(self) -> str:
+        return {"random": "Random encoder (untrained)", "oracle": "Oracle state"}[self.label]
+
+
+def make_baselines(cfg: CompareConfig) -> list[Baseline]:
+    """The baselines of ``cfg.baselines``, in that order."""
+    return [Baseline(b) for b in cfg.baselines]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -398,7 +491,7 @@ def _collect_stage(cache: StageCache, cfg: CompareConfig, suite: str) -> dict:
         "suite": suite,
         "tasks": tasks,
         "demos_per_task": cfg.resolved("demos_per_task"),
-        "image_size": _image_size(cfg.preset),
+        "image_size": _image_size(cfg.model_preset),
         "seed": cfg.data_seed,
         "workers": cfg.collect_workers,  # env seeds derive from the worker index: part of the data
     }
@@ -432,16 +525,16 @@ def _wm_config(cfg: CompareConfig, v: Variant, seed: int):
     from tclewm_rl.trainers.world_model import TrainWMConfig
 
     over = {
-        k: getattr(cfg, f)
+        k: cfg.resolved(f)
         for k, f in (
             ("steps", "wm_steps"),
             ("batch_size", "wm_batch_size"),
             ("num_directions", "num_directions"),
         )
-        if getattr(cfg, f)
+        if cfg.resolved(f)
     }
     return TrainWMConfig.from_preset(
-        cfg.preset,
+        cfg.model_preset,
         method=v.method,
         window=v.window,
         sigreg_weight=v.sigreg_weight,
@@ -541,15 +634,29 @@ def _data_dir(cache: StageCache, data: dict) -> str:
     return str((cache.path("collect", data["key"]) / data["outputs"]["data"]).absolute())
 
 
-def _bc_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict, seed: int, label: str) -> dict:
+def _bc_stage(
+    cache: StageCache,
+    cfg: CompareConfig,
+    data: dict,
+    wm: dict | None,
+    seed: int,
+    label: str,
+    *,
+    encoder: Literal["wm", "random", "oracle"] = "wm",
+) -> dict:
+    """BC on the frozen encoder of ``wm`` (``encoder="wm"``), on an untrained encoder of ``wm``'s
+    architecture seeded with ``seed`` (``"random"``: ``wm`` only supplies the architecture, which
+    the preset fixes, so it is not an input of the stage), or on oracle state (``wm`` unused)."""
     from tclewm_rl.trainers.bc import CHECKPOINT_NAME, TrainBCConfig, train_bc
 
     over = {k: v for k, v in (("steps", cfg.resolved("bc_steps")), ("batch_size", cfg.bc_batch_size)) if v}
-    wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute())
+    wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute()) if wm else ""
     base = TrainBCConfig.from_preset(
-        cfg.preset, wm_checkpoint=wm_ckpt, encoder="wm", seed=seed, eval_rollouts=0, **over
-    )
+        cfg.model_preset, wm_checkpoint=wm_ckpt if encoder != "oracle" else "", encoder=encoder,
+        data=_data_dir(cache, data), seed=seed, eval_rollouts=0, **over,
+    )  # fmt: skip
     conf = {k: val for k, val in base.to_dict().items() if k not in _BC_NON_KEY}
+    inputs = {"data": data, "wm": wm} if encoder == "wm" else {"data": data}
 
     def work(d: Path, resumed: bool) -> dict:
         ckpt = d / CHECKPOINT_NAME
@@ -566,7 +673,7 @@ def _bc_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict, seed:
         summary = train_bc(run)
         return {"checkpoint": CHECKPOINT_NAME, "steps": summary["steps"], "final_val": summary["final_val"]}
 
-    return cache.run("bc", conf, {"data": data, "wm": wm}, work, label=label)
+    return cache.run("bc", conf, inputs, work, label=label)
 
 
 def _eval_stage(
@@ -678,6 +785,13 @@ def _num(ms: dict | None) -> str:
     return f"{ms['mean']:.3f} ± {ms['std']:.3f}"
 
 
+def _delta_cell(e: dict | None) -> str:
+    if not e:
+        return "–"
+    lo, hi = e["ci"]
+    return f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {e['p']:.3g}"
+
+
 def _partner(v: Variant, variants: Sequence[Variant]) -> Variant | None:
     """The Raw run a TC run is compared with: Raw at the same λ."""
     for r in variants:
@@ -686,7 +800,61 @@ def _partner(v: Variant, variants: Sequence[Variant]) -> Variant | None:
     return None
 
 
-def _aggregate(cfg: CompareConfig, variants: list[Variant], per_suite: dict) -> dict:
+def _eval_counts(rec: dict, tasks: Sequence[str]) -> tuple[list[int], list[int]]:
+    """Per-task (successes, rollouts) of an evaluation stage, read from its ``results.json``."""
+    res = json.loads((Path(rec["dir"]) / rec["outputs"]["results"]).read_text())
+    return (
+        [int(res["tasks"][t]["successes"]) for t in tasks],
+        [int(res["tasks"][t]["rollouts"]) for t in tasks],
+    )
+
+
+def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
+    """Per-arm success with rollouts, and Δ with a stratified-bootstrap 95 % CI and Fisher's p for
+    every TC arm vs its Raw partner and every trained arm vs the random encoder
+    (:mod:`tclewm_rl.analysis.stats`). Arms without every (suite, seed) evaluation are left out."""
+    from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms
+
+    suites = list(per_suite)
+    counts: dict[str, Arm] = {}
+    for a in arms:
+        succ, roll = [], []
+        for suite in suites:
+            s = per_suite[suite]
+            recs = [s["eval"].get((a.label, seed)) for seed in range(cfg.seeds)]
+            if any(r is None for r in recs):
+                break
+            tasks = s["collect"]["config"]["tasks"]
+            c = [_eval_counts(r, tasks) for r in recs]
+            succ.append([x[0] for x in c])
+            roll.append([x[1] for x in c])
+        else:
+            counts[a.label] = Arm.from_counts(succ, roll)
+    out_arms = {}
+    for lab, arm in counts.items():
+        summ = arm_summary(arm)
+        out_arms[lab] = {**dict(zip(suites, summ["suites"])), "avg": summ["avg"]}
+    pairs = []
+    for a in arms:
+        if a.method == "tc" and (p := _partner(a, [x for x in arms if isinstance(x, Variant)])) is not None:
+            pairs.append((a.label, p.label))
+    if "random" in counts:
+        pairs += [(a.label, "random") for a in arms if isinstance(a, Variant)]
+    comparisons = []
+    for i, (a, b) in enumerate(pairs):
+        if a not in counts or b not in counts:
+            continue
+        # a fixed, distinct bootstrap stream per comparison: the results are reproducible
+        d = compare_arms(counts[a], counts[b], n_boot=cfg.n_boot, seed=i)
+        comparisons.append(
+            {"a": a, "b": b, **{su: e for su, e in zip(suites, d["suites"])}, "avg": d["avg"],
+             **{k: d[k] for k in ("n_boot", "confidence", "seed", "method")}}
+        )  # fmt: skip
+    return {"arms": out_arms, "comparisons": comparisons}
+
+
+def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
+    """``variants``: every row of the table, methods (:class:`Variant`) and baselines (:class:`Baseline`)."""
     success: dict[str, dict] = {}
     for v in variants:
         row = {}
@@ -719,8 +887,9 @@ def _aggregate(cfg: CompareConfig, variants: list[Variant], per_suite: dict) -> 
             if s["eval"]
         }
     delta: dict[str, dict] = {}
-    for v in variants:
-        p = _partner(v, variants)
+    methods = [v for v in variants if isinstance(v, Variant)]
+    for v in methods:
+        p = _partner(v, methods)
         if v.method != "tc" or p is None:
             continue
         d = {"vs": p.label}
@@ -738,7 +907,7 @@ def _aggregate(cfg: CompareConfig, variants: list[Variant], per_suite: dict) -> 
         for r in reps:
             names.update({m["key"]: m["name"] for m in r["outputs"]["metrics"]})
         rep_suite = {}
-        for v in variants:
+        for v in methods:
             rep_suite[v.label] = {
                 k: _mean_std([r["outputs"]["scalars"].get(v.label, {}).get(k) for r in reps])
                 for k in REPRESENTATION_KEYS
@@ -747,14 +916,18 @@ def _aggregate(cfg: CompareConfig, variants: list[Variant], per_suite: dict) -> 
     return {
         "success": success,
         "delta": delta,
+        "statistics": _statistics(cfg, variants, per_suite),
         "stagewise": stagewise,
         "representation": representation,
         "metric_names": names,
     }
 
 
-def _markdown(cfg: CompareConfig, variants: list[Variant], agg: dict, per_suite: dict, timings: dict) -> str:
+def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, timings: dict) -> str:
     suites = list(per_suite)
+    methods = [v for v in variants if isinstance(v, Variant)]
+    display = {v.label: v.display for v in variants}
+    st = agg["statistics"]
     lines = [
         "# Raw LeWM vs TC-LeWM",
         "",
@@ -764,23 +937,41 @@ def _markdown(cfg: CompareConfig, variants: list[Variant], agg: dict, per_suite:
         "",
         "## Success rate (%) — mean ± std over training seeds",
         "",
-        "| Method | " + " | ".join(suites) + " | Avg. |",
-        "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
+        "| Method | " + " | ".join(suites) + " | Avg. | rollouts per suite |",
+        "| --- | " + " | ".join("---" for _ in suites) + " | --- | --- |",
     ]
     for v in variants:
         row = agg["success"].get(v.label, {})
+        arm = st["arms"].get(v.label, {})
+        n = ", ".join(str(arm[s]["rollouts"]) for s in suites if s in arm) or "–"
         lines.append(
             f"| {v.display} | "
             + " | ".join(_pct(row.get(s)) for s in suites)
-            + f" | {_pct(row.get('avg'))} |"
+            + f" | {_pct(row.get('avg'))} | {n} |"
         )
-    for v in variants:
+    for v in methods:
         d = agg["delta"].get(v.label)
         if d:
-            vs = next(x for x in variants if x.label == d["vs"])
+            vs = next(x for x in methods if x.label == d["vs"])
             cells = [f"{100 * d[c]:+.1f}" if c in d else "–" for c in [*suites, "avg"]]
             lines.append(f"| Δ ({v.display} − {vs.display}) | " + " | ".join(cells) + " |")
     lines += ["", "Std is the sample standard deviation over training seeds (0 with one seed).", ""]
+    if st["comparisons"]:
+        c0 = st["comparisons"][0]
+        lines += [
+            "## Differences (percentage points): Δ [95 % CI], p",
+            "",
+            f"CI: stratified bootstrap ({c0['n_boot']} resamples; training seeds resampled within each arm, "
+            "rollouts within each (task, seed)), percentile interval. p: two-sided Fisher exact test on "
+            "the pooled success counts (rollouts as independent draws). Avg.: mean of the per-suite Δ.",
+            "",
+            "| Comparison | " + " | ".join(suites) + " | Avg. |",
+            "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
+        ]
+        for c in st["comparisons"]:
+            cells = [_delta_cell(c.get(col)) for col in [*suites, "avg"]]
+            lines.append(f"| {display[c['a']]} − {display[c['b']]} | " + " | ".join(cells) + " |")
+        lines.append("")
     lines += ["Stage-wise (%): grasp rate / placement success given a grasp", ""]
     lines += [
         "| Method | " + " | ".join(suites) + " |",
@@ -800,11 +991,11 @@ def _markdown(cfg: CompareConfig, variants: list[Variant], agg: dict, per_suite:
             continue
         lines += ["", f"## Representation summary — {suite} (mean ± std over training seeds)", ""]
         lines += [
-            "| Metric | " + " | ".join(v.display for v in variants) + " |",
-            "| --- | " + " | ".join("---" for _ in variants) + " |",
+            "| Metric | " + " | ".join(v.display for v in methods) + " |",
+            "| --- | " + " | ".join("---" for _ in methods) + " |",
         ]
         for k in REPRESENTATION_KEYS:
-            cells = [_num(rep[v.label].get(k)) for v in variants]
+            cells = [_num(rep[v.label].get(k)) for v in methods]
             if all(c == "–" for c in cells):
                 continue
             lines.append(f"| {names.get(k, k)} (`{k}`) | " + " | ".join(cells) + " |")
@@ -840,6 +1031,7 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
         "format": RESULTS_FORMAT,
         "variants": [dataclasses.asdict(v) for v in variants],
         "seeds": cfg.seeds,
+        "n_boot": cfg.n_boot,
     }
     root = Path(cfg.out)
 
@@ -854,8 +1046,10 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
             "format": RESULTS_FORMAT,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "config": cfg.to_dict(),
-            "resolved": {k: cfg.resolved(k) for k in COMPARE_PRESETS[cfg.preset]},
-            "variants": [{**dataclasses.asdict(v), "display": v.display} for v in variants],
+            "resolved": {k: cfg.resolved(k) for k in (*COMPARE_PRESETS[cfg.preset], *BUDGET_KEYS)},
+            "variants": [
+                {**dataclasses.asdict(v), "method": v.method, "display": v.display} for v in variants
+            ],
             "suites": list(per_suite),
             **agg,
             "runs": {
@@ -906,6 +1100,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     cache = StageCache(cfg.out)
     variants = make_variants(cfg)
+    baselines = make_baselines(cfg)
     last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",
@@ -927,6 +1122,12 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         if last >= STAGES.index("bc"):
             for (lab, seed), wm in s["wm"].items():
                 s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
+            for seed in range(cfg.seeds):
+                for b in baselines:  # the random encoder takes the architecture of this seed's first WM
+                    arch = s["wm"][(variants[0].label, seed)]
+                    s["bc"][(b.label, seed)] = _bc_stage(
+                        cache, cfg, data, arch, seed, f"{suite}/{b.label}/seed{seed}", encoder=b.label
+                    )
         if last >= STAGES.index("eval"):
             for (lab, seed), bc in s["bc"].items():
                 s["eval"][(lab, seed)] = _eval_stage(
@@ -938,7 +1139,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
                 s["analyze"][seed] = _analyze_stage(cache, cfg, data, wms, f"{suite}/seed{seed}")
     results = None
     if last >= STAGES.index("report"):
-        _report_stage(cache, cfg, variants, per_suite)
+        _report_stage(cache, cfg, [*variants, *baselines], per_suite)
         results = json.loads((Path(cfg.out) / "results.json").read_text())
     counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
     log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)

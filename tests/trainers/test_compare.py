@@ -27,7 +27,7 @@ SUITE, TASK = "smoke", "pick_place_bowl"
 TINY = dict(
     suite=[SUITE], tasks=[TASK], seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32,
     bc_steps=2, bc_batch_size=8, rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0,
-    attention_episodes=1, threads=1, progress=False,
+    attention_episodes=1, threads=1, progress=False, n_boot=200,
 )  # fmt: skip
 
 
@@ -65,11 +65,29 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| Raw LeWM |" in proc.stdout and "| Δ (TC-LeWM − Raw LeWM) |" in proc.stdout
 
-    # one stage directory per instance: 1 collect, 2 WMs, 2 BCs, 2 evals, 1 analysis, 1 report
+    assert "| Random encoder (untrained) |" in proc.stdout and "| Oracle state |" in proc.stdout
+    # one stage directory per instance: 1 collect, 2 WMs, 2 + 2 BCs (random, oracle), 4 evals, 1 analysis,
+    # 1 report
     names = sorted(p.name.split("-")[0] for p in (out / "stages").glob(f"*/{DONE_NAME}") for p in [p.parent])
-    assert names == ["analyze", "bc", "bc", "collect", "eval", "eval", "report", "wm", "wm"]
+    assert names == ["analyze", *["bc"] * 4, "collect", *["eval"] * 4, "report", "wm", "wm"]
     res = json.loads((out / "results.json").read_text())
-    assert [v["label"] for v in res["variants"]] == ["raw", "tc"]
+    assert [v["label"] for v in res["variants"]] == ["raw", "tc", "random", "oracle"]
+    bc_cfgs = {c["encoder"]: c for p in (out / "stages").glob(f"bc-*/{DONE_NAME}")
+               for c in [json.loads(p.read_text())["config"]]}  # fmt: skip
+    assert set(bc_cfgs) == {"wm", "random", "oracle"}
+    assert bc_cfgs["random"]["steps"] == bc_cfgs["oracle"]["steps"] == TINY["bc_steps"]
+    # statistics: per arm rollouts and success; Δ with a CI and p, for TC − Raw and trained − random
+    st = res["statistics"]
+    for lab in ("raw", "tc", "random", "oracle"):
+        arm = st["arms"][lab][SUITE]
+        assert arm["rollouts"] == 1 and arm["mean"] == res["success"][lab][SUITE]["mean"]
+    pairs = [(c["a"], c["b"]) for c in st["comparisons"]]
+    assert pairs == [("tc", "raw"), ("raw", "random"), ("tc", "random")]
+    for c in st["comparisons"]:
+        e = c[SUITE]
+        assert e["ci"][0] <= e["delta"] <= e["ci"][1] and 0 <= e["p"] <= 1 and e["rollouts"] == [1, 1]
+        assert c["avg"]["delta"] == e["delta"] and c["n_boot"] == TINY["n_boot"]
+    assert "Differences (percentage points)" in proc.stdout
     for lab in ("raw", "tc"):
         cell = res["success"][lab][SUITE]
         assert cell["n"] == 1 and 0.0 <= cell["mean"] <= 1.0 and cell["std"] == 0.0
