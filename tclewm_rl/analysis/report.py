@@ -20,6 +20,9 @@ Analysis Details" and "Additional Latent-Space Analysis") on the latents:
   that does not record one; ``--ep-batch-size`` overrides both). The paper does not state its N,
   and N sets the N(0, I) floor ``ep_null_mean() / N``, so N and that floor are reported beside
   the value; plus the population value;
+- object-pose decodability: the privileged positions of the objects each task names, decoded
+  (same protocol, state only) from z and from the BC head's visual tokens, for every checkpoint
+  and optionally an untrained encoder of the same architecture (:mod:`tclewm_rl.analysis.object_poses`);
 - latent norm histograms (all checkpoints on one figure), per-task 3-D PCA coloured by progress,
   attention rollout at the grasp moment on both cameras (middle frame where the dataset has no
   ``("next", "grasped")`` flag, or the episode never grasps; the report says which).
@@ -55,6 +58,9 @@ PNGs. ``report.json`` schema (format ``tclewm-rl/analysis-report/2``)::
                            "batch_size_source"},   # N and where it came from (see above)
                  "population": {same fields but batch_size_source}},
           "latent_norms": {"dim_normalised" | "mean_normalised": {"mean", "std", "p05", "p50", "p95"}}}},
+      "object_poses": null | {"frames": int, "episodes": int, "labels": [str],  # + "random" if probed
+          "objects": {"<task id>": {"task", "objects": [str], "dims": [int]}},
+          "z" | "tokens": {label: {"pearson", "per_task", "per_dim", "n_fit", "n_test"}}},
       "attention": [{"episode": int, "task": int, "frame": int, "moment": "grasp" | "middle",
                      "figure": str}],
       "figures": {"summary": str, "norm_histograms": str, "task_pca": {label: str}, "attention": [str]},
@@ -66,7 +72,8 @@ Metric keys (``scalars``) are ``variance/{consecutive,training_stride}/{var_mean
 var_total,residual_share}``, ``attribution/{task,progress,trajectory,unexplained}``,
 ``decodability/{ee,gripper,joints}/{state,velocity,acceleration}``, ``ep/batch_size``,
 ``ep/loss_1e2``, ``ep/null_loss_1e2``, ``ep/population_loss_1e2``,
-``norms/dim_normalised_{mean,std}``, ``norms/mean_normalised_std``.
+``norms/dim_normalised_{mean,std}``, ``norms/mean_normalised_std``, ``object_pose/{z,tokens}``
+(where the dataset has object poses).
 
 Changes from format ``/1`` (2026-12-15): the content-attribution share that task, progress and
 trajectory leave is ``unexplained`` (was ``residual``, easily confused with r = z − z̄); the EP
@@ -175,6 +182,13 @@ class ReportConfig:
     ep_max_samples: int = _f(16384, "frames subsampled for the population EP")
     pca_max_tasks: int = _f(10, "tasks shown in the per-task PCA figure")
     attention_episodes: int = _f(3, "episodes (one per task first) shown in the attention rollout")
+    object_poses: bool = _f(True, "decode the task's object poses from z and the BC visual tokens")
+    object_pose_max_frames: int = _f(
+        4000, "frames (whole episodes, task-balanced) of the object-pose probe: the tokens are wide"
+    )
+    random_encoder_seed: int | None = _f(
+        None, "also probe object poses on an untrained encoder of the same architecture (this seed)"
+    )
     seed: int = _f(0, "seed of the subsample, splits, EP directions and PCA")
     progress: bool = _f(True, "show progress bars")
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
@@ -198,6 +212,8 @@ class ReportConfig:
             raise ValueError(f"test_fraction={self.test_fraction} must be in (0, 1)")
         if self.ridge_alpha < 0:
             raise ValueError(f"ridge_alpha={self.ridge_alpha} must be >= 0")
+        if self.object_pose_max_frames < 8:
+            raise ValueError(f"object_pose_max_frames={self.object_pose_max_frames} must be >= 8")
         if self.attention_episodes < 0 or self.threads < 0:
             raise ValueError(
                 f"attention_episodes={self.attention_episodes} and threads={self.threads} must be >= 0"
@@ -243,12 +259,13 @@ class EncoderCheckpoint:
     views: tuple[str, ...]
     trained_on: str = ""
     train_batch_size: int | None = None  # windows per training step (global), None if unrecorded
+    encoder_config: dict | None = None  # the EncoderConfig fields (architecture of a random twin)
 
     def info(self) -> dict:
         d = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name not in ("encoder", "label")
+            if f.name not in ("encoder", "label", "encoder_config")
         }
         d["views"] = list(self.views)
         return d
@@ -276,6 +293,7 @@ def load_encoder(path, *, label: str | None = None, device="cpu") -> EncoderChec
         views=tuple(mc["views"]),
         trained_on=str(meta.get("dataset", {}).get("path", "")),
         train_batch_size=int(tc["batch_size"]) if tc.get("batch_size") else None,
+        encoder_config=dict(mc),
     )
 
 
@@ -642,6 +660,8 @@ def _metric_rows(targets: Sequence[str]) -> list[dict]:
         {"key": "norms/dim_normalised_mean", "section": "norms", "name": "mean of ‖z‖/√D"},
         {"key": "norms/dim_normalised_std", "section": "norms", "name": "std of ‖z‖/√D"},
         {"key": "norms/mean_normalised_std", "section": "norms", "name": "std of ‖z‖/mean ‖z‖"},
+        {"key": "object_pose/z", "section": "object_poses", "name": "object poses from z"},
+        {"key": "object_pose/tokens", "section": "object_poses", "name": "object poses from visual tokens"},
     ]
     return rows
 
@@ -661,6 +681,8 @@ def _scalars(details: dict) -> dict[str, float]:
     out["ep/loss_1e2"] = ep["batch"]["loss_1e2"]
     out["ep/null_loss_1e2"] = ep["batch"]["null_loss_1e2"]
     out["ep/population_loss_1e2"] = ep["population"]["loss_1e2"]
+    for feat, r in details.get("object_poses", {}).items():
+        out[f"object_pose/{feat}"] = r["pearson"]
     norms = details["latent_norms"]
     out["norms/dim_normalised_mean"] = norms["dim_normalised"]["mean"]
     out["norms/dim_normalised_std"] = norms["dim_normalised"]["std"]
@@ -791,6 +813,26 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
         "",
         *section("ep"),
     ]
+    op = rep.get("object_poses")
+    if op:
+        md += ["", "## Object-pose decodability", ""]
+        md += [
+            "Held-out Pearson correlation (protocol of the decodability section, state only) of the "
+            "privileged positions of the objects each task names (its target and the objects of its "
+            "success predicate), from z and from the BC head's visual tokens (per view CLS + 4×4 pooled "
+            f"patches, flattened); {op['frames']} frames of {op['episodes']} whole episodes"
+            + (", with an untrained encoder of the same architecture" if "random" in op["labels"] else "")
+            + ".",
+            "",
+            "| features | " + " | ".join(op["labels"]) + " |",
+            "|" + "---|" * (1 + len(op["labels"])),
+        ]
+        for feat, name in (("z", "z"), ("tokens", "visual tokens")):
+            md.append(
+                f"| {name} | " + " | ".join(_fmt(op[feat][lab]["pearson"]) for lab in op["labels"]) + " |"
+            )
+        objs = sorted({", ".join(o["objects"]) for o in op["objects"].values()})
+        md += ["", "Objects decoded (per task): " + "; ".join(objs) + "."]
     md += ["", "## Latent norms", "", *section("norms"), ""]
     md += [f"![latent norm histograms]({figs['norm_histograms']})", ""]
     md += [
@@ -828,6 +870,53 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
         "",
     ]
     path.write_text("\n".join(md))
+
+
+def _object_pose_section(ds, ckpts: Sequence[EncoderCheckpoint], eps, cfg: ReportConfig, device) -> dict:
+    """Object-pose decodability (:mod:`tclewm_rl.analysis.object_poses`) of every checkpoint, and of
+    an untrained twin when ``cfg.random_encoder_seed`` is set, on a task-balanced episode subset."""
+    from tclewm_rl.analysis.object_poses import (
+        encode_features,
+        object_pose_decodability,
+        object_pose_targets,
+        random_encoder,
+    )
+
+    lengths, offsets, tids = (
+        ds.episode_lengths.numpy(),
+        ds.episode_offsets.numpy(),
+        ds.episode_task_ids.numpy(),
+    )
+    eps = np.asarray(eps)
+    sub = eps[select_episodes(lengths[eps], tids[eps], cfg.object_pose_max_frames, seed=cfg.seed)]
+    rows = np.concatenate([np.arange(offsets[e], offsets[e] + lengths[e]) for e in sub])
+    rows_t = torch.from_numpy(rows)
+    task = ds.data.get(keys.TASK_ID)[rows_t].numpy().reshape(-1)
+    episode = ds.data.get(keys.EPISODE)[rows_t].numpy().reshape(-1)
+    step = ds.data.get(keys.STEP)[rows_t].numpy().reshape(-1)
+    targets, objects = object_pose_targets(ds, rows, task)
+    encoders = {c.label: c.encoder for c in ckpts}
+    if cfg.random_encoder_seed is not None:
+        if "random" in encoders:
+            raise ValueError("a checkpoint is labelled 'random'; relabel it to probe the random encoder too")
+        encoders["random"] = random_encoder(ckpts[0].encoder_config, cfg.random_encoder_seed, device=device)
+    feats = encode_features(encoders, ds.data, rows, ckpts[0].views, batch_size=cfg.batch_size, device=device)
+    out = {"frames": int(len(rows)), "episodes": int(len(sub)), "labels": list(encoders), "objects": objects}
+    for f in ("z", "tokens"):
+        out[f] = {
+            lab: object_pose_decodability(
+                feats[lab][f],
+                targets,
+                task,
+                episode,
+                step,
+                test_fraction=cfg.test_fraction,
+                alpha=cfg.ridge_alpha,
+                seed=cfg.seed,
+            )  # fmt: skip
+            for lab in encoders
+        }
+    return out
 
 
 def _json_safe(x):
@@ -970,6 +1059,16 @@ def analyze_checkpoints(
             f"EP batch sizes differ between checkpoints ({ns}, their training batch sizes): the EP values "
             "have different N(0, I) floors; pass --ep-batch-size to compare at one N"
         )
+    object_poses = None
+    if cfg.object_poses:
+        try:
+            object_poses = _object_pose_section(ds, ckpts, eps, cfg, device)
+        except ValueError as e:
+            notes.append(f"object-pose decodability not computed: {e}")
+    if object_poses is not None:
+        for c in ckpts:
+            details[c.label]["object_poses"] = {f: object_poses[f][c.label] for f in ("z", "tokens")}
+            scalars[c.label] = _scalars(details[c.label])
     t_ana = time.perf_counter()
     label_list = [c.label for c in ckpts]
     deltas = None
@@ -1042,6 +1141,7 @@ def analyze_checkpoints(
         "scalars": scalars,
         "deltas": deltas,
         "details": details,
+        "object_poses": object_poses,
         "attention": attention,
         "figures": figures,
         "notes": notes,

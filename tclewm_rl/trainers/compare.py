@@ -96,6 +96,8 @@ REPRESENTATION_KEYS: tuple[str, ...] = (
     "attribution/unexplained",
     "ep/batch_size",  # N of the EP below (the training batch size)
     "ep/loss_1e2",
+    "object_pose/z",
+    "object_pose/tokens",
     *(
         f"decodability/{t}/{o}"
         for t in ("gripper", "ee", "joints")
@@ -723,11 +725,23 @@ def _eval_stage(
 
 
 def _analyze_stage(
-    cache: StageCache, cfg: CompareConfig, data: dict, wms: dict[str, dict], label: str
+    cache: StageCache,
+    cfg: CompareConfig,
+    data: dict,
+    wms: dict[str, dict],
+    label: str,
+    *,
+    random_seed: int | None = None,
 ) -> dict:
+    """The representation report of one seed's world models; with ``random_seed``, its object-pose
+    section also probes the random baseline's encoder (untrained, seeded like its BC stage)."""
     from tclewm_rl.analysis.report import REPORT_JSON, REPORT_MD, ReportConfig, analyze_checkpoints
 
-    rcfg = ReportConfig(max_frames=cfg.analysis_max_frames, attention_episodes=cfg.attention_episodes)
+    rcfg = ReportConfig(
+        max_frames=cfg.analysis_max_frames,
+        attention_episodes=cfg.attention_episodes,
+        random_encoder_seed=random_seed,
+    )
     conf = {
         k: v for k, v in rcfg.to_dict().items() if k not in ("device", "progress", "threads", "batch_size")
     }
@@ -751,6 +765,9 @@ def _analyze_stage(
             "scalars": rep["scalars"],
             "metrics": rep["metrics"],
             "figures": rep["figures"],
+            "object_poses": {f: {lab: r["pearson"] for lab, r in op[f].items()} for f in ("z", "tokens")}
+            if (op := rep.get("object_poses"))
+            else None,
         }
 
     inputs = {"data": data, **{f"wm/{k}": r for k, r in wms.items()}}
@@ -912,6 +929,12 @@ def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
                 k: _mean_std([r["outputs"]["scalars"].get(v.label, {}).get(k) for r in reps])
                 for k in REPRESENTATION_KEYS
             }
+        ops = [r["outputs"].get("object_poses") for r in reps]
+        if any(ops) and any("random" in (o or {}).get("z", {}) for o in ops):
+            rep_suite["random"] = {  # the random encoder appears in the object-pose rows only
+                f"object_pose/{f}": _mean_std([(o or {}).get(f, {}).get("random") for o in ops])
+                for f in ("z", "tokens")
+            }
         representation[suite] = rep_suite
     return {
         "success": success,
@@ -990,12 +1013,14 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
         if not rep:
             continue
         lines += ["", f"## Representation summary — {suite} (mean ± std over training seeds)", ""]
+        cols = [(v.label, v.display) for v in methods]
+        cols += [("random", display.get("random", "Random encoder (untrained)"))] if "random" in rep else []
         lines += [
-            "| Metric | " + " | ".join(v.display for v in methods) + " |",
-            "| --- | " + " | ".join("---" for _ in methods) + " |",
+            "| Metric | " + " | ".join(d for _, d in cols) + " |",
+            "| --- | " + " | ".join("---" for _ in cols) + " |",
         ]
         for k in REPRESENTATION_KEYS:
-            cells = [_num(rep[v.label].get(k)) for v in methods]
+            cells = [_num(rep[lab].get(k)) for lab, _ in cols]
             if all(c == "–" for c in cells):
                 continue
             lines.append(f"| {names.get(k, k)} (`{k}`) | " + " | ".join(cells) + " |")
@@ -1136,7 +1161,10 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         if last >= STAGES.index("analyze"):
             for seed in range(cfg.seeds):
                 wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
-                s["analyze"][seed] = _analyze_stage(cache, cfg, data, wms, f"{suite}/seed{seed}")
+                s["analyze"][seed] = _analyze_stage(
+                    cache, cfg, data, wms, f"{suite}/seed{seed}",
+                    random_seed=seed if "random" in cfg.baselines else None,
+                )  # fmt: skip
     results = None
     if last >= STAGES.index("report"):
         _report_stage(cache, cfg, [*variants, *baselines], per_suite)

@@ -96,10 +96,19 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path):
     assert res["delta"]["tc"][SUITE] == pytest.approx(
         res["success"]["tc"][SUITE]["mean"] - res["success"]["raw"][SUITE]["mean"]
     )
+    md = (out / "results.md").read_text()
     rep = res["representation"][SUITE]
     for k in ("variance/consecutive/residual_share", "ep/loss_1e2", "decodability/gripper/velocity",
               "decodability/ee/acceleration", "decodability/joints/state"):  # fmt: skip
         assert rep["raw"][k]["n"] == 1 and rep["tc"][k]["n"] == 1, k
+    # object poses decoded from z and from the BC visual tokens, for Raw, TC and the random encoder
+    report = json.loads(next((out / "stages").glob("analyze-*/report.json")).read_text())
+    assert report["object_poses"]["labels"] == ["raw", "tc", "random"]
+    assert report["object_poses"]["objects"]["0"]["objects"] == ["red_block", "bowl"]
+    for lab in ("raw", "tc", "random"):
+        for f in ("z", "tokens"):
+            assert rep[lab][f"object_pose/{f}"]["n"] == 1, (lab, f)
+    assert "| object poses from visual tokens (`object_pose/tokens`) |" in md
     # the two encoders were trained differently (only the SIGReg target differs): their latents differ
     assert rep["raw"]["ep/loss_1e2"]["mean"] != rep["tc"]["ep/loss_1e2"]["mean"]
     # same data, same architecture, same λ: the WM stage configs differ only in the method (and W)
@@ -107,7 +116,6 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path):
     a, b = sorted(wm_cfgs, key=lambda c: c["method"])
     assert {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)} == {"method", "window"}
     assert a["sigreg_weight"] == b["sigreg_weight"] == 0.09
-    md = (out / "results.md").read_text()
     for fig in ("summary.png", "latent_norms.png", "task_pca_raw.png", "task_pca_tc.png"):
         assert fig in md
         link = md.split(fig)[0].rsplit("(", 1)[1] + fig
