@@ -21,8 +21,9 @@ def demos(tmp_path_factory):
 
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("poses") / "data"
-    cfg = CollectConfig(suite="smoke", out=str(out), demos_per_task=4, tasks=["pick_place_bowl", "stack_blocks"],
-                        workers=1, image_size=64, seed=0, progress=False)  # fmt: skip
+    tasks = ["pick_place_bowl", "stack_blocks"]
+    cfg = CollectConfig(suite="smoke", out=str(out), demos_per_task=4, tasks=tasks, workers=1, image_size=64,
+                        seed=0, progress=False)  # fmt: skip
     return collect_demonstrations(cfg)
 
 
@@ -64,10 +65,10 @@ def test_targets_are_the_privileged_positions_of_the_named_objects(demos):
 
 
 def test_random_encoder_is_the_bc_random_baseline_and_tokens_have_the_bc_width(demos):
+    import dataclasses
+
     from tclewm_rl.modules.presets import get_preset
     from tclewm_rl.trainers.bc import build_frozen_encoder
-
-    import dataclasses
 
     ec = dataclasses.asdict(get_preset("cpu").encoder)
     mine = random_encoder(ec, seed=3)
