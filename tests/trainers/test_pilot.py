@@ -1,0 +1,90 @@
+"""The budget pilot end to end on the real smoke env (tiny budgets), and the decisive preset it feeds."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tclewm_rl.trainers.compare import CompareConfig, _wm_config, make_variants
+from tclewm_rl.trainers.pilot import PilotConfig, run_pilot
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = dict(
+    suite="smoke", tasks=["pick_place_bowl"], budgets=["2:2:2", "2:3:2"], rollouts_per_task=1, min_rollouts=1,
+    eval_max_steps=16, wm_batch_size=4, num_directions=32, bc_batch_size=8, n_boot=200, threads=1,
+    object_pose_max_frames=4000, progress=False,
+)  # fmt: skip
+
+
+def _args(cfg: dict, out: Path) -> list[str]:
+    args = ["--out", str(out)]
+    for k, v in cfg.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(flag if v else "--no-" + k.replace("_", "-"))
+        elif isinstance(v, list):
+            args += [flag, *map(str, v)]
+        else:
+            args += [flag, str(v)]
+    return args
+
+
+def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_budget(tmp_path):
+    out = tmp_path / "pilot"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "pilot_budget.py"), *_args(TINY, out)],
+        capture_output=True, text=True, timeout=400, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| demos/task | WM steps | BC steps |" in proc.stdout
+    res = json.loads((out / "pilot.json").read_text())
+    assert res["config"]["method"] == "tc" and [r["label"] for r in res["rows"]] == TINY["budgets"]
+    for r in res["rows"]:
+        for arm in ("trained", "random"):
+            s = r["success"][arm]
+            assert s["rollouts"] == 1 and s["ci"][0] <= s["mean"] <= s["ci"][1]
+            assert isinstance(r["val_action_mse"][arm], float)
+            for f in ("z", "tokens"):
+                assert -1 <= r["object_pose"][f][arm] <= 1, (f, arm)
+        assert 0 <= r["p"] <= 1 and r["delta_ci"][0] <= r["delta"] <= r["delta_ci"][1]
+    # only the fixed method was trained: one WM per budget, no Raw anywhere
+    wms = [json.loads(p.read_text())["config"] for p in (out / "stages").glob("wm-*/done.json")]
+    assert sorted(c["steps"] for c in wms) == [2, 3] and {c["method"] for c in wms} == {"tc"}
+    bcs = [json.loads(p.read_text())["config"] for p in (out / "stages").glob("bc-*/done.json")]
+    assert sorted(c["encoder"] for c in bcs) == ["random", "wm", "wm"]  # the random BC is shared
+    assert len(list((out / "stages").glob("collect-*"))) == 1  # same demos for both budgets
+
+    budget = json.loads((out / "budget.json").read_text())
+    chosen = next(r for r in res["rows"] if r["budget"]["wm_steps"] == budget["wm_steps"])
+    assert budget["significant"] == chosen["significant"] == (chosen["p"] < 0.05 and chosen["delta"] > 0)
+    # a re-run computes nothing
+    again = run_pilot(PilotConfig(out=str(out), **TINY))
+    assert {e["status"] for e in again["stages"]} == {"cached"}
+
+    cfg = CompareConfig(suite=["spatial"], preset="decisive", budget=str(out / "budget.json"))
+    assert cfg.resolved("demos_per_task") == budget["demos_per_task"] == 2
+    assert cfg.resolved("bc_steps") == 2 and cfg.resolved("rollouts_per_task") == 20
+    wm = _wm_config(cfg, make_variants(cfg)[1], seed=0)
+    assert wm.steps == budget["wm_steps"] and wm.preset == "cpu"
+
+
+def test_decisive_preset_needs_the_pilot_budget(tmp_path):
+    with pytest.raises(ValueError, match="pilot_budget.py"):
+        CompareConfig(suite=["spatial"], preset="decisive")
+    with pytest.raises(FileNotFoundError, match="run the pilot first"):
+        CompareConfig(suite=["spatial"], preset="decisive", budget=str(tmp_path / "nope.json"))
+    bad = tmp_path / "b.json"
+    bad.write_text(json.dumps({"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 0}))
+    with pytest.raises(ValueError, match="integers >= 1"):
+        CompareConfig(suite=["spatial"], preset="decisive", budget=str(bad))
+
+
+def test_pilot_refuses_too_few_rollouts_and_bad_budgets():
+    with pytest.raises(ValueError, match="DEMOS:WM_STEPS:BC_STEPS"):
+        PilotConfig(budgets=["10:100"])
+    with pytest.raises(ValueError, match="twice"):
+        PilotConfig(budgets=["1:2:3", "1:2:3"])
+    assert PilotConfig().min_rollouts == 200 and PilotConfig().rollouts_per_task * 10 >= 200
