@@ -2,15 +2,21 @@
 
     python examples/compare.py --suite goal --seeds 3 --preset cpu --out runs/cmp_goal
     python examples/compare.py --suite goal --seeds 3 --out runs/cmp_goal --stage wm   # stage by stage
-    python examples/compare.py --suite long --seeds 3 --out runs/cmp_w --window 2 4    # TC window ablation
+    python examples/compare.py --suite long --seeds 3 --out runs/cmp_w --window 2 4 8  # TC window ablation:
+        # every arm (Raw too) trains on clips of T = 8 frames (--num-frames), only W differs
     python examples/compare.py --suite long --seeds 3 --out runs/cmp_l --sigreg-weight 0.01 0.03 0.09
     python examples/compare.py --suite spatial --suite object --suite goal --suite long --seeds 3 \
         --preset paper --device cuda --out runs/cmp_paper   # GPU, paper protocol
+    python examples/pilot_budget.py --out ~/runs/pilot     # choose the budget: writes budget.json
+    python examples/compare.py --suite spatial --suite goal --seeds 3 --preset decisive \
+        --budget ~/runs/pilot/budget.json --out ~/runs/decisive   # the comparison at that budget
 
 Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
 finished one), so re-running the same command resumes a killed run and skips finished stages,
 and changing an option recomputes only the stages it affects. Writes --out/results.md and
---out/results.json. Every option is a field of ``tclewm_rl.trainers.compare.CompareConfig``.
+--out/results.json (success per arm with its rollouts, the random-encoder and oracle-state rows,
+Δ with a stratified-bootstrap 95 % CI and Fisher's exact p). Every option is a field of
+``tclewm_rl.trainers.compare.CompareConfig``.
 """
 
 from __future__ import annotations

@@ -6,14 +6,24 @@ suite:
 1. ``collect``: expert demonstrations (:func:`~tclewm_rl.collectors.collect_demonstrations`);
 2. ``wm``: one world model per (variant, training seed) on that same dataset; the variants differ
    only in the SIGReg target (``raw``: z, ``tc``: r = z − z̄_W) and in the ablated knob
-   (``window`` for TC, ``sigreg_weight`` for both), everything else (data, steps, batch, λ,
-   architecture, seed) is shared;
-3. ``bc``: the flow-matching BC head on each frozen encoder;
+   (``window`` for TC, ``sigreg_weight`` for both), everything else (data, clip length T, steps,
+   batch, λ, architecture, seed) is shared: a window ablation trains every arm, Raw included, on
+   clips of T = max(4, max W) frames (``num_frames``), so that only W changes;
+3. ``bc``: the flow-matching BC head on each frozen encoder, and per training seed the baselines
+   (``baselines``): BC on an untrained frozen encoder of the same architecture (``random``,
+   seeded with the training seed) and on proprio + privileged state (``oracle``);
 4. ``eval``: closed-loop evaluation of each policy from the fixed init states;
-5. ``analyze``: the representation report with every variant of one training seed side by side;
+5. ``analyze``: the representation report with every variant of one training seed side by side
+   (its object-pose section also probes that seed's random encoder);
 
 and finally ``report``: ``out/results.md`` and ``out/results.json`` (success as mean ± std over
-training seeds per suite and on average, Δ(TC − Raw), the representation summary, figure links).
+training seeds per suite and on average, with the rollouts per arm; Δ(TC − Raw) and Δ(trained −
+random) with a stratified-bootstrap 95 % CI and Fisher's exact p (:mod:`tclewm_rl.analysis.stats`,
+``results.json["statistics"]``); the representation summary, figure links, compute per stage).
+
+Presets: ``cpu`` and ``paper`` (:data:`COMPARE_PRESETS`), and ``decisive``, whose demonstrations
+per task and WM / BC steps come from the ``budget.json`` of the pilot (:mod:`tclewm_rl.trainers.pilot`,
+``--budget``) rather than from this file.
 
 Stage cache. Every stage instance lives in ``out/stages/<stage>-<key>/`` where ``key`` is the
 first 16 hex digits of the SHA-256 of ``{stage, version, config, inputs}``: its own
