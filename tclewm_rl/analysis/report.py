@@ -122,6 +122,7 @@ __all__ = [
     "analyze_latents",
     "plot_summary",
     "analyze_checkpoints",
+    "object_pose_section",
 ]
 
 REPORT_FORMAT = "tclewm-rl/analysis-report/2"
@@ -872,7 +873,7 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
     path.write_text("\n".join(md))
 
 
-def _object_pose_section(ds, ckpts: Sequence[EncoderCheckpoint], eps, cfg: ReportConfig, device) -> dict:
+def object_pose_section(ds, ckpts: Sequence[EncoderCheckpoint], eps, cfg: ReportConfig, device) -> dict:
     """Object-pose decodability (:mod:`tclewm_rl.analysis.object_poses`) of every checkpoint, and of
     an untrained twin when ``cfg.random_encoder_seed`` is set, on a task-balanced episode subset."""
     from tclewm_rl.analysis.object_poses import (
@@ -1062,7 +1063,7 @@ def analyze_checkpoints(
     object_poses = None
     if cfg.object_poses:
         try:
-            object_poses = _object_pose_section(ds, ckpts, eps, cfg, device)
+            object_poses = object_pose_section(ds, ckpts, eps, cfg, device)
         except ValueError as e:
             notes.append(f"object-pose decodability not computed: {e}")
     if object_poses is not None:

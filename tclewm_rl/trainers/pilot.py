@@ -144,7 +144,7 @@ class PilotConfig:
 
 def _objpose_stage(cache: StageCache, pcfg: PilotConfig, data: dict, wm: dict, seed: int, label: str) -> dict:
     """Object-pose decodability of ``wm``'s encoder and of the random encoder of ``seed``."""
-    from tclewm_rl.analysis.report import ReportConfig, _object_pose_section, load_encoder
+    from tclewm_rl.analysis.report import ReportConfig, load_encoder, object_pose_section
     from tclewm_rl.data import DemoDataset
     from tclewm_rl.trainers.common import resolve_device
 
@@ -157,7 +157,7 @@ def _objpose_stage(cache: StageCache, pcfg: PilotConfig, data: dict, wm: dict, s
         ckpt = load_encoder(cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"], label="trained",
                             device=device)  # fmt: skip
         ds = DemoDataset.open(_data_dir(cache, data))
-        op = _object_pose_section(ds, [ckpt], np.arange(ds.num_episodes), rcfg, device)
+        op = object_pose_section(ds, [ckpt], np.arange(ds.num_episodes), rcfg, device)
         (d / "object_poses.json").write_text(json.dumps(op, indent=1, default=float))
         return {f: {lab: op[f][lab]["pearson"] for lab in op["labels"]} for f in ("z", "tokens")}
 
