@@ -987,7 +987,7 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
         if d:
             vs = next(x for x in methods if x.label == d["vs"])
             cells = [f"{100 * d[c]:+.1f}" if c in d else "–" for c in [*suites, "avg"]]
-            lines.append(f"| Δ ({v.display} − {vs.display}) | " + " | ".join(cells) + " |")
+            lines.append(f"| Δ ({v.display} − {vs.display}) | " + " | ".join(cells) + " | |")
     lines += ["", "Std is the sample standard deviation over training seeds (0 with one seed).", ""]
     if st["comparisons"]:
         c0 = st["comparisons"][0]
