@@ -821,7 +821,8 @@ def _write_markdown(path: Path, rep: dict, rows: list[dict]) -> None:
             "Held-out Pearson correlation (protocol of the decodability section, state only) of the "
             "privileged positions of the objects each task names (its target and the objects of its "
             "success predicate), from z and from the BC head's visual tokens (per view CLS + 4×4 pooled "
-            f"patches, flattened); {op['frames']} frames of {op['episodes']} whole episodes"
+            "patches, flattened); coordinates that move < 1 mm over a task's frames (a resting object's "
+            f"height) are left out; {op['frames']} frames of {op['episodes']} whole episodes"
             + (", with an untrained encoder of the same architecture" if "random" in op["labels"] else "")
             + ".",
             "",
