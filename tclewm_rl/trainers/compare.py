@@ -812,6 +812,20 @@ def _num(ms: dict | None) -> str:
     return f"{ms['mean']:.3f} ± {ms['std']:.3f}"
 
 
+def _budget_lines(cfg: CompareConfig) -> list[str]:
+    b = json.loads(Path(cfg.budget).read_text())
+    verdict = (
+        f"the trained ({b.get('method')}) encoder beat a random one there, p = {b.get('p', float('nan')):.3g}"
+        if b.get("significant")
+        else f"no budget of the pilot had the trained encoder beat a random one at p < 0.05 ({b.get('rule')})"
+    )
+    return [
+        f"Budget ({b['demos_per_task']} demos per task, {b['wm_steps']} WM steps, {b['bc_steps']} BC steps) "
+        f"chosen by the pilot `{b.get('pilot')}`: {verdict}.",
+        "",
+    ]
+
+
 def _delta_cell(e: dict | None) -> str:
     if not e:
         return "–"
@@ -968,6 +982,7 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
         f"{cfg.resolved('demos_per_task')} demonstrations per task; evaluation: "
         f"{cfg.resolved('rollouts_per_task')} init states × {cfg.resolved('eval_seeds')} seed(s) per task.",
         "",
+        *(_budget_lines(cfg) if cfg.budget else []),
         "## Success rate (%) — mean ± std over training seeds",
         "",
         "| Method | " + " | ".join(suites) + " | Avg. | rollouts per suite |",
@@ -1082,6 +1097,8 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "config": cfg.to_dict(),
             "resolved": {k: cfg.resolved(k) for k in (*COMPARE_PRESETS[cfg.preset], *BUDGET_KEYS)},
+            # the pilot's record of how the budget was chosen (None without --budget)
+            "budget": json.loads(Path(cfg.budget).read_text()) if cfg.budget else None,
             "variants": [
                 {**dataclasses.asdict(v), "method": v.method, "display": v.display} for v in variants
             ],
@@ -1136,6 +1153,10 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     cache = StageCache(cfg.out)
     variants = make_variants(cfg)
     baselines = make_baselines(cfg)
+    if cfg.budget and not json.loads(Path(cfg.budget).read_text()).get("significant"):
+        log.warning(
+            "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
+        )
     last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",

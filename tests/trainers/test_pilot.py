@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tclewm_rl.trainers.compare import CompareConfig, _wm_config, make_variants
+from tclewm_rl.trainers.compare import CompareConfig, _wm_config, make_variants, run_comparison
 from tclewm_rl.trainers.pilot import PilotConfig, run_pilot
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -69,6 +69,18 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     assert cfg.resolved("bc_steps") == 2 and cfg.resolved("rollouts_per_task") == 20
     wm = _wm_config(cfg, make_variants(cfg)[1], seed=0)
     assert wm.steps == budget["wm_steps"] and wm.preset == "cpu"
+    # the decisive comparison in the same --out reuses the pilot's demonstrations, trains its own seeds
+    dec_cfg = dict(
+        suite=["smoke"], tasks=TINY["tasks"], preset="decisive", out=str(out),
+        budget=str(out / "budget.json"), seeds=1, baselines=["none"], rollouts_per_task=1,
+        eval_max_steps=16, wm_batch_size=4, num_directions=32, bc_batch_size=8, videos=0,
+        attention_episodes=0, n_boot=200, threads=1, progress=False,
+    )  # fmt: skip
+    dec = run_comparison(CompareConfig(**dec_cfg))
+    st = {(e["stage"], e["status"]) for e in dec["stages"]}
+    assert ("collect", "cached") in st and ("wm", "ran") in st
+    assert dec["results"]["budget"] == budget and dec["results"]["resolved"]["bc_steps"] == 2
+    assert "chosen by the pilot" in (out / "results.md").read_text()
 
 
 def test_decisive_preset_needs_the_pilot_budget(tmp_path):
