@@ -229,14 +229,9 @@ def encode_features(
 
 def random_encoder(encoder_config: Mapping, seed: int, *, device="cpu") -> torch.nn.Module:
     """The untrained encoder of the BC ``random`` baseline: ``encoder_config``'s architecture, weights
-    drawn from ``torch.manual_seed(seed)`` (the caller's RNG state is left untouched); eval mode, frozen.
+    drawn from ``torch.manual_seed(seed)`` (:func:`tclewm_rl.checkpoints.build_frozen_encoder`
+    ``("random")``, whose weights the BC baseline reads); eval mode, frozen."""
+    from tclewm_rl.checkpoints import build_frozen_encoder
 
-    The same weights as :func:`tclewm_rl.trainers.bc.build_frozen_encoder` ``("random", seed=seed)``.
-    """
-    from tclewm_rl.modules.factories import make_encoder
-    from tclewm_rl.modules.presets import EncoderConfig
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        net = make_encoder(EncoderConfig(**encoder_config))
-    return net.to(device).eval().requires_grad_(False)
+    adapter, _ = build_frozen_encoder("random", encoder_config=dict(encoder_config), seed=seed, device=device)
+    return adapter.encoder

@@ -68,7 +68,7 @@ def test_random_encoder_is_the_bc_random_baseline_and_tokens_have_the_bc_width(d
     import dataclasses
 
     from tclewm_rl.modules.presets import get_preset
-    from tclewm_rl.trainers.bc import build_frozen_encoder
+    from tclewm_rl.trainers.bc import build_frozen_encoder  # the BC trainer's own entry point
 
     ec = dataclasses.asdict(get_preset("cpu").encoder)
     mine = random_encoder(ec, seed=3)
