@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
+
+from tclewm_rl.cli import run
 
 CODECS = ("h264", "av1", "hevc", "lossless")  # tclewm_rl.data.lerobot.VIDEO_CODECS (not imported: --help)
 
@@ -57,7 +58,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as e:
-        sys.exit(f"error: {e}")
+    run(main)

@@ -22,7 +22,8 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.trainers.common import config_from_args, config_parser, setup_logging  # noqa: E402
+from tclewm_rl.cli import run, setup_logging  # noqa: E402
+from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.trainers.pilot import PilotConfig, run_pilot  # noqa: E402
 
 
@@ -39,7 +40,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
-        sys.exit(f"error: {e}")
+    run(main)
