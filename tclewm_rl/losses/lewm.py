@@ -89,8 +89,9 @@ class LeWMLoss(LossModule):
 
     - with a ``world_model`` (a TensorDict module, e.g. ``TensorDictSequential(encoder,
       predictor)``, that reads the batch and writes ``latent`` and ``pred_latent``): the loss runs it
-      on a shallow copy of the batch (the caller's tensordict is not modified) and its parameters
-      are the loss's parameters, so ``optim(loss.parameters())`` trains the world model -- the
+      on a shallow copy of the batch (the caller's tensordict is not modified; for a ``[*B, T]``
+      batch the copy's batch size is ``[*B]``, so ``pred_latent`` may have T-1 steps) and its
+      parameters are the loss's parameters, so ``optim(loss.parameters())`` trains the world model -- the
       pattern of TorchRL's ``DreamerModelLoss``;
     - without one: the input must already hold ``latent [*B, T, D]`` and ``pred_latent``
       (``[*B, T, D]`` or ``[*B, T-1, D]``, step t predicting z_{t+1}); tensors can be passed as
@@ -218,7 +219,12 @@ class LeWMLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Run the world model (if any) and compute the losses and diagnostics."""
         if self.world_model is not None:
-            tensordict = self.world_model(tensordict.copy())
+            tensordict = tensordict.copy()
+            if tensordict.batch_dims >= 2:
+                # [*B, T] windows: the world model runs on a [*B] view, so that a predictor that
+                # predicts only the T-1 frames with a target can write pred_latent [*B, T-1, D].
+                tensordict.batch_size = tensordict.batch_size[:-1]
+            tensordict = self.world_model(tensordict)
         z = tensordict.get(self.tensor_keys.latent)
         z_hat = tensordict.get(self.tensor_keys.pred_latent)
         cfg = self.config

@@ -605,14 +605,19 @@ class SIGRegLoss(LossModule):
 
     # -- maths -----------------------------------------------------------------------------
     def target_samples(self, latent: Tensor) -> Tensor:
-        """The samples SIGReg sees, time-major: ``[T, N, D]`` (latent or residual)."""
+        """The samples SIGReg sees, time-major: ``[T, N, D]`` (latent or residual), in float32.
+
+        The cast comes first: under bf16 autocast the centring ``z - z_bar`` would otherwise round
+        the mean and the difference to bf16, and as ``z_bar`` grows relative to ``r`` that rounding
+        becomes a large part of ``r``. (float64 latents stay float64.)
+        """
         if latent.dim() < 3:
             raise ValueError(
                 f"SIGRegLoss expects latents [*B, T, D] (a time axis at dim -2); got "
                 f"{tuple(latent.shape)}. For a batch without time axis pass latent.unsqueeze(-2)."
             )
         *_, t, d = latent.shape
-        z = latent.reshape(-1, t, d)  # [N, T, D]
+        z = latent.reshape(-1, t, d).to(_compute_dtype(latent))  # [N, T, D]
         if self.config.target == "residual":
             z = temporal_residual(z, self.config.window, centering=self.config.centering)
         return z.transpose(0, 1)  # [T, N, D]

@@ -106,21 +106,36 @@ def make_encoder_module(
 
 
 def make_predictor_module(
-    cfg: PredictorConfig, *, latent_dim: int, predictor: ActionConditionedPredictor | None = None
+    cfg: PredictorConfig,
+    *,
+    latent_dim: int,
+    predictor: ActionConditionedPredictor | None = None,
+    targets_only: bool = False,
 ) -> TensorDictModule:
-    """``"latent"`` [*, T, D] + ``"action"`` [*, T, k·7] → ``"pred_latent"`` [*, T, D] (t predicts t + 1)."""
+    """``"latent"`` [*, T, D] + ``"action"`` [*, T, k·7] → ``"pred_latent"`` [*, T, D] (t predicts t + 1).
+
+    With ``targets_only`` ``"pred_latent"`` is [*, T-1, D]: only the frames that have a target (see
+    :class:`ActionConditionedPredictor`); the tensordict's batch must then not include T.
+    """
     predictor = make_predictor(cfg, latent_dim=latent_dim) if predictor is None else predictor
-    return TensorDictModule(predictor, in_keys=[keys.LATENT, keys.ACTION], out_keys=[keys.PRED_LATENT])
+    return TensorDictModule(
+        predictor,
+        in_keys=[keys.LATENT, keys.ACTION],
+        out_keys=[keys.PRED_LATENT],
+        method_kwargs={"targets_only": True} if targets_only else None,
+    )
 
 
 def make_world_model(
-    cfg: WorldModelConfig | str = "cpu", *, with_tokens: bool = False
+    cfg: WorldModelConfig | str = "cpu", *, with_tokens: bool = False, targets_only: bool = False
 ) -> TensorDictSequential:
     """Encoder then predictor as one ``TensorDictSequential``; ``wm["encoder"]``, ``wm["predictor"]``.
 
     The plain networks are ``wm["encoder"].module`` (:class:`MultiViewEncoder`) and
     ``wm["predictor"].module`` (:class:`ActionConditionedPredictor`). Run it on windows with batch
-    shape [B, T]; the losses compare ``pred_latent[:, :-1]`` with ``latent[:, 1:]``.
+    shape [B, T]; the losses compare ``pred_latent[:, :-1]`` with ``latent[:, 1:]``. With
+    ``targets_only`` the predictor writes only those T-1 predictions (what training needs; run it
+    on a tensordict of batch shape [B], as :class:`~tclewm_rl.losses.LeWMLoss` does).
 
     Examples:
         >>> import torch
@@ -141,7 +156,7 @@ def make_world_model(
     if isinstance(cfg, str):
         cfg = get_preset(cfg)
     encoder = make_encoder_module(cfg.encoder, with_tokens=with_tokens)
-    predictor = make_predictor_module(cfg.predictor, latent_dim=cfg.latent_dim)
+    predictor = make_predictor_module(cfg.predictor, latent_dim=cfg.latent_dim, targets_only=targets_only)
     return TensorDictSequential({"encoder": encoder, "predictor": predictor})
 
 

@@ -135,6 +135,11 @@ class ARPredictor(nn.Module):
 class ActionConditionedPredictor(nn.Module):
     """Latents z [*, T, D] and raw stacked actions [*, T, k·7] → ẑ [*, T, D] (embedder + predictor).
 
+    With ``targets_only=True`` it predicts only the T-1 frames that have a target inside the clip,
+    from frames 0..T-2 (as the LeWM code does): ẑ [*, T-1, D]. Training uses this: the last
+    frame's output has no target, costs a second sliding-window pass for T = h + 1, and in training
+    mode would enter the projector's BatchNorm statistics and so change the other outputs.
+
     Examples:
         >>> from tclewm_rl.modules.action_embed import ActionEmbedder
         >>> net = ActionConditionedPredictor(
@@ -143,6 +148,8 @@ class ActionConditionedPredictor(nn.Module):
         ...                 proj_hidden=32))
         >>> net(torch.randn(2, 4, 16), torch.randn(2, 4, 28)).shape
         torch.Size([2, 4, 16])
+        >>> net(torch.randn(2, 4, 16), torch.randn(2, 4, 28), targets_only=True).shape
+        torch.Size([2, 3, 16])
     """
 
     def __init__(self, action_embedder: nn.Module, predictor: ARPredictor) -> None:
@@ -150,5 +157,11 @@ class ActionConditionedPredictor(nn.Module):
         self.action_embedder = action_embedder
         self.predictor = predictor
 
-    def forward(self, latent: Tensor, action: Tensor) -> Tensor:
+    def forward(self, latent: Tensor, action: Tensor, *, targets_only: bool = False) -> Tensor:
+        if targets_only:
+            if latent.dim() < 2 or latent.shape[-2] < 2:
+                raise ValueError(
+                    f"targets_only needs latents [*, T, D] with T >= 2 frames; got {tuple(latent.shape)}"
+                )
+            latent, action = latent[..., :-1, :], action[..., :-1, :]  # frames 0 .. T-2
         return self.predictor(latent, self.action_embedder(action))

@@ -175,15 +175,20 @@ class StackedActionStandardizer(nn.Module):
         return ((shaped - self.mean) / self.std).flatten(-2)
 
 
-def build_world_model(model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor) -> TensorDictSequential:
+def build_world_model(
+    model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor, *, targets_only: bool = False
+) -> TensorDictSequential:
     """Action standardiser → encoder → predictor, as one TensorDictSequential.
 
     ``wm["encoder"]`` and ``wm["predictor"]`` are the TensorDictModules of
-    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``.
+    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``. With
+    ``targets_only`` (what training uses) the predictor predicts only the T-1 frames of a clip that
+    have a target: run it on [B] tensordicts of [B, T] windows, as
+    :class:`~tclewm_rl.losses.LeWMLoss` does. The weights are the same either way.
     """
     from tclewm_rl.modules import make_world_model
 
-    core = make_world_model(model_cfg)
+    core = make_world_model(model_cfg, targets_only=targets_only)
     norm = TensorDictModule(
         StackedActionStandardizer(action_mean, action_std), in_keys=[keys.ACTION], out_keys=[keys.ACTION]
     )
@@ -300,7 +305,11 @@ class WorldModelTrainer:
             )
         seed_everything(cfg.seed)  # same initial weights on every rank
         stats = dataset.stats["action"]
-        self.world_model = build_world_model(self.model_cfg, stats["mean"], stats["std"]).to(self.device)
+        # The predictor predicts only the T-1 frames that have a target (LeWM; issue 11): the last
+        # frame's output would double its compute and enter the projector's BatchNorm statistics.
+        self.world_model = build_world_model(
+            self.model_cfg, stats["mean"], stats["std"], targets_only=True
+        ).to(self.device)
         # Under torchrun the loss runs the model through DDP (gradient averaging over ranks); the
         # SIGReg inside the loss all-reduces its characteristic functions, so its value and
         # gradient are those of the global batch.

@@ -166,3 +166,40 @@ def test_custom_training_loop_composing_prediction_and_sigreg():
         history.append(loss.item())
     first, last = sum(history[:5]) / 5, sum(history[-5:]) / 5
     assert last < 0.2 * first, (first, last)
+
+
+def test_world_model_predictor_ignores_the_last_frame_without_target():
+    # Issue 11: with T frames only the T-1 predictions that have a target are computed; the last
+    # frame's action feeds no output, so it cannot enter the predictor projector's training-mode
+    # BatchNorm statistics (on the old code it did, and changed every other prediction).
+    from tclewm_rl.modules import EncoderConfig, PredictorConfig, WorldModelConfig
+    from tclewm_rl.trainers.world_model import build_world_model
+
+    cfg = WorldModelConfig(
+        EncoderConfig(image_size=16, patch_size=8, width=24, depth=1, heads=2, latent_dim=12, proj_hidden=32),
+        PredictorConfig(depth=1, heads=2, dim_head=8, mlp_dim=32, proj_hidden=32, dropout=0.0),
+    )
+    torch.manual_seed(0)
+    wm = build_world_model(cfg, torch.zeros(7), torch.ones(7), targets_only=True).train()
+    for block in wm["predictor"].module.predictor.blocks:  # AdaLN-zero: actions act only once trained
+        nn.init.normal_(block.modulation[-1].weight, std=0.5)
+    loss = LeWMLoss(wm, method="tc", num_directions=16, seed=0, diagnostics=False)
+    g = torch.Generator().manual_seed(0)
+    b, t = 6, 4
+    px = {v: torch.randint(0, 256, (b, t, 3, 16, 16), dtype=torch.uint8, generator=g) for v in keys.CAMERAS}
+    act = torch.randn(b, t, 28, generator=g)
+    garbage = act.clone()
+    garbage[:, -1] = 100 * torch.randn(b, 28, generator=g)
+    bn = wm["predictor"].module.predictor.projector.norm
+    values, stats = [], []
+    for a in (act, garbage):
+        bn.reset_running_stats()
+        loss.set_step(0)
+        out = loss(TensorDict({keys.PIXELS: px, keys.ACTION: a}, batch_size=[b, t]))
+        values.append(out["loss_pred"].detach())
+        stats.append(bn.running_var.clone())
+    torch.testing.assert_close(values[0], values[1], rtol=0, atol=0)
+    torch.testing.assert_close(stats[0], stats[1], rtol=0, atol=0)
+    # and the predictor computes T-1 outputs
+    td = wm(TensorDict({keys.PIXELS: px, keys.ACTION: act}, batch_size=[b]))
+    assert td[keys.PRED_LATENT].shape == (b, t - 1, 12)

@@ -272,3 +272,18 @@ def test_direction_stream_is_reproducible_and_survives_state_dict():
     s1 = SIGRegLoss().seed
     torch.manual_seed(0)
     assert SIGRegLoss().seed == s1  # seed=None follows torch's global RNG
+
+
+def test_residual_is_centred_in_fp32_under_bf16():
+    # Issue 11: under bf16 autocast the latent arrives in bf16; centring it in bf16 rounds the mean
+    # and the difference, which for a large persistent part z_bar is a large part of r.
+    from tclewm_rl.losses import SIGRegLoss, temporal_residual
+
+    g = torch.Generator().manual_seed(0)
+    z = (50 + torch.randn(64, 1, 8, generator=g) + 0.3 * torch.randn(64, 4, 8, generator=g)).bfloat16()
+    loss = SIGRegLoss("residual", window=4, num_directions=16, seed=0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        x = loss.target_samples(z)  # [T, N, D]
+    assert x.dtype == torch.float32
+    ref = temporal_residual(z.double(), 4).transpose(0, 1)
+    torch.testing.assert_close(x.double(), ref, rtol=0, atol=1e-5)
