@@ -15,4 +15,10 @@ import os as _os
 _os.environ.setdefault("MUJOCO_GL", "egl")
 _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
 
+# The CPU thread policy (a short OpenMP spin-wait, see tclewm_rl.threads) must be in the
+# environment before torch loads libgomp, i.e. before any import below that pulls in torch.
+from tclewm_rl.threads import apply_openmp_policy as _apply_openmp_policy  # noqa: E402
+
+_apply_openmp_policy()
+
 __version__ = "0.1.0"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Literal
 
@@ -197,6 +198,17 @@ class LeWMLoss(LossModule):
     def set_step(self, step: int) -> None:
         """Tie the SIGReg direction stream to an external step (see :class:`SIGRegLoss`)."""
         self.sigreg_loss.set_step(step)
+
+    @contextlib.contextmanager
+    def diagnostics_off(self):
+        """Within this context the loss skips its diagnostics (their extra SIGReg evaluation), e.g.
+        on the training steps that are not logged; the losses themselves are unchanged."""
+        saved = self.config.diagnostics
+        self.config.diagnostics = False
+        try:
+            yield self
+        finally:
+            self.config.diagnostics = saved
 
     # -- keys ------------------------------------------------------------------------------
     def _forward_value_estimator_keys(self, **kwargs) -> None:

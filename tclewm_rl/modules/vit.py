@@ -71,7 +71,9 @@ class Attention(nn.Module):
     def forward(self, x: Tensor, return_attention: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         *batch, N, _ = x.shape
         x = x.reshape(-1, N, x.shape[-1])  # [B', N, C]
-        q, k, v = self.qkv(x).view(x.shape[0], N, 3, self.heads, self.dim_head).permute(2, 0, 3, 1, 4)
+        # contiguous q, k, v: the bmm on permuted views was ~30 % slower (bf16, this 2-core AMX CPU)
+        qkv = self.qkv(x).view(x.shape[0], N, 3, self.heads, self.dim_head).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.contiguous().unbind(0)  # [B', h, N, dh] each
         drop = self.dropout if self.training else 0.0
         if return_attention or (q.device.type == "cpu" and q.dtype == torch.bfloat16):
             # Explicit path. Besides giving the maps, it is the fast one for bf16 on CPU: there the

@@ -47,6 +47,7 @@ from tclewm_rl.modules.policy import (
     make_bc_policy,
     make_bc_policy_from_hparams,
 )
+from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -65,6 +66,7 @@ from tclewm_rl.trainers.common import (
     warmup_cosine,
 )
 from tclewm_rl.trainers.common import config_field as _f
+from tclewm_rl.trainers.fast import compile_modules, make_adamw, uncompile_modules
 from tclewm_rl.trainers.token_cache import TokenCache, encode_frames, file_digest
 
 log = logging.getLogger(__name__)
@@ -149,7 +151,9 @@ class TrainBCConfig(TrainConfig):
     eval_max_tasks: int = _f(0, "evaluate only the first N tasks at the end (0: all the dataset's)")
     eval_workers: int = _f(1, "env workers of that evaluation")
     progress: bool = _f(True, "show a progress bar")
-    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+    threads: int = _f(0, "torch intra-op threads (0: the thread policy's, see tclewm_rl.threads)")
+    fast: bool = _f(True, "fast step: fused AdamW (--no-fast: the plain eager step)")
+    compile: bool = _f(False, "torch.compile the DiT head (falls back to eager with a warning)")
 
     def __post_init__(self):
         self._check(
@@ -519,7 +523,9 @@ class BCTrainer:
         if cfg.mask_padding:
             self.loss.set_keys(pad_mask=PAD_MASK)
         params = [p for p in self.policy.head.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.optimizer = make_adamw(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fast=cfg.fast)
+        self._compiled = cfg.compile and compile_modules([self.policy.head])
+        self.warmup_s: float | None = None  # first step of this session (compilation included)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(cfg.steps, cfg.warmup_frac)
         )
@@ -588,6 +594,29 @@ class BCTrainer:
     # -- one step ------------------------------------------------------------------------------
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One optimiser step on ``batch`` (frames); returns the detached loss TensorDict."""
+        if self.warmup_s is not None:
+            return self._update(batch)
+        t0 = time.perf_counter()
+        if not self._compiled:
+            out = self._update(batch)
+        else:
+            state, rng = {k: v.clone() for k, v in self.policy.state_dict().items()}, rng_state()
+            try:
+                out = self._update(batch)
+            except NonFiniteLossError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a failed compile falls back to eager
+                log.warning("torch.compile failed (%s: %s); training eagerly", type(e).__name__, str(e)[:200])
+                uncompile_modules([self.policy.head])
+                self._compiled = False
+                self.policy.load_state_dict(state)
+                set_rng_state(rng)
+                self.optimizer.zero_grad(set_to_none=True)
+                out = self._update(batch)
+        self.warmup_s = time.perf_counter() - t0
+        return out
+
+    def _update(self, batch: TensorDictBase) -> TensorDictBase:
         self.policy.train()
         batch = batch.to(self.device, non_blocking=True)
         with autocast(self.device, self.precision):
@@ -844,8 +873,7 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     from tclewm_rl.data import DemoDataset
     from tclewm_rl.modules.factories import parameter_count
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    configure_threads(cfg.threads)
     out = _prepare_out(cfg)
     data_path = resolve_dataset_path(cfg)
     ds = DemoDataset.open(data_path)
@@ -884,14 +912,18 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     last: TensorDictBase | None = None
     sample_s = step_s = 0.0
     stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
+    steady_s, steady_n = 0.0, 0
     while trainer.step < stop_at:
         ts = time.perf_counter()
         batch = trainer.data.sample(cfg.batch_size)
         tu = time.perf_counter()
+        first = trainer.warmup_s is None
         last = trainer.update(batch)
         te = time.perf_counter()
         sample_s += tu - ts
         step_s += te - tu
+        if not first:
+            steady_s, steady_n = steady_s + te - tu, steady_n + 1
         step = trainer.step
         if step % cfg.log_every == 0 or step == cfg.steps:
             if trainer.logger is not None:
@@ -922,6 +954,11 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
         "preset": cfg.preset,
         "dataset": str(ds.path),
         "train_wall_s_this_session": round(wall, 2),
+        # the first step of a session pays compilation / warm-up; steps/s is over the others
+        "warmup_s": round(trainer.warmup_s, 3) if trainer.warmup_s is not None else None,
+        "steps_per_s": round(steady_n / steady_s, 3) if steady_s > 0 else None,
+        "fast": cfg.fast,
+        "compiled": bool(trainer._compiled),
         "precision": trainer.precision,
         "device": str(trainer.device),
         "params_head": n_head,

@@ -18,6 +18,7 @@ batch.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -34,6 +35,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from tclewm_rl import keys
+from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -55,6 +57,7 @@ from tclewm_rl.trainers.common import (
     warmup_cosine,
 )
 from tclewm_rl.trainers.common import config_field as _f
+from tclewm_rl.trainers.fast import compile_modules, make_adamw, uncompile_modules
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +125,9 @@ class TrainWMConfig(TrainConfig):
     overwrite: bool = _f(False, "replace an existing run in --out")
     stop_after: int = _f(0, "stop this session after N more steps (checkpointed); 0 = run to --steps")
     progress: bool = _f(True, "show a progress bar")
-    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+    threads: int = _f(0, "torch intra-op threads (0: the thread policy's, see tclewm_rl.threads)")
+    fast: bool = _f(True, "fast step: fused AdamW, diagnostics on logged steps only (--no-fast: plain eager)")
+    compile: bool = _f(False, "torch.compile encoder and predictor (falls back to eager with a warning)")
 
     def __post_init__(self):
         self._check(
@@ -329,7 +334,9 @@ class WorldModelTrainer:
             seed=cfg.seed,
         ).to(self.device)
         params = [p for p in self.world_model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.optimizer = make_adamw(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fast=cfg.fast)
+        self._compiled = cfg.compile and compile_modules(self._nets())
+        self.warmup_s: float | None = None  # first step of this session (compilation included)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(cfg.steps, cfg.warmup_frac)
         )
@@ -350,12 +357,48 @@ class WorldModelTrainer:
         self.last_finite: dict[str, float] = {}
         self.logger = None
 
+    def _nets(self) -> list[nn.Module]:
+        return [self.world_model["encoder"].module, self.world_model["predictor"].module]
+
     # -- one step ------------------------------------------------------------------------------
-    def update(self, batch: TensorDictBase) -> TensorDictBase:
-        """One optimiser step on ``batch`` ([B, T] windows); returns the detached loss TensorDict."""
+    def update(self, batch: TensorDictBase, *, diagnostics: bool = True) -> TensorDictBase:
+        """One optimiser step on ``batch`` ([B, T] windows); returns the detached loss TensorDict.
+
+        ``diagnostics=False`` skips the loss's diagnostics on this step (the fast loop does so on
+        steps it does not log); the losses and the update are the same.
+        """
+        if self.warmup_s is None:
+            t0 = time.perf_counter()
+            out = self._first_update(batch, diagnostics)
+            self.warmup_s = time.perf_counter() - t0
+            return out
+        return self._update(batch, diagnostics)
+
+    def _first_update(self, batch: TensorDictBase, diagnostics: bool) -> TensorDictBase:
+        if not self._compiled:
+            return self._update(batch, diagnostics)
+        state = {k: v.clone() for k, v in self.world_model.state_dict().items()}
+        rng = rng_state()
+        try:
+            return self._update(batch, diagnostics)
+        except NonFiniteLossError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a failed compile falls back to eager
+            log.warning("torch.compile failed (%s: %s); training eagerly", type(e).__name__, str(e)[:200])
+            uncompile_modules(self._nets())
+            self._compiled = False
+            self.world_model.load_state_dict(state)
+            set_rng_state(rng)
+            self.optimizer.zero_grad(set_to_none=True)
+            return self._update(batch, diagnostics)
+
+    def _update(self, batch: TensorDictBase, diagnostics: bool) -> TensorDictBase:
         self.world_model.train()
         batch = batch.to(self.device, non_blocking=True)
-        with autocast(self.device, self.precision):
+        with (
+            autocast(self.device, self.precision),
+            contextlib.nullcontext() if diagnostics else self.loss.diagnostics_off(),
+        ):
             out = self.loss(batch)
         total = out["loss_pred"] + out["loss_sigreg"]
         if not torch.isfinite(total):
@@ -451,8 +494,7 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
 
     from tclewm_rl.modules.factories import parameter_count
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    configure_threads(cfg.threads)
     device = resolve_device(cfg.device)
     dist = init_distributed(device)
     out = _prepare_out(cfg) if dist.is_main else Path(cfg.out)
@@ -501,14 +543,20 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
     last: TensorDictBase | None = None
     sample_s = step_s = 0.0
     stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
+    steady_s, steady_n = 0.0, 0
     while trainer.step < stop_at:
+        nxt = trainer.step + 1
+        log_now = nxt % cfg.log_every == 0 or nxt in (cfg.steps, stop_at)
         ts = time.perf_counter()
         batch = trainer.train_sampler.sample()
         tu = time.perf_counter()
-        last = trainer.update(batch)
+        first = trainer.warmup_s is None
+        last = trainer.update(batch, diagnostics=log_now or not cfg.fast)
         te = time.perf_counter()
         sample_s += tu - ts
         step_s += te - tu
+        if not first:
+            steady_s, steady_n = steady_s + te - tu, steady_n + 1
         step = trainer.step
         if dist.is_main and (step % cfg.log_every == 0 or step == cfg.steps):
             if trainer.logger is not None:
@@ -538,6 +586,11 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
         "method": cfg.method,
         "preset": cfg.preset,
         "train_wall_s_this_session": round(wall, 2),
+        # the first step of a session pays compilation / warm-up; steps/s is over the others
+        "warmup_s": round(trainer.warmup_s, 3) if trainer.warmup_s is not None else None,
+        "steps_per_s": round(steady_n / steady_s, 3) if steady_s > 0 else None,
+        "fast": cfg.fast,
+        "compiled": bool(trainer._compiled),
         "precision": trainer.precision,
         "device": str(trainer.device),
         "world_size": dist.world_size,

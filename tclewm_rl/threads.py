@@ -1,0 +1,105 @@
+"""The CPU thread policy of tclewm-rl, chosen once at start-up.
+
+Why: torch's CPU kernels run on GNU OpenMP (libgomp). At the end of every parallel region a
+libgomp thread busy-waits (spins) for up to ``GOMP_SPINCOUNT`` iterations -- 300,000 by default
+-- before it sleeps. On a machine whose cores are shared with another busy process (this
+project's 2-core box, a laptop running a build, a CI runner), one of torch's threads is often
+descheduled; its sibling then spins away the very core time the late thread needs, at every one
+of the thousands of small ops of a training step. Measured here: BC training fell from ~27 to ~1
+step/s (25x) beside a few short Python commands. libgomp's own throttling does not help, since it
+only counts this process's threads, not the neighbour's.
+
+The policy:
+
+1. **Short spin.** ``import tclewm_rl`` sets ``GOMP_SPINCOUNT`` to :data:`SPIN_COUNT` unless the
+   user set it (or ``OMP_WAIT_POLICY``) already. libgomp reads it once, when torch loads it, so
+   this only works when ``tclewm_rl`` is imported before ``torch`` -- the examples do so; a
+   process that imported torch first keeps libgomp's default and gets one warning from
+   :func:`configure_threads`.
+2. **Threads = the CPUs this process may run on** (``os.sched_getaffinity``), not the machine's
+   core count that torch picks at import: a process pinned to one core (``taskset``, a container
+   limit) then does not oversubscribe it. ``--threads N`` (or ``OMP_NUM_THREADS``) overrides.
+
+``benchmarks/shared_cores.py`` measures the result: each training's slowdown beside a CPU-bound
+neighbour against the same run alone.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SPIN_COUNT", "apply_openmp_policy", "available_cpus", "configure_threads", "openmp_policy"]
+
+# Spin iterations before an idle OpenMP thread sleeps. Chosen with benchmarks/shared_cores.py on
+# the project's 2-core CPU (see the README's speed table): short enough that a thread whose
+# sibling was descheduled sleeps instead of spinning away that sibling's core, long enough that
+# back-to-back small ops of one step still find their threads awake.
+SPIN_COUNT = 10_000
+
+_ENV_SET_BY_US = False
+_WARNED = False
+
+
+def apply_openmp_policy() -> bool:
+    """Set ``GOMP_SPINCOUNT`` for libgomp before torch loads it; True if the policy is in effect.
+
+    Called by ``import tclewm_rl``. A user's own ``GOMP_SPINCOUNT`` or ``OMP_WAIT_POLICY`` wins.
+    """
+    global _ENV_SET_BY_US
+    if "GOMP_SPINCOUNT" in os.environ or "OMP_WAIT_POLICY" in os.environ:
+        return True  # the user's choice
+    if "torch" in sys.modules:
+        return False  # libgomp has read its environment already
+    os.environ["GOMP_SPINCOUNT"] = str(SPIN_COUNT)
+    _ENV_SET_BY_US = True
+    return True
+
+
+def openmp_policy() -> str:
+    """A one-line description of the OpenMP wait policy in effect (for logs and benchmarks)."""
+    if _ENV_SET_BY_US:
+        return f"GOMP_SPINCOUNT={os.environ['GOMP_SPINCOUNT']} (tclewm_rl thread policy)"
+    user = {k: os.environ[k] for k in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY") if k in os.environ}
+    if user:
+        return " ".join(f"{k}={v}" for k, v in user.items()) + " (set by the user)"
+    return "libgomp default (torch was imported before tclewm_rl)"
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def configure_threads(threads: int = 0) -> int:
+    """Apply the thread policy for a training or evaluation run; returns torch's intra-op threads.
+
+    ``threads > 0`` is used as given. ``0`` keeps ``OMP_NUM_THREADS`` if the user set it, else
+    uses :func:`available_cpus`. Warns once when the OpenMP spin policy could not be applied
+    (torch imported before tclewm_rl with neither variable set).
+    """
+    global _WARNED
+    import torch
+
+    if threads < 0:
+        raise ValueError(f"{threads=} must be >= 0 (0: one thread per available CPU)")
+    if threads == 0 and not os.environ.get("OMP_NUM_THREADS"):
+        threads = available_cpus()
+    if threads:
+        torch.set_num_threads(threads)
+    if not _ENV_SET_BY_US and not _WARNED and "GOMP_SPINCOUNT" not in os.environ:
+        if "OMP_WAIT_POLICY" not in os.environ and torch.get_num_threads() > 1:
+            log.warning(
+                "torch was imported before tclewm_rl, so OpenMP keeps its long spin-wait and training can "
+                "slow down many-fold beside other busy processes; import tclewm_rl first or set "
+                "GOMP_SPINCOUNT=%d",
+                SPIN_COUNT,
+            )
+            _WARNED = True
+    return torch.get_num_threads()
