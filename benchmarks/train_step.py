@@ -8,9 +8,16 @@ Prints, all measured in this run on this machine:
 2. the share of a step spent sampling windows (goal <= 10 %);
 3. bf16-autocast vs fp32 steps/s, and the loss both reach after the same short run from the same
    initial weights and batches, next to the fp32 seed-to-seed spread (the noise to compare with);
-4. achieved FLOP/s of a training step as a fraction of a large matmul's FLOP/s.
+4. achieved FLOP/s of a training step as a fraction of a large matmul's FLOP/s;
+5. the fast training step (``fast=True``, the default) against the plain eager one
+   (``--no-fast``) for the world model (cpu preset, B = 32, bf16) and BC (cpu head, B = 256,
+   fp32): steps/s of each in interleaved steps and their ratio, achieved FLOP/s as a fraction of a
+   same-dtype 2048^2 matmul measured in this run, the first-step (warm-up / compile) time, and
+   the loss after N steps of each path from the same weights and batches next to the eager
+   path's seed-to-seed spread.
 
     python benchmarks/train_step.py                # default cpu preset, synthetic dataset
+    python benchmarks/train_step.py --only-fast    # only section 5 (~2 min on an idle 2-core CPU)
     python benchmarks/train_step.py --data data/spatial-wm --steps 40
     python benchmarks/train_step.py --quick        # a smoke run (used by the tests)
 """
@@ -27,9 +34,11 @@ import torch
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
+import tclewm_rl  # noqa: F401  # first: the thread policy must be in place before torch loads
 from tclewm_rl import keys
 from tclewm_rl.data import DemoDataset
 from tclewm_rl.losses import PredictionLoss, SIGRegLoss
+from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import autocast, cpu_supports_bf16
 from tclewm_rl.trainers.world_model import TrainWMConfig, WorldModelTrainer
 
@@ -62,12 +71,115 @@ def synthetic_dataset(path: Path, size: int = 64, episodes: int = 12, length: in
     return DemoDataset.open(path)
 
 
-def make_trainer(ds, args, precision: str, seed: int = 0) -> WorldModelTrainer:
+def make_trainer(ds, args, precision: str, seed: int = 0, fast: bool = True) -> WorldModelTrainer:
     cfg = TrainWMConfig.from_preset(
         args.preset, data=str(ds.path), batch_size=args.batch_size, steps=10_000, precision=precision,
-        seed=seed, progress=False, collect_if_missing=False, method=args.method,
+        seed=seed, progress=False, collect_if_missing=False, method=args.method, fast=fast,
+        compile=args.compile,
     )  # fmt: skip
     return WorldModelTrainer(cfg, ds)
+
+
+def make_bc_trainer(ds, wm_ckpt: Path, cache: Path, args, seed: int = 0, fast: bool = True):
+    from tclewm_rl.trainers.bc import BCTrainer, TrainBCConfig
+
+    cfg = TrainBCConfig.from_preset(
+        "cpu", wm_checkpoint=str(wm_ckpt), encoder="random", data=str(ds.path), batch_size=args.bc_batch_size,
+        steps=10_000, seed=seed, progress=False, cache_dir=str(cache), fast=fast, compile=args.compile,
+        eval_rollouts=0,
+    )  # fmt: skip
+    return BCTrainer(cfg, ds)
+
+
+def fast_vs_eager(name: str, make, sample, args, dtype: torch.dtype, log_every: int) -> dict:
+    """Section 5 for one trainer kind: ``make(seed, fast)`` builds a trainer, ``sample(tr)`` a batch."""
+    import inspect
+
+    eager, fast = make(0, False), make(0, True)
+    takes_diag = "diagnostics" in inspect.signature(fast.update).parameters
+    batches = [sample(eager) for _ in range(4)]
+    eager.update(batches[0])
+    fast.update(batches[0])  # first steps: warm-up (and compilation with --compile)
+    te, tf = [], []
+    for i in range(args.steps):  # interleaved, so load drift hits both paths alike
+        b = batches[i % len(batches)]
+        t0 = time.perf_counter()
+        eager.update(b)
+        t1 = time.perf_counter()
+        if takes_diag:
+            fast.update(b, diagnostics=(i + 1) % log_every == 0)
+        else:
+            fast.update(b)
+        tf.append(time.perf_counter() - t1)
+        te.append(t1 - t0)
+    me, mf = statistics.median(te), statistics.median(tf)
+    fc = FlopCounterMode(display=False)
+    with fc:
+        fast.update(batches[1], **({"diagnostics": False} if takes_diag else {}))
+    flops = fc.get_total_flops()
+    peak = matmul_flops(dtype)
+
+    def final_loss(seed: int, use_fast: bool) -> float:
+        tr = make(seed, use_fast)
+        torch.manual_seed(123)  # the same batch stream for every run
+        losses = []
+        for _ in range(args.train_steps):
+            kw = {"diagnostics": False} if takes_diag and use_fast else {}
+            out = tr.update(sample(tr), **kw)
+            losses.append(float(out["loss"] if "loss" in out.keys() else out["loss_bc"]))
+        tail = losses[-max(1, len(losses) // 5) :]
+        return sum(tail) / len(tail)
+
+    le, lf, le1 = final_loss(0, False), final_loss(0, True), final_loss(1, False)
+    row = {
+        "eager_steps_per_s": 1 / me, "fast_steps_per_s": 1 / mf, "fast_vs_eager": me / mf,
+        "step_gflop": flops / 1e9, "fast_gflops": flops / mf / 1e9, "matmul_gflops": peak / 1e9,
+        "fast_fraction_of_matmul": flops / mf / peak, "eager_fraction_of_matmul": flops / me / peak,
+        "warmup_s": {"eager": eager.warmup_s, "fast": fast.warmup_s},
+        "loss": {"eager_seed0": le, "fast_seed0": lf, "eager_seed1": le1},
+    }  # fmt: skip
+    dn = "bf16" if dtype == torch.bfloat16 else "fp32"
+    r = row
+    print(
+        f"{name}: eager {r['eager_steps_per_s']:.2f} steps/s, fast {r['fast_steps_per_s']:.2f} steps/s -> "
+        f"fast/eager {r['fast_vs_eager']:.2f}x (goal >= 2x); {r['step_gflop']:.2f} GFLOP/step -> fast "
+        f"{100 * r['fast_fraction_of_matmul']:.1f}% (eager {100 * r['eager_fraction_of_matmul']:.1f}%) of a "
+        f"2048^2 {dn} matmul ({r['matmul_gflops']:.0f} GFLOP/s); first step (warm-up/compile) eager "
+        f"{eager.warmup_s:.2f} s, fast {fast.warmup_s:.2f} s"
+    )
+    print(
+        f"{name}: loss after {args.train_steps} steps (mean of the last 20%), same start and batches: "
+        f"eager {le:.4f}, fast {lf:.4f} (|diff| {abs(lf - le):.4f}); eager with another init seed {le1:.4f} "
+        f"(seed-to-seed |diff| {abs(le1 - le):.4f})"
+    )
+    return row
+
+
+def section_fast(ds, root: Path, args) -> dict:
+    from tclewm_rl.trainers.world_model import train_world_model
+
+    prec = "bf16" if cpu_supports_bf16() else "fp32"
+    print(f"# fast vs eager step (threads={torch.get_num_threads()}, compile={args.compile})")
+    res = {}
+    res["wm"] = fast_vs_eager(
+        f"WM {args.preset} B={args.batch_size} {prec}",
+        lambda seed, fast: make_trainer(ds, args, prec, seed=seed, fast=fast),
+        lambda tr: tr.train_sampler.sample(),
+        args, torch.bfloat16 if prec == "bf16" else torch.float32, log_every=10,
+    )  # fmt: skip
+    # BC reads the tokens of a (here: randomly initialised) cpu-preset encoder, as --encoder random does.
+    wm_cfg = TrainWMConfig.from_preset(
+        args.preset, data=str(ds.path), out=str(root / "wm0"), steps=1, batch_size=4, progress=False,
+        collect_if_missing=False, logger="none", val_every=0,
+    )  # fmt: skip
+    train_world_model(wm_cfg)
+    res["bc"] = fast_vs_eager(
+        f"BC cpu B={args.bc_batch_size} fp32",
+        lambda seed, fast: make_bc_trainer(ds, root / "wm0", root / "cache", args, seed=seed, fast=fast),
+        lambda tr: tr.data.sample(args.bc_batch_size),
+        args, torch.float32, log_every=25,
+    )  # fmt: skip
+    return res
 
 
 def time_steps(fn, n: int) -> list[float]:
@@ -102,7 +214,7 @@ def bare_step_fn(trainer: WorldModelTrainer, batches: list[TensorDict], precisio
         with autocast(trainer.device, precision):
             z = enc(*px, return_tokens=False)
             z = z[0] if isinstance(z, tuple) else z
-            z_hat = pred(z, norm(act))
+            z_hat = pred(z, norm(act), targets_only=True)
         loss = _first(pred_loss(latent=z, pred_latent=z_hat)) + _first(sig(latent=z))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -133,15 +245,21 @@ def main(argv=None) -> dict:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--steps", type=int, default=20, help="timed steps per measurement")
     p.add_argument("--train-steps", type=int, default=60, help="steps of the bf16-vs-fp32 loss comparison")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    p.add_argument("--bc-batch-size", type=int, default=256, help="BC batch of section 5")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: the library's thread policy)")
+    p.add_argument("--compile", action="store_true", help="section 5's fast path also uses torch.compile")
+    p.add_argument("--only-fast", action="store_true", help="run only section 5 (fast vs eager)")
     p.add_argument("--quick", action="store_true", help="tiny run for smoke tests")
     args = p.parse_args(argv)
     if args.quick:
-        args.steps, args.train_steps, args.batch_size = 2, 3, 4
-    if args.threads:
-        torch.set_num_threads(args.threads)
+        args.steps, args.train_steps, args.batch_size, args.bc_batch_size = 2, 3, 4, 8
+    configure_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
     ds = DemoDataset.open(args.data) if args.data else synthetic_dataset(Path(tmp.name) / "ds")
+    if args.only_fast:
+        res = {"fast": section_fast(ds, Path(tmp.name), args)}
+        tmp.cleanup()
+        return res
     precisions = ["fp32"] + (["bf16"] if cpu_supports_bf16() or args.quick else [])
     res: dict = {"threads": torch.get_num_threads(), "batch_size": args.batch_size, "preset": args.preset}
 
@@ -216,6 +334,7 @@ def main(argv=None) -> dict:
             f"(|diff| {abs(l16 - l32):.4f}); fp32 with another init seed {l32b:.4f} "
             f"(seed-to-seed |diff| {abs(l32b - l32):.4f})"
         )
+    res["fast"] = section_fast(ds, Path(tmp.name), args)
     tmp.cleanup()
     return res
 

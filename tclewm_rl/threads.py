@@ -19,6 +19,13 @@ The policy:
 2. **Threads = the CPUs this process may run on** (``os.sched_getaffinity``), not the machine's
    core count that torch picks at import: a process pinned to one core (``taskset``, a container
    limit) then does not oversubscribe it. ``--threads N`` (or ``OMP_NUM_THREADS``) overrides.
+3. **Threads follow the free cores** (:class:`ThreadGovernor`, used by the training loops): every
+   couple of seconds the loop reads how much CPU *other* processes used (``/proc/stat`` minus this
+   process's own time) and sets torch's threads to the cores left free (at least 1). A short spin
+   alone does not save a 2-thread run beside one busy process on 2 cores: each parallel region
+   ends in a barrier, and the thread that shares its core with the neighbour arrives a scheduler
+   time slice (milliseconds) late at every one of them (measured: WM 5.2 -> 0.64 steps/s). One
+   thread per free core never waits for a descheduled sibling.
 
 ``benchmarks/shared_cores.py`` measures the result: each training's slowdown beside a CPU-bound
 neighbour against the same run alone.
@@ -32,7 +39,14 @@ import sys
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SPIN_COUNT", "apply_openmp_policy", "available_cpus", "configure_threads", "openmp_policy"]
+__all__ = [
+    "SPIN_COUNT",
+    "ThreadGovernor",
+    "apply_openmp_policy",
+    "available_cpus",
+    "configure_threads",
+    "openmp_policy",
+]
 
 # Spin iterations before an idle OpenMP thread sleeps. Chosen with benchmarks/shared_cores.py on
 # the project's 2-core CPU (see the README's speed table): short enough that a thread whose
@@ -103,3 +117,70 @@ def configure_threads(threads: int = 0) -> int:
             )
             _WARNED = True
     return torch.get_num_threads()
+
+
+def _cpu_ticks() -> tuple[int, int] | None:
+    """(busy ticks of all CPUs, this process's ticks) from /proc, or None where unavailable."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+        with open("/proc/self/stat") as f:
+            own = f.read().rsplit(")", 1)[1].split()
+    except (OSError, ValueError, IndexError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    busy = sum(fields[:8]) - idle  # user nice system idle iowait irq softirq steal
+    return busy, int(own[11]) + int(own[12])  # utime + stime
+
+
+class ThreadGovernor:
+    """Keeps torch's intra-op threads at the number of cores other processes leave free.
+
+    Call :meth:`poll` from a training loop (cheap: it reads ``/proc`` at most every ``interval_s``).
+    Disabled (a no-op) when the user fixed the threads (``threads > 0`` or ``OMP_NUM_THREADS``) or
+    ``/proc`` cannot be read.
+
+    Examples:
+        >>> gov = ThreadGovernor(max_threads=2, enabled=False)
+        >>> gov.poll() is None
+        True
+    """
+
+    def __init__(self, max_threads: int | None = None, *, interval_s: float = 2.0, enabled: bool = True):
+        import time
+
+        self._time = time.monotonic
+        self.max_threads = max_threads or available_cpus()
+        self.interval_s = interval_s
+        self.enabled = enabled and self.max_threads > 1 and _cpu_ticks() is not None
+        self._last = (self._time(), _cpu_ticks())
+        self.changes = 0
+
+    @classmethod
+    def for_run(cls, threads: int = 0, **kw) -> ThreadGovernor:
+        """The governor of a run configured with ``--threads threads`` (active only for 0)."""
+        return cls(enabled=threads == 0 and not os.environ.get("OMP_NUM_THREADS"), **kw)
+
+    def poll(self) -> int | None:
+        """Re-check the free cores if ``interval_s`` has passed; returns the new thread count if changed."""
+        if not self.enabled:
+            return None
+        now = self._time()
+        t0, ticks0 = self._last
+        if now - t0 < self.interval_s:
+            return None
+        ticks = _cpu_ticks()
+        self._last = (now, ticks)
+        if ticks is None or ticks0 is None:
+            return None
+        hz = os.sysconf("SC_CLK_TCK")
+        others = max(0.0, ((ticks[0] - ticks0[0]) - (ticks[1] - ticks0[1])) / hz / (now - t0))  # CPUs
+        want = max(1, min(self.max_threads, int(available_cpus() - others + 0.5)))
+        import torch
+
+        if want != torch.get_num_threads():
+            log.debug("thread policy: other processes use %.2f CPUs -> %d threads", others, want)
+            torch.set_num_threads(want)
+            self.changes += 1
+            return want
+        return None

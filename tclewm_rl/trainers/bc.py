@@ -47,7 +47,7 @@ from tclewm_rl.modules.policy import (
     make_bc_policy,
     make_bc_policy_from_hparams,
 )
-from tclewm_rl.threads import configure_threads
+from tclewm_rl.threads import ThreadGovernor, configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -913,7 +913,9 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     sample_s = step_s = 0.0
     stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
     steady_s, steady_n = 0.0, 0
+    governor = ThreadGovernor.for_run(cfg.threads)  # threads follow the free cores (tclewm_rl.threads)
     while trainer.step < stop_at:
+        governor.poll()
         ts = time.perf_counter()
         batch = trainer.data.sample(cfg.batch_size)
         tu = time.perf_counter()

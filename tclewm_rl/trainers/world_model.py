@@ -35,7 +35,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from tclewm_rl import keys
-from tclewm_rl.threads import configure_threads
+from tclewm_rl.threads import ThreadGovernor, configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -544,7 +544,9 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
     sample_s = step_s = 0.0
     stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
     steady_s, steady_n = 0.0, 0
+    governor = ThreadGovernor.for_run(cfg.threads)  # threads follow the free cores (tclewm_rl.threads)
     while trainer.step < stop_at:
+        governor.poll()
         nxt = trainer.step + 1
         log_now = nxt % cfg.log_every == 0 or nxt in (cfg.steps, stop_at)
         ts = time.perf_counter()

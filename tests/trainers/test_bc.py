@@ -274,3 +274,22 @@ def test_cli_end_to_end_and_bad_options(setup, tmp_path):
     assert e.value.code == 2  # unknown options are errors
     with pytest.raises(ValueError, match="--wm-checkpoint"):
         main(["--out", str(tmp_path / "x")])
+
+
+def test_fast_step_equals_the_eager_step(setup, tmp_path):
+    # Issue 12: the fast BC step (fused AdamW) gives the eager step's losses and weights.
+    ds = DemoDataset.open(setup["data"])
+    runs = {}
+    for fast in (False, True):
+        tr = BCTrainer(_cfg(setup, tmp_path / str(fast), fast=fast), ds)
+        w0 = {k: v.clone() for k, v in tr.policy.head.state_dict().items()}
+        torch.manual_seed(5)
+        outs = [tr.update(tr.data.sample(8)) for _ in range(3)]
+        runs[fast] = (outs, tr.policy.head.state_dict())
+    (eager, w_eager), (fast, w_fast) = runs[False], runs[True]
+    for a, b in zip(eager, fast):
+        torch.testing.assert_close(a["loss_bc"], b["loss_bc"], rtol=1e-4, atol=1e-6)
+    # compare the updates as a whole (Adam moves a ~0-gradient weight by ~lr on rounding alone)
+    diff = sum((w_eager[k].double() - w_fast[k].double()).square().sum() for k in w_eager)
+    step = sum((w_eager[k].double() - w0[k].double()).square().sum() for k in w_eager)
+    assert step > 0 and (diff / step).sqrt() < 1e-2

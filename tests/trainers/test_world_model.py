@@ -156,3 +156,37 @@ def test_long_clips_keep_predictor_context(dataset, tmp_path):
     assert summary["steps"] == 1
     _, meta = load_world_model(tmp_path / "w8")
     assert meta["model_config"]["predictor"]["history"] == 3
+
+
+def test_fast_step_equals_the_eager_step(dataset, tmp_path):
+    # Issue 12: from the same weights and batches the fast step (fused AdamW, diagnostics skipped
+    # on unlogged steps) gives the eager step's losses and weights up to float rounding.
+    from tclewm_rl.trainers.world_model import WorldModelTrainer
+
+    ds = DemoDataset.open(dataset)
+    runs = {}
+    for fast in (False, True):
+        tr = WorldModelTrainer(_cfg(dataset, tmp_path / str(fast), fast=fast), ds)
+        w0 = {k: v.clone() for k, v in tr.world_model.state_dict().items()}
+        torch.manual_seed(5)
+        batches = [tr.train_sampler.sample() for _ in range(3)]
+        outs = [tr.update(b, diagnostics=not fast or i == 2) for i, b in enumerate(batches)]
+        runs[fast] = (outs, tr.world_model.state_dict(), tr)
+    (eager, w_eager, tr_e), (fast, w_fast, tr_f) = runs[False], runs[True]
+    assert tr_f.optimizer.defaults.get("fused") and not tr_e.optimizer.defaults.get("fused")
+    assert "var_residual" not in fast[0].keys() and "var_residual" in fast[2].keys()
+    for a, b in zip(eager, fast):
+        for k in ("loss_pred", "loss_sigreg", "grad_norm"):
+            torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(eager[2]["var_residual"], fast[2]["var_residual"], rtol=1e-4, atol=1e-6)
+    # Adam moves a weight whose gradient is ~0 by up to lr on float rounding alone, so compare the
+    # two updates as a whole: they agree to ~1e-4 of their size (a different maths would be ~1).
+    diff = sum((w_eager[k].double() - w_fast[k].double()).square().sum() for k in w_eager)
+    step = sum((w_eager[k].double() - w0[k].double()).square().sum() for k in w_eager)
+    assert step > 0 and (diff / step).sqrt() < 1e-2
+
+
+def test_first_step_time_is_reported_apart(dataset, tmp_path):
+    summary = train_world_model(_cfg(dataset, tmp_path / "run", steps=3))
+    assert summary["warmup_s"] > 0 and summary["steps_per_s"] > 0 and summary["fast"] is True
+    assert "var_residual" in summary["final_train"]  # the last step logs its diagnostics
