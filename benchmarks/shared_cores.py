@@ -16,6 +16,10 @@ trainings got before the policy), all measured in this run.
 
 from __future__ import annotations
 
+# isort: off
+import tclewm_rl  # noqa: F401  # first: the thread policy must be in place before torch loads
+
+# isort: on
 import argparse
 import json
 import os
@@ -24,8 +28,6 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-
-import tclewm_rl  # noqa: F401  # first: the thread policy must be in place before torch loads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 ROOT = Path(__file__).resolve().parents[1]

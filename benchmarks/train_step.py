@@ -24,6 +24,10 @@ Prints, all measured in this run on this machine:
 
 from __future__ import annotations
 
+# isort: off
+import tclewm_rl  # noqa: F401  # first: the thread policy must be in place before torch loads
+
+# isort: on
 import argparse
 import statistics
 import tempfile
@@ -34,7 +38,6 @@ import torch
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
-import tclewm_rl  # noqa: F401  # first: the thread policy must be in place before torch loads
 from tclewm_rl import keys
 from tclewm_rl.data import DemoDataset
 from tclewm_rl.losses import PredictionLoss, SIGRegLoss
