@@ -6,11 +6,11 @@ one core (``python -c "while True: pass"``), in interleaved rounds (alone, besid
 that drift in the machine's load hits both alike. Steps/s come from each run's ``summary.json``
 (the first step, warm-up, excluded). Prints ``slowdown = alone steps/s / beside steps/s`` per
 training (goal <= 2.5x on the 2-core machine) for the library's thread policy and, with
-``--compare-default``, for libgomp's default spin-wait (``GOMP_SPINCOUNT=300000``, what the
-trainings got before the policy), all measured in this run.
+``--compare-default``, for the behaviour before it (libgomp's default spin-wait,
+``GOMP_SPINCOUNT=300000``, and threads fixed at the CPU count), all measured in this run.
 
-    python benchmarks/shared_cores.py                    # ~4 min on an idle 2-core machine
-    python benchmarks/shared_cores.py --compare-default  # also the old behaviour (~+4 min, more beside)
+    python benchmarks/shared_cores.py                    # ~3 min on an idle 2-core machine
+    python benchmarks/shared_cores.py --compare-default  # also the old behaviour (longer: it collapses)
     python benchmarks/shared_cores.py --quick            # a smoke run (used by the tests)
 """
 
@@ -45,8 +45,8 @@ def _run(script: str, args: list[str], out: Path, env: dict) -> float:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--wm-steps", type=int, default=60, help="world-model steps per run")
-    p.add_argument("--bc-steps", type=int, default=300, help="BC steps per run")
+    p.add_argument("--wm-steps", type=int, default=40, help="world-model steps per run")
+    p.add_argument("--bc-steps", type=int, default=200, help="BC steps per run")
     p.add_argument("--rounds", type=int, default=2, help="interleaved alone/beside rounds")
     p.add_argument("--compare-default", action="store_true", help="also run with libgomp's default spin")
     p.add_argument("--threads", type=int, default=0, help="--threads of the trainings (0: the policy's)")
@@ -74,14 +74,15 @@ def main(argv=None) -> dict:
     _run("train_bc.py", [*bc_args, "--steps", "2"], root / "bc0", base_env)  # fills the token cache
     wm_args += ["--steps", str(args.wm_steps)]
     bc_args += ["--steps", str(args.bc_steps)]
-    policies = {"policy": base_env}
-    if args.compare_default:
-        policies["libgomp default"] = {**base_env, "GOMP_SPINCOUNT": "300000"}
+    policies = {"policy": (base_env, [])}
+    if args.compare_default:  # the behaviour before the policy: long spin, threads fixed at the CPU count
+        ncpu = str(len(os.sched_getaffinity(0)))
+        policies["old default"] = ({**base_env, "GOMP_SPINCOUNT": "300000"}, ["--threads", ncpu])
     jobs = {"wm": ("train_wm.py", wm_args), "bc": ("train_bc.py", bc_args)}
     sps: dict = {(pol, job, mode): [] for pol in policies for job in jobs for mode in ("alone", "beside")}
     print(f"# shared cores: {os.cpu_count()} CPUs, neighbour = 1 spinning process, {args.rounds} rounds")
     for r in range(args.rounds):
-        for pol, env in policies.items():
+        for pol, (env, extra) in policies.items():
             for job, (script, jargs) in jobs.items():
                 for mode in ("alone", "beside"):
                     nb = (
@@ -90,7 +91,7 @@ def main(argv=None) -> dict:
                         else None
                     )
                     try:
-                        v = _run(script, jargs, root / f"{job}_{mode}", env)
+                        v = _run(script, [*jargs, *extra], root / f"{job}_{mode}", env)
                     finally:
                         if nb is not None:
                             nb.kill()
@@ -108,10 +109,9 @@ def main(argv=None) -> dict:
             )
     if args.compare_default:
         for job in jobs:
-            ratio = (
-                res[f"policy/{job}"]["alone_steps_per_s"] / res[f"libgomp default/{job}"]["alone_steps_per_s"]
-            )
-            print(f"{job}: alone, policy vs libgomp default: {ratio:.2f}x steps/s")
+            new, old = res[f"policy/{job}"], res[f"old default/{job}"]
+            ratio = new["alone_steps_per_s"] / old["alone_steps_per_s"]
+            print(f"{job}: alone, policy vs old default: {ratio:.2f}x steps/s (goal: ~1, no loss alone)")
     tmp.cleanup()
     return res
 

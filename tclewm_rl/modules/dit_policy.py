@@ -227,7 +227,14 @@ class _Attention(nn.Module):
         else:
             q, k, v = (self._split(t) for t in self.qkv(x).chunk(3, dim=-1))
         p = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)  # [N, heads, L, W/heads]
+        if q.device.type == "cpu" and q.dtype == torch.bfloat16:
+            # SDPA's CPU bf16 backward ran ~13x slower than fp32 here (torch 2.13, B = 256: 132 vs
+            # 10 ms per step); attention over these few tokens is cheap in fp32, the Linears stay bf16.
+            with torch.autocast("cpu", enabled=False):  # else autocast casts the inputs back to bf16
+                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), dropout_p=p)
+            out = out.to(q.dtype)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)  # [N, heads, L, W/heads]
         return self.proj(out.transpose(1, 2).reshape(N, L, W))
 
 

@@ -54,6 +54,7 @@ from tclewm_rl.trainers.common import (
     NonFiniteLossError,
     TrainConfig,
     autocast,
+    cpu_supports_bf16,
     load_checkpoint,
     make_logger,
     prepare_run_dir,
@@ -137,7 +138,9 @@ class TrainBCConfig(TrainConfig):
     )
     oracle_token_dim: int = _f(64, "token width of the oracle-state baseline")
     seed: int = _f(0, "seed of head init, random encoder and frame sampling")
-    precision: Literal["auto", "fp32", "bf16"] = _f("auto", "auto = bf16 on GPUs that support it, else fp32")
+    precision: Literal["auto", "fp32", "bf16"] = _f(
+        "auto", "auto = bf16 on GPUs that support it and, with --fast, on AMX/AVX512-BF16 CPUs; else fp32"
+    )
     device: str = _f("auto", "auto, cpu or cuda[:N]")
     logger: Literal["csv", "tensorboard", "none"] = _f("csv", "TorchRL logger")
     log_every: int = _f(25, "steps between logged training metrics")
@@ -152,7 +155,9 @@ class TrainBCConfig(TrainConfig):
     eval_workers: int = _f(1, "env workers of that evaluation")
     progress: bool = _f(True, "show a progress bar")
     threads: int = _f(0, "torch intra-op threads (0: the thread policy's, see tclewm_rl.threads)")
-    fast: bool = _f(True, "fast step: fused AdamW (--no-fast: the plain eager step)")
+    fast: bool = _f(
+        True, "fast step: fused AdamW, bf16 on AMX CPUs with --precision auto (--no-fast: plain eager fp32)"
+    )
     compile: bool = _f(False, "torch.compile the DiT head (falls back to eager with a warning)")
 
     def __post_init__(self):
@@ -480,10 +485,15 @@ class BCTrainer:
 
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
-        # bf16 autocast makes this small head slower on CPU, AMX included (0.18 vs 0.10 s CPU time per
-        # step at B = 64, measured here), so "auto" means bf16 on GPUs only.
+        # On CPU, "auto" is bf16 only in the fast step on a CPU with AMX/AVX512-BF16: eager bf16 was
+        # slower than fp32 there (0.18 vs 0.10 s CPU time per step at B = 64), because SDPA's bf16
+        # backward is slow on CPU; the DiT head now runs its attention in fp32 under bf16, and the
+        # bf16 step was 1.3x faster than fp32 at B = 256 (benchmarks/train_step.py prints both).
         auto_cpu = cfg.precision == "auto" and self.device.type == "cpu"
-        self.precision = "fp32" if auto_cpu else resolve_precision(cfg.precision, self.device)
+        if auto_cpu:
+            self.precision = "bf16" if cfg.fast and cpu_supports_bf16() else "fp32"
+        else:
+            self.precision = resolve_precision(cfg.precision, self.device)
         self.dataset = dataset
         if keys.ACTION not in dataset.stats:
             raise ValueError(f"dataset {dataset.path} has no action statistics; is it empty?")

@@ -149,3 +149,16 @@ def test_config_validation_and_presets():
     cpu, paper = DiTHeadConfig.preset("cpu"), DiTHeadConfig.preset("paper")
     assert (cpu.horizon, cpu.action_dim, cpu.num_visual_tokens) == (8, 7, 34)
     assert paper.width > cpu.width and paper.depth > cpu.depth
+
+
+def test_head_under_cpu_bf16_autocast_matches_fp32():
+    # The fast BC step trains under bf16 autocast on CPU; the head's attention then runs in fp32
+    # (SDPA's bf16 backward is slow on CPU), and the result stays within bf16 rounding of fp32.
+    head = _randomise_zero_init(DiTHead(_small_cfg()))
+    args = torch.randn(4, 8, 7), torch.rand(4), torch.randn(4, 34, 16), torch.tensor([0, 1, 2, 0])
+    ref = head(*args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        v = head(*args)
+    v.float().pow(2).mean().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
+    assert (v.float() - ref).norm() / ref.norm() < 0.05
