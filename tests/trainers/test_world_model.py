@@ -190,3 +190,26 @@ def test_first_step_time_is_reported_apart(dataset, tmp_path):
     summary = train_world_model(_cfg(dataset, tmp_path / "run", steps=3))
     assert summary["warmup_s"] > 0 and summary["steps_per_s"] > 0 and summary["fast"] is True
     assert "var_residual" in summary["final_train"]  # the last step logs its diagnostics
+
+
+def test_a_failing_compile_falls_back_to_eager_with_one_warning(dataset, tmp_path, monkeypatch, caplog):
+    from tclewm_rl.trainers.world_model import WorldModelTrainer
+
+    def broken_compile(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("no compiler here")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    ds = DemoDataset.open(dataset)
+    outs = {}
+    for comp in (False, True):
+        tr = WorldModelTrainer(_cfg(dataset, tmp_path / str(comp), compile=comp), ds)
+        torch.manual_seed(5)
+        with caplog.at_level("WARNING"):
+            outs[comp] = [tr.update(tr.train_sampler.sample()) for _ in range(2)]
+    assert sum("torch.compile failed" in r.getMessage() for r in caplog.records) == 1
+    assert tr._compiled is False and tr.warmup_s > 0
+    for a, b in zip(outs[False], outs[True]):
+        torch.testing.assert_close(a["loss_pred"], b["loss_pred"])
