@@ -10,8 +10,8 @@ Prints, all measured in this run on this machine:
    initial weights and batches, next to the fp32 seed-to-seed spread (the noise to compare with);
 4. achieved FLOP/s of a training step as a fraction of a large matmul's FLOP/s;
 5. the fast training step (``fast=True``, the default) against the plain eager one
-   (``--no-fast``) for the world model (cpu preset, B = 32, bf16) and BC (cpu head, B = 256,
-   fp32): steps/s of each in interleaved steps and their ratio, achieved FLOP/s as a fraction of a
+   (``--no-fast``) for the world model (cpu preset, B = 32, bf16 in both) and BC (cpu head,
+   B = 256; eager fp32, fast bf16 on AMX CPUs): steps/s of each in interleaved steps and their ratio, achieved FLOP/s as a fraction of a
    same-dtype 2048^2 matmul measured in this run, the first-step (warm-up / compile) time, and
    the loss after N steps of each path from the same weights and batches next to the eager
    path's seed-to-seed spread.
@@ -74,31 +74,36 @@ def synthetic_dataset(path: Path, size: int = 64, episodes: int = 12, length: in
     return DemoDataset.open(path)
 
 
-def make_trainer(ds, args, precision: str, seed: int = 0, fast: bool = True) -> WorldModelTrainer:
+def make_trainer(ds, args, precision: str, seed: int = 0, fast: bool = True, steps: int = 10_000):
     cfg = TrainWMConfig.from_preset(
-        args.preset, data=str(ds.path), batch_size=args.batch_size, steps=10_000, precision=precision,
+        args.preset, data=str(ds.path), batch_size=args.batch_size, steps=steps, precision=precision,
         seed=seed, progress=False, collect_if_missing=False, method=args.method, fast=fast,
         compile=args.compile,
     )  # fmt: skip
     return WorldModelTrainer(cfg, ds)
 
 
-def make_bc_trainer(ds, wm_ckpt: Path, cache: Path, args, seed: int = 0, fast: bool = True):
+def make_bc_trainer(
+    ds, wm_ckpt: Path, cache: Path, args, seed: int = 0, fast: bool = True, steps: int = 10_000
+):
     from tclewm_rl.trainers.bc import BCTrainer, TrainBCConfig
 
     cfg = TrainBCConfig.from_preset(
         "cpu", wm_checkpoint=str(wm_ckpt), encoder="random", data=str(ds.path), batch_size=args.bc_batch_size,
-        steps=10_000, seed=seed, progress=False, cache_dir=str(cache), fast=fast, compile=args.compile,
+        steps=steps, seed=seed, progress=False, cache_dir=str(cache), fast=fast, compile=args.compile,
         eval_rollouts=0,
     )  # fmt: skip
     return BCTrainer(cfg, ds)
 
 
-def fast_vs_eager(name: str, make, sample, args, dtype: torch.dtype, log_every: int) -> dict:
-    """Section 5 for one trainer kind: ``make(seed, fast)`` builds a trainer, ``sample(tr)`` a batch."""
+def fast_vs_eager(name: str, make, sample, args, log_every: int) -> dict:
+    """Section 5 for one trainer kind: ``make(seed, fast, steps)`` builds a trainer, ``sample(tr)`` a batch.
+
+    The timed trainers have a 10k-step schedule; the loss runs one of ``--train-steps`` steps (so
+    they leave the warm-up and train at the full learning rate)."""
     import inspect
 
-    eager, fast = make(0, False), make(0, True)
+    eager, fast = make(0, False, 10_000), make(0, True, 10_000)
     takes_diag = "diagnostics" in inspect.signature(fast.update).parameters
     batches = [sample(eager) for _ in range(4)]
     eager.update(batches[0])
@@ -120,10 +125,13 @@ def fast_vs_eager(name: str, make, sample, args, dtype: torch.dtype, log_every: 
     with fc:
         fast.update(batches[1], **({"diagnostics": False} if takes_diag else {}))
     flops = fc.get_total_flops()
-    peak = matmul_flops(dtype)
+    dtypes = {
+        tr.precision: torch.bfloat16 if tr.precision == "bf16" else torch.float32 for tr in (eager, fast)
+    }
+    peaks = {k: matmul_flops(v) for k, v in dtypes.items()}  # a 2048^2 matmul of each path's dtype
 
     def final_loss(seed: int, use_fast: bool) -> float:
-        tr = make(seed, use_fast)
+        tr = make(seed, use_fast, args.train_steps)
         torch.manual_seed(123)  # the same batch stream for every run
         losses = []
         for _ in range(args.train_steps):
@@ -136,19 +144,22 @@ def fast_vs_eager(name: str, make, sample, args, dtype: torch.dtype, log_every: 
     le, lf, le1 = final_loss(0, False), final_loss(0, True), final_loss(1, False)
     row = {
         "eager_steps_per_s": 1 / me, "fast_steps_per_s": 1 / mf, "fast_vs_eager": me / mf,
-        "step_gflop": flops / 1e9, "fast_gflops": flops / mf / 1e9, "matmul_gflops": peak / 1e9,
-        "fast_fraction_of_matmul": flops / mf / peak, "eager_fraction_of_matmul": flops / me / peak,
+        "precision": {"eager": eager.precision, "fast": fast.precision},
+        "step_gflop": flops / 1e9, "fast_gflops": flops / mf / 1e9,
+        "matmul_gflops": {k: v / 1e9 for k, v in peaks.items()},
+        "fast_fraction_of_matmul": flops / mf / peaks[fast.precision],
+        "eager_fraction_of_matmul": flops / me / peaks[eager.precision],
         "warmup_s": {"eager": eager.warmup_s, "fast": fast.warmup_s},
         "loss": {"eager_seed0": le, "fast_seed0": lf, "eager_seed1": le1},
     }  # fmt: skip
-    dn = "bf16" if dtype == torch.bfloat16 else "fp32"
     r = row
+    mm = ", ".join(f"{k} {v:.0f}" for k, v in r["matmul_gflops"].items())
     print(
-        f"{name}: eager {r['eager_steps_per_s']:.2f} steps/s, fast {r['fast_steps_per_s']:.2f} steps/s -> "
-        f"fast/eager {r['fast_vs_eager']:.2f}x (goal >= 2x); {r['step_gflop']:.2f} GFLOP/step -> fast "
-        f"{100 * r['fast_fraction_of_matmul']:.1f}% (eager {100 * r['eager_fraction_of_matmul']:.1f}%) of a "
-        f"2048^2 {dn} matmul ({r['matmul_gflops']:.0f} GFLOP/s); first step (warm-up/compile) eager "
-        f"{eager.warmup_s:.2f} s, fast {fast.warmup_s:.2f} s"
+        f"{name}: eager ({eager.precision}) {r['eager_steps_per_s']:.2f} steps/s, fast ({fast.precision}) "
+        f"{r['fast_steps_per_s']:.2f} steps/s -> fast/eager {r['fast_vs_eager']:.2f}x (goal >= 2x); "
+        f"{r['step_gflop']:.2f} GFLOP/step -> fast {100 * r['fast_fraction_of_matmul']:.1f}% (eager "
+        f"{100 * r['eager_fraction_of_matmul']:.1f}%) of a 2048^2 matmul of its dtype ({mm} GFLOP/s); "
+        f"first step (warm-up/compile) eager {eager.warmup_s:.2f} s, fast {fast.warmup_s:.2f} s"
     )
     print(
         f"{name}: loss after {args.train_steps} steps (mean of the last 20%), same start and batches: "
@@ -165,10 +176,10 @@ def section_fast(ds, root: Path, args) -> dict:
     print(f"# fast vs eager step (threads={torch.get_num_threads()}, compile={args.compile})")
     res = {}
     res["wm"] = fast_vs_eager(
-        f"WM {args.preset} B={args.batch_size} {prec}",
-        lambda seed, fast: make_trainer(ds, args, prec, seed=seed, fast=fast),
+        f"WM {args.preset} B={args.batch_size}",
+        lambda seed, fast, steps: make_trainer(ds, args, prec, seed=seed, fast=fast, steps=steps),
         lambda tr: tr.train_sampler.sample(),
-        args, torch.bfloat16 if prec == "bf16" else torch.float32, log_every=10,
+        args, log_every=10,
     )  # fmt: skip
     # BC reads the tokens of a (here: randomly initialised) cpu-preset encoder, as --encoder random does.
     wm_cfg = TrainWMConfig.from_preset(
@@ -177,10 +188,12 @@ def section_fast(ds, root: Path, args) -> dict:
     )  # fmt: skip
     train_world_model(wm_cfg)
     res["bc"] = fast_vs_eager(
-        f"BC cpu B={args.bc_batch_size} fp32",
-        lambda seed, fast: make_bc_trainer(ds, root / "wm0", root / "cache", args, seed=seed, fast=fast),
+        f"BC cpu B={args.bc_batch_size}",
+        lambda seed, fast, steps: make_bc_trainer(
+            ds, root / "wm0", root / "cache", args, seed=seed, fast=fast, steps=steps
+        ),
         lambda tr: tr.data.sample(args.bc_batch_size),
-        args, torch.float32, log_every=25,
+        args, log_every=25,
     )  # fmt: skip
     return res
 
