@@ -378,7 +378,7 @@ class WorldModelTrainer:
         if not self._compiled:
             return self._update(batch, diagnostics)
         state = {k: v.clone() for k, v in self.world_model.state_dict().items()}
-        rng = rng_state()
+        rng, direction_step = rng_state(), self.loss.sigreg_loss.step
         try:
             return self._update(batch, diagnostics)
         except NonFiniteLossError:
@@ -389,6 +389,7 @@ class WorldModelTrainer:
             self._compiled = False
             self.world_model.load_state_dict(state)
             set_rng_state(rng)
+            self.loss.set_step(direction_step)
             self.optimizer.zero_grad(set_to_none=True)
             return self._update(batch, diagnostics)
 
