@@ -9,8 +9,8 @@ training (goal <= 2.5x on the 2-core machine) for the library's thread policy an
 ``--compare-default``, for the behaviour before it (libgomp's default spin-wait,
 ``GOMP_SPINCOUNT=300000``, and threads fixed at the CPU count), all measured in this run.
 
-    python benchmarks/shared_cores.py                    # ~3 min on an idle 2-core machine
-    python benchmarks/shared_cores.py --compare-default  # also the old behaviour (longer: it collapses)
+    python benchmarks/shared_cores.py                               # ~4 min on the 2-core machine
+    python benchmarks/shared_cores.py --compare-default --rounds 1  # and the old behaviour, ~6 min
     python benchmarks/shared_cores.py --quick            # a smoke run (used by the tests)
 """
 
@@ -45,8 +45,8 @@ def _run(script: str, args: list[str], out: Path, env: dict) -> float:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--wm-steps", type=int, default=40, help="world-model steps per run")
-    p.add_argument("--bc-steps", type=int, default=200, help="BC steps per run")
+    p.add_argument("--wm-steps", type=int, default=30, help="world-model steps per run")
+    p.add_argument("--bc-steps", type=int, default=150, help="BC steps per run")
     p.add_argument("--rounds", type=int, default=2, help="interleaved alone/beside rounds")
     p.add_argument("--compare-default", action="store_true", help="also run with libgomp's default spin")
     p.add_argument("--threads", type=int, default=0, help="--threads of the trainings (0: the policy's)")
