@@ -11,10 +11,10 @@ Prints, all measured in this run on this machine:
 4. achieved FLOP/s of a training step as a fraction of a large matmul's FLOP/s;
 5. the fast training step (``fast=True``, the default) against the plain eager one
    (``--no-fast``) for the world model (cpu preset, B = 32, bf16 in both) and BC (cpu head,
-   B = 256; eager fp32, fast bf16 on AMX CPUs): steps/s of each in interleaved steps and their ratio, achieved FLOP/s as a fraction of a
-   same-dtype 2048^2 matmul measured in this run, the first-step (warm-up / compile) time, and
-   the loss after N steps of each path from the same weights and batches next to the eager
-   path's seed-to-seed spread.
+   B = 256; eager fp32, fast bf16 on AMX CPUs): steps/s of each in interleaved steps and their
+   ratio, achieved FLOP/s as a fraction of a 2048^2 matmul of each path's dtype measured in this
+   run, the first-step (warm-up / compile) time, and the loss after N steps of each path from the
+   same weights and batches next to the eager path's seed-to-seed spread.
 
     python benchmarks/train_step.py                # default cpu preset, synthetic dataset
     python benchmarks/train_step.py --only-fast    # only section 5 (~2 min on an idle 2-core CPU)
