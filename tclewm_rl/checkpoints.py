@@ -220,16 +220,21 @@ def load_checkpoint(
 # ----------------------------------------------------------------------------------------------
 # World model
 # ----------------------------------------------------------------------------------------------
-def build_world_model(model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor) -> TensorDictSequential:
+def build_world_model(
+    model_cfg, action_mean: torch.Tensor, action_std: torch.Tensor, *, targets_only: bool = False
+) -> TensorDictSequential:
     """Action standardiser → encoder → predictor, as one TensorDictSequential.
 
     ``wm["encoder"]`` and ``wm["predictor"]`` are the TensorDictModules of
-    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``.
+    :func:`tclewm_rl.modules.make_world_model`; ``wm["action_norm"]`` z-scores ``"action"``. With
+    ``targets_only`` (what training uses) the predictor predicts only the T-1 frames of a clip that
+    have a target: run it on [B] tensordicts of [B, T] windows, as
+    :class:`~tclewm_rl.losses.LeWMLoss` does. The weights are the same either way.
     """
     from tclewm_rl.modules import make_world_model
     from tclewm_rl.modules.action_norm import StackedActionStandardizer
 
-    core = make_world_model(model_cfg)
+    core = make_world_model(model_cfg, targets_only=targets_only)
     norm = TensorDictModule(
         StackedActionStandardizer(action_mean, action_std), in_keys=[keys.ACTION], out_keys=[keys.ACTION]
     )
