@@ -412,7 +412,7 @@ def test_existing_output_and_interruption(tmp_path, monkeypatch, smooth):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
-def test_cli_export_then_import(tmp_path, monkeypatch, smooth):
+def test_cli_export_then_import(tmp_path, monkeypatch, capsys, smooth):
     def run(script, *args):
         cmd = [sys.executable, str(ROOT / "examples" / script), *map(str, args)]
         return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -437,7 +437,8 @@ def test_cli_export_then_import(tmp_path, monkeypatch, smooth):
     monkeypatch.setattr(sys, "argv", ["export_lerobot.py", str(smooth.path), "--out", str(tmp_path / "lr")])
     with pytest.raises(SystemExit) as exc:
         runpy.run_path(str(ROOT / "examples" / "export_lerobot.py"), run_name="__main__")
-    assert str(exc.value.code).startswith("error:") and "--overwrite" in str(exc.value.code)
+    err = capsys.readouterr().err
+    assert exc.value.code == 1 and err.startswith("error:") and "--overwrite" in err, err
     monkeypatch.setattr(sys, "argv", ["export_lerobot.py", "--help"])
     with pytest.raises(SystemExit) as exc:
         runpy.run_path(str(ROOT / "examples" / "export_lerobot.py"), run_name="__main__")
