@@ -72,6 +72,63 @@ def str_to_key(name: str):
     return parts if len(parts) > 1 else parts[0]
 
 
+def _is_collected(manifest: Mapping) -> bool:
+    source = manifest.get("source")
+    return source == "collect" or (isinstance(source, Mapping) and source.get("kind") == "collect")
+
+
+def task_names(manifest: Mapping) -> dict[int, str]:
+    """``task_id -> task name`` of a dataset, whatever its source.
+
+    The stored ``task_id`` is what the policy's task embedding is indexed by, and it is not always
+    the position in ``manifest["tasks"]``:
+
+    - an explicit ``manifest["task_ids"]`` (``{name: task_id}``, written by the MCAP import) wins;
+    - collected datasets (``source`` ``"collect"``) number their tasks by the suite's registry
+      (``list_tasks(suite).index(task)``), so a ``--tasks`` subset does not start at 0;
+    - imported datasets (HDF5, LeRobot, MCAP without ``task_ids``) number ``manifest["tasks"]``
+      from 0.
+
+    Args:
+        manifest: a dataset manifest (:attr:`DemoDataset.manifest`, :func:`read_manifest`).
+
+    Raises:
+        DatasetError: a collected dataset whose suite or tasks the env registry does not know.
+
+    Examples:
+        >>> task_names({"suite": "smoke", "tasks": ["close_drawer", "open_drawer"], "source": "collect"})
+        {2: 'close_drawer', 1: 'open_drawer'}
+        >>> task_names({"tasks": ["a", "b"], "source": {"kind": "hdf5"}})
+        {0: 'a', 1: 'b'}
+        >>> task_names({"tasks": ["close_drawer"], "task_ids": {"close_drawer": 2}})
+        {2: 'close_drawer'}
+    """
+    tasks = [str(t) for t in manifest.get("tasks") or []]
+    explicit = manifest.get("task_ids")
+    if explicit:
+        return {int(i): str(t) for t, i in explicit.items()}
+    if not _is_collected(manifest):
+        return dict(enumerate(tasks))
+    from tclewm_rl.envs import list_tasks
+
+    suite = manifest.get("suite")
+    try:
+        registry = list_tasks(suite)
+    except LookupError as err:
+        raise DatasetError(
+            f"the dataset was collected on suite {suite!r}, which the env registry does not know ({err}); "
+            "its task ids are registry indices: install the tclewm_rl version that collected it"
+        ) from err
+    unknown = [t for t in tasks if t not in registry]
+    if unknown:
+        raise DatasetError(
+            f"the dataset was collected on tasks {unknown} that suite {suite!r} no longer has "
+            f"(it has {registry}); its task ids are registry indices: install the tclewm_rl version "
+            "that collected it"
+        )
+    return {registry.index(t): t for t in tasks}
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages whose behaviour defines the stored data."""
     return dict(_package_versions())
@@ -377,6 +434,11 @@ class DemoDataset:
     @property
     def episode_task_ids(self) -> torch.Tensor:
         return self._task_ids.clone()
+
+    @property
+    def task_names(self) -> dict[int, str]:
+        """``task_id -> task name`` (see :func:`task_names`: not always ``manifest["tasks"][task_id]``)."""
+        return task_names(self._manifest)
 
     @property
     def data(self) -> TensorDictBase:

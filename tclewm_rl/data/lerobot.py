@@ -59,7 +59,14 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
-from tclewm_rl.data.dataset import MANIFEST_NAME, DatasetError, DemoDataset, key_to_str
+from tclewm_rl.data.dataset import (
+    MANIFEST_NAME,
+    DatasetError,
+    DemoDataset,
+    _is_collected,
+    key_to_str,
+    task_names,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -287,26 +294,19 @@ def _aggregate_image_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str
 # ---------------------------------------------------------------------------- export
 def _task_strings(manifest: Mapping, max_task_id: int, task_text: str) -> tuple[list[str], list[str]]:
     """(names, strings) indexed by task_id, covering 0..max_task_id (LeRobot looks tasks up by row)."""
-    names = list(manifest.get("tasks") or [])
-    instructions = list(manifest.get("instructions") or [])
-    suite = str(manifest.get("suite", ""))
-    source = manifest.get("source")
-    collected = source == "collect" or (isinstance(source, Mapping) and source.get("kind") == "collect")
-    if not instructions and collected:
-        # collected datasets: task_id is the index in the suite's registry, not in manifest["tasks"]
-        from tclewm_rl.envs import get_task, list_tasks
+    by_id = task_names(manifest)
+    n = max([max_task_id, *by_id]) + 1
+    names = [by_id.get(i, f"task_{i}") for i in range(n)]
+    if _is_collected(manifest):
+        # the suite's registry holds the instructions of collected tasks
+        from tclewm_rl.envs import get_task
 
-        try:
-            suite_tasks = list_tasks(suite)
-            instructions = [get_task(suite, t).language for t in suite_tasks]
-            names = suite_tasks
-        except (KeyError, LookupError) as err:
-            logger.warning(
-                "suite %r is not registered (%s); task strings are the manifest's names", suite, err
-            )
-    n = max(max_task_id + 1, len(names))
-    names = [names[i] if i < len(names) else f"task_{i}" for i in range(n)]
-    if task_text == "name" or not instructions:
+        suite = str(manifest.get("suite", ""))
+        instructions = [get_task(suite, names[i]).language if i in by_id else "" for i in range(n)]
+    else:
+        # imported datasets store them by task_id beside manifest["tasks"]
+        instructions = list(manifest.get("instructions") or [])
+    if task_text == "name" or not any(instructions):
         return names, list(names)
     strings = [instructions[i] if i < len(instructions) and instructions[i] else names[i] for i in range(n)]
     if len(set(strings)) != len(strings):  # LeRobot keys tasks by their string: they must be unique

@@ -17,7 +17,7 @@ Topics (one message per control step unless noted):
     /episode/info            tclewm.EpisodeInfo         once per episode, at its first step
     /tclewm/extra            tclewm.Extra               every other stored key (privileged/*, ...)
 
-plus MCAP metadata records ``dataset`` (suite, tasks, env config, key schema) and
+plus MCAP metadata records ``dataset`` (suite, tasks, task ids, env config, key schema) and
 ``episode/<id>``. Timestamps: episode e's step t is logged at
 ``(frames before e + e * gap_steps + t) / control_hz`` seconds, ``gap_steps = control_hz`` (1 s gaps).
 """
@@ -280,6 +280,7 @@ def export_mcap(
         raise ValueError(f"{image_format=} must be 'png' or 'jpeg'")
     episodes = list(range(ds.num_episodes)) if episodes is None else [int(e) for e in episodes]
     manifest = ds.manifest
+    names = ds.task_names  # task_id -> name: not manifest["tasks"][task_id] for a collected subset
     out = Path(out)
     if per_episode:
         files = [out / f"episode_{e:06d}.mcap" for e in episodes]
@@ -303,11 +304,11 @@ def export_mcap(
                 f, compression=CompressionType.ZSTD, chunk_size=4 * 1024**2, enable_data_crcs=True
             )
             writer.start(profile="", library="tclewm_rl")
-            writer.add_metadata("dataset", _dataset_metadata(manifest, image_format))
+            writer.add_metadata("dataset", _dataset_metadata(manifest, names, image_format))
             channels = _Channels(writer)
             for e in group:
                 step0 = int(offsets[e]) + e * int(round(hz))
-                _write_episode(channels, ds, e, step0, hz, manifest, image_format, jpeg_quality)
+                _write_episode(channels, ds, e, step0, hz, manifest, names, image_format, jpeg_quality)
                 bar.update(1)
             writer.finish()
         os.replace(tmp, path)
@@ -315,12 +316,13 @@ def export_mcap(
     return files
 
 
-def _dataset_metadata(manifest: dict, image_format: str) -> dict[str, str]:
+def _dataset_metadata(manifest: dict, names: dict[int, str], image_format: str) -> dict[str, str]:
     return {
         "format": "tclewm-mcap",
         "format_version": "1",
         "suite": str(manifest.get("suite", "")),
         "tasks": json.dumps(manifest.get("tasks", [])),
+        "task_ids": json.dumps({name: i for i, name in names.items()}),
         "env_config": json.dumps(manifest.get("env_config", {})),
         "schema": json.dumps(manifest["schema"]),
         "image_format": image_format,
@@ -328,12 +330,13 @@ def _dataset_metadata(manifest: dict, image_format: str) -> dict[str, str]:
     }
 
 
-def _write_episode(ch: _Channels, ds: DemoDataset, e: int, step0: int, hz: float, manifest, fmt, quality):
+def _write_episode(
+    ch: _Channels, ds: DemoDataset, e: int, step0: int, hz: float, manifest, names, fmt, quality
+):
     ep = ds.episode(e).clone()  # one episode from the memory map into RAM
     n = ep.shape[0]
-    tasks = manifest.get("tasks") or []
     task_id = int(ep[K.TASK_ID][0])
-    task = tasks[task_id] if 0 <= task_id < len(tasks) else str(task_id)
+    task = names.get(task_id, str(task_id))
     info = {
         "episode": e,
         "task_id": task_id,
@@ -567,6 +570,8 @@ def import_mcap(
         info={
             "suite": meta.get("suite", ""),
             "tasks": json.loads(meta.get("tasks", "[]")),
+            # the exporter's task_id -> name (files written before it was recorded: manifest order)
+            **({"task_ids": json.loads(meta["task_ids"])} if "task_ids" in meta else {}),
             "env_config": json.loads(meta.get("env_config", "{}")),
             "source": {"kind": "mcap", "files": [str(p) for p in paths]},
         },

@@ -24,3 +24,21 @@ def dataset(tmp_path, episodes):
     ds.append_episodes(episodes[:5])
     ds.append_episodes(episodes[5:], status="complete")
     return ds
+
+
+@pytest.fixture(scope="session")
+def collected_subset(tmp_path_factory):
+    """A real tiny collection of a task subset that skips the suite's first tasks: ``smoke`` tasks 2
+    and 0 (``close_drawer``, ``pick_place_bowl``), one demonstration each. Its task ids are registry
+    indices, so ``manifest["tasks"][task_id]`` is wrong for both (out of range, and the other task)."""
+    from tclewm_rl.collectors import CollectConfig, collect_demonstrations
+
+    cfg = CollectConfig(
+        suite="smoke",
+        out=str(tmp_path_factory.mktemp("collected") / "demos"),
+        tasks=["close_drawer", "pick_place_bowl"],
+        demos_per_task=1,
+        image_size=64,
+        progress=False,
+    )
+    return collect_demonstrations(cfg)

@@ -453,3 +453,33 @@ def test_helpers_and_config_validation():
         L.LeRobotExportConfig(gop=0)
     with pytest.raises(DatasetError, match="mapped from several cameras"):
         L.resolve_camera_map(["a", "b"], {"a": "wrist", "b": "wrist"})
+
+
+def test_collected_subset_exports_its_task_names(tmp_path, collected_subset):
+    # collected task ids index the suite's registry (close_drawer 2, pick_place_bowl 0); the same ids
+    # come back from an MCAP round trip, whose dataset is no longer "collected"
+    from tclewm_rl.data import export_mcap, import_mcap
+    from tclewm_rl.envs import get_task
+
+    (mcap,) = export_mcap(collected_subset, tmp_path / "subset.mcap", progress=False)
+    via_mcap = import_mcap(mcap, tmp_path / "via_mcap")
+    cfg = L.LeRobotExportConfig(video_codec="lossless", task_text="name")
+    for ds in (collected_subset, via_mcap):
+        out = export_lerobot(ds, tmp_path / f"lr_{ds.path.name}", config=cfg, progress=False)
+        tasks = L.read_lerobot_tasks(out)
+        assert tasks[2] == "close_drawer" and tasks[0] == "pick_place_bowl", (ds.path.name, tasks)
+        sidecar = json.loads((out / L.SIDECAR_PATH).read_text())
+        assert [sidecar["task_names"][i] for i in (0, 2)] == ["pick_place_bowl", "close_drawer"]
+        back = import_lerobot(out, tmp_path / f"back_{ds.path.name}", image_size=64)
+        assert back.episode_task_ids.tolist() == collected_subset.episode_task_ids.tolist()
+        assert [back.task_names[i] for i in (0, 2)] == ["pick_place_bowl", "close_drawer"]
+    # instructions: the registry's, by task id
+    out = export_lerobot(
+        collected_subset,
+        tmp_path / "lr_text",
+        config=L.LeRobotExportConfig(video_codec="lossless"),
+        progress=False,
+    )
+    tasks = L.read_lerobot_tasks(out)
+    assert tasks[2] == get_task("smoke", "close_drawer").language
+    assert tasks[0] == get_task("smoke", "pick_place_bowl").language

@@ -7,7 +7,7 @@ import json
 
 import pytest
 import torch
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from tclewm_rl import keys as K
@@ -42,6 +42,27 @@ def test_per_episode_roundtrip(tmp_path, dataset):
     files = export_mcap(dataset, tmp_path / "eps", per_episode=True, progress=False)
     assert [f.name for f in files] == [f"episode_{e:06d}.mcap" for e in range(8)]
     _assert_same_data(dataset, import_mcap(tmp_path / "eps", tmp_path / "back"))
+
+
+def test_collected_subset_keeps_its_task_names(tmp_path, collected_subset):
+    # collected task ids index the suite's registry: close_drawer is 2, pick_place_bowl 0
+    ds = collected_subset
+    assert ds.manifest["tasks"] == ["close_drawer", "pick_place_bowl"]
+    assert sorted(ds.episode_task_ids.tolist()) == [0, 2]
+    assert ds.task_names == {2: "close_drawer", 0: "pick_place_bowl"}
+    (path,) = export_mcap(ds, tmp_path / "subset.mcap", progress=False)
+    info = {int(r.metadata["task_id"]): r.metadata["task"] for r in _episode_records(path)}
+    assert info == {2: "close_drawer", 0: "pick_place_bowl"}
+    back = import_mcap(path, tmp_path / "back")
+    _assert_same_data(ds, back)
+    assert back.task_names == {2: "close_drawer", 0: "pick_place_bowl"}
+    # and once more through the re-imported dataset (source "mcap", not "collect")
+    (again,) = export_mcap(back, tmp_path / "again.mcap", progress=False)
+    assert {r.metadata["task"] for r in _episode_records(again)} == set(info.values())
+
+
+def _episode_records(path):
+    return [r for r in _records(path) if isinstance(r, Metadata) and r.name.startswith("episode/")]
 
 
 def _records(path):
