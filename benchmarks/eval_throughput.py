@@ -74,8 +74,9 @@ def random_actor(suite: str, task: str):
 
 
 def steps_per_s(env_fns, factory, frames: int, backend: str) -> tuple[float, int]:
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from tclewm_rl.collectors import torchrl_collectors
 
+    Collector, MultiSyncCollector = torchrl_collectors()  # without TorchRL's WeightUpdaterBase warnings
     kw = dict(frames_per_batch=64 * len(env_fns), total_frames=-1, auto_register_policy_transforms=False)
     if backend == "direct":
         collector = Collector(env_fns[0], policy_factory=factory, **kw)

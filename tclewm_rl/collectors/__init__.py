@@ -14,6 +14,7 @@ from tclewm_rl.collectors.demos import (
     episode_succeeded,
     make_collector,
     split_rollout,
+    torchrl_collectors,
 )
 from tclewm_rl.collectors.evaluate import (  # noqa: E402
     EvalConfig,
@@ -36,4 +37,5 @@ __all__ = [
     "make_eval_env",
     "split_rollout",
     "summarize_rollouts",
+    "torchrl_collectors",
 ]

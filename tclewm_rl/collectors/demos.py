@@ -283,8 +283,12 @@ def _quiet_weight_updater_deprecation():
         yield
 
 
-def _torchrl_collectors():
-    """``(Collector, MultiSyncCollector)``, imported without TorchRL's WeightUpdaterBase warnings."""
+def torchrl_collectors():
+    """``(Collector, MultiSyncCollector)``, imported without TorchRL's WeightUpdaterBase warnings.
+
+    Every importer of ``torchrl.collectors`` here (package and benchmarks) goes through this helper:
+    the first import is the one that warns.
+    """
     with _quiet_weight_updater_deprecation():
         from torchrl.collectors import Collector, MultiSyncCollector
     return Collector, MultiSyncCollector
@@ -306,7 +310,7 @@ def make_collector(
     ``backend="direct"`` -> ``Collector``; ``"process"`` -> ``MultiSyncCollector`` (one env process
     per entry of ``env_fns``); ``"ray"`` -> ``RayCollector`` (one actor per entry).
     """
-    Collector, MultiSyncCollector = _torchrl_collectors()
+    Collector, MultiSyncCollector = torchrl_collectors()
 
     # the expert is stateless per step (no recurrent state), so no policy transforms are needed
     local = dict(traj_format="cat", auto_register_policy_transforms=False)
