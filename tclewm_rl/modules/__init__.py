@@ -2,6 +2,7 @@
 and the factories that wrap them as ``TensorDictModule``s (see ``factories.py``)."""
 
 from tclewm_rl.modules.action_embed import ActionEmbedder
+from tclewm_rl.modules.action_norm import StackedActionStandardizer
 from tclewm_rl.modules.dit_policy import DiTHead, DiTHeadConfig, VisualTokenPooler, visual_tokens
 from tclewm_rl.modules.encoder import IMAGENET_MEAN, IMAGENET_STD, MultiViewEncoder, ProjectorMLP
 from tclewm_rl.modules.factories import (
@@ -13,6 +14,7 @@ from tclewm_rl.modules.factories import (
     make_world_model,
     parameter_count,
 )
+from tclewm_rl.modules.oracle import OracleStateHead, StateFeatures
 from tclewm_rl.modules.policy import (
     ActionChunkExecutor,
     ActionNormalizer,
@@ -57,8 +59,11 @@ __all__ = [
     "EncoderConfig",
     "FeedForward",
     "MultiViewEncoder",
+    "OracleStateHead",
     "PredictorConfig",
     "ProjectorMLP",
+    "StackedActionStandardizer",
+    "StateFeatures",
     "ViT",
     "ViTBlock",
     "WorldModelConfig",
