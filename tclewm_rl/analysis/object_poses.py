@@ -77,7 +77,7 @@ def object_pose_targets(ds, rows: np.ndarray, task: np.ndarray) -> tuple[dict[in
 
     Args:
         ds: a :class:`~tclewm_rl.data.DemoDataset` with ``("privileged", ...)`` entries, collected on
-            a registered suite (``manifest["suite"]``; task names from its episode info).
+            a registered suite (``manifest["suite"]``; task names from :attr:`DemoDataset.task_names`).
         rows: [N] dataset rows; task: [N] their task ids.
 
     Returns:
@@ -95,11 +95,7 @@ def object_pose_targets(ds, rows: np.ndarray, task: np.ndarray) -> tuple[dict[in
             "examples/collect_demos.py to decode object poses"
         )
     suite = ds.manifest.get("suite")
-    info = ds.manifest.get("episodes", {}).get("info", [])
-    names: dict[int, str] = {}
-    for t, rec in zip(ds.episode_task_ids.tolist(), info):
-        if isinstance(rec, Mapping) and rec.get("task"):
-            names.setdefault(int(t), str(rec["task"]))
+    names = ds.task_names  # from the manifest: imported datasets keep no per-episode task record
     targets, objects = {}, {}
     rows_t = torch.as_tensor(rows, dtype=torch.long)
     for t in np.unique(task).tolist():

@@ -710,12 +710,8 @@ def _slug(label: str) -> str:
 
 
 def _task_names(ds) -> dict[int, str]:
-    names: dict[int, str] = {}
-    info = ds.manifest.get("episodes", {}).get("info", [])
-    for t, rec in zip(ds.episode_task_ids.tolist(), info):
-        if isinstance(rec, Mapping) and rec.get("task"):
-            names.setdefault(int(t), str(rec["task"]))
-    return names
+    # the manifest's task_id -> name (imported datasets keep no per-episode task record)
+    return ds.task_names
 
 
 def _fmt(v) -> str:

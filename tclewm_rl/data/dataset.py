@@ -87,7 +87,8 @@ def task_names(manifest: Mapping) -> dict[int, str]:
     - collected datasets (``source`` ``"collect"``) number their tasks by the suite's registry
       (``list_tasks(suite).index(task)``), so a ``--tasks`` subset does not start at 0;
     - imported datasets (HDF5, LeRobot, MCAP without ``task_ids``) number ``manifest["tasks"]``
-      from 0.
+      from 0;
+    - an id none of these names takes the ``"task"`` its episodes' info records, if any.
 
     Args:
         manifest: a dataset manifest (:attr:`DemoDataset.manifest`, :func:`read_manifest`).
@@ -103,6 +104,16 @@ def task_names(manifest: Mapping) -> dict[int, str]:
         >>> task_names({"tasks": ["close_drawer"], "task_ids": {"close_drawer": 2}})
         {2: 'close_drawer'}
     """
+    names = _manifest_task_names(manifest)
+    # ids the manifest does not name: the name their episodes' info records (``{"task": ...}``)
+    eps = manifest.get("episodes") or {}
+    for t, rec in zip(eps.get("task_ids") or [], eps.get("info") or []):
+        if isinstance(rec, Mapping) and rec.get("task"):
+            names.setdefault(int(t), str(rec["task"]))
+    return names
+
+
+def _manifest_task_names(manifest: Mapping) -> dict[int, str]:
     tasks = [str(t) for t in manifest.get("tasks") or []]
     explicit = manifest.get("task_ids")
     if explicit:

@@ -87,3 +87,20 @@ def test_a_dataset_without_privileged_state_is_refused_with_the_fix(tmp_path):
     ds = DemoDataset.create(tmp_path / "d", capacity=4, info={"suite": "smoke"})
     with pytest.raises(ValueError, match="collect_demos"):
         object_pose_targets(ds, np.arange(0), np.arange(0))
+
+
+def test_targets_of_an_mcap_reimport_are_those_of_the_collection(demos, tmp_path):
+    # an imported dataset keeps no per-episode task record: the names come from its manifest
+    from tclewm_rl.data import export_mcap, import_mcap
+
+    (path,) = export_mcap(demos, tmp_path / "demos.mcap", progress=False)
+    back = import_mcap(path, tmp_path / "back")
+    rows, task, _, _ = _frames(demos)
+    targets, objects = object_pose_targets(demos, rows, task)
+    targets_back, objects_back = object_pose_targets(back, rows, task)
+    assert objects_back == objects and {o["task"] for o in objects.values()} == {
+        "pick_place_bowl",
+        "stack_blocks",
+    }
+    for t in targets:
+        np.testing.assert_array_equal(targets_back[t], targets[t])
