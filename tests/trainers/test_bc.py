@@ -232,10 +232,11 @@ def test_train_writes_checkpoint_and_policy_loads(setup, tmp_path):
 
 
 def test_resume_continues_identically(setup, tmp_path):
-    train_bc(_cfg(setup, tmp_path / "straight"))
-    train_bc(_cfg(setup, tmp_path / "staged", stop_after=3))
+    # a fixed thread count, as bit-identical resume needs (see test_world_model's twin)
+    train_bc(_cfg(setup, tmp_path / "straight", threads=1))
+    train_bc(_cfg(setup, tmp_path / "staged", stop_after=3, threads=1))
     assert torch.load(tmp_path / "staged" / "checkpoint.pt", weights_only=False)["step"] == 3
-    train_bc(_cfg(setup, tmp_path / "staged", resume=True))
+    train_bc(_cfg(setup, tmp_path / "staged", resume=True, threads=1))
     a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["policy"]["head"]
     b = torch.load(tmp_path / "staged" / "checkpoint.pt", weights_only=False)["policy"]["head"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

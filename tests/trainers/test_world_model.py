@@ -78,12 +78,14 @@ def test_train_writes_checkpoint_summary_and_logs(dataset, tmp_path):
 
 
 def test_resume_continues_identically(dataset, tmp_path):
+    # Bit-identical resume needs a fixed thread count: the default thread governor follows the
+    # free cores, and another thread count sums floats in another order (tclewm_rl.threads).
     straight = tmp_path / "straight"
     staged = tmp_path / "staged"
-    train_world_model(_cfg(dataset, straight))
-    train_world_model(_cfg(dataset, staged, stop_after=3))
+    train_world_model(_cfg(dataset, straight, threads=1))
+    train_world_model(_cfg(dataset, staged, stop_after=3, threads=1))
     assert torch.load(staged / "checkpoint.pt", weights_only=False)["step"] == 3
-    train_world_model(_cfg(dataset, staged, resume=True))
+    train_world_model(_cfg(dataset, staged, resume=True, threads=1))
     a = torch.load(straight / "checkpoint.pt", weights_only=False)["world_model"]
     b = torch.load(staged / "checkpoint.pt", weights_only=False)["world_model"]
     assert a.keys() == b.keys()
