@@ -228,11 +228,13 @@ class _Attention(nn.Module):
             q, k, v = (self._split(t) for t in self.qkv(x).chunk(3, dim=-1))
         p = self.dropout if self.training else 0.0
         if q.device.type == "cpu" and q.dtype == torch.bfloat16:
-            # SDPA's CPU bf16 backward ran ~13x slower than fp32 here (torch 2.13, B = 256: 132 vs
-            # 10 ms per step); attention over these few tokens is cheap in fp32, the Linears stay bf16.
-            with torch.autocast("cpu", enabled=False):  # else autocast casts the inputs back to bf16
-                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), dropout_p=p)
-            out = out.to(q.dtype)
+            # Explicit attention on CPU under bf16: SDPA's CPU bf16 backward ran ~13x slower than
+            # fp32 here (torch 2.13, B = 256), and SDPA in fp32 paid bf16 -> fp32 copies of k, v and
+            # zero-filled gradient buffers (~15 % of a BC step); over these few tokens (8 queries,
+            # 8 or 34 keys) two bf16 matmuls with the softmax in fp32 were faster than both.
+            scores = (q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1)  # [N, heads, L, M]
+            probs = F.dropout(scores.float().softmax(dim=-1), p, self.training).to(v.dtype)
+            out = probs @ v
         else:
             out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)  # [N, heads, L, W/heads]
         return self.proj(out.transpose(1, 2).reshape(N, L, W))
