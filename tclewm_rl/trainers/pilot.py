@@ -102,6 +102,10 @@ class PilotConfig:
     eval_seeds: int = _f(1, "evaluation repetitions with fresh policy noise")
     min_rollouts: int = _f(200, "refuse a protocol with fewer closed-loop rollouts per encoder")
     alpha: float = _f(0.05, "significance level of the trained-vs-random test")
+    stop_when_significant: bool = _f(
+        True, "stop at the first significant budget (the costlier ones cannot be chosen); "
+        "--no-stop-when-significant runs every budget"
+    )
     wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
     num_directions: int | None = _f(None, "SIGReg random directions J (default: the WM preset's)")
     bc_batch_size: int | None = _f(None, "BC batch size (default: the BC preset's)")
@@ -236,6 +240,23 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
                 "stages": {k: r["key"] for k, r in stages.items()},
             }
         )
+        _write_results(cfg, rows, [], done=False)
+        if cfg.stop_when_significant and rows[-1]["significant"]:
+            break
+    skipped = list(cfg.budgets[len(rows):])
+    if skipped:
+        log.info("budget %s is significant; not running the costlier %s", rows[-1]["label"], skipped)
+    result = _write_results(cfg, rows, skipped, done=True)
+    log.info("pilot done in %.1f s; chosen %s (significant: %s)", time.perf_counter() - t0,
+             result["chosen"]["label"], result["chosen"]["significant"])  # fmt: skip
+    return {"stages": cache.events, "results": result, "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+def _write_results(cfg: PilotConfig, rows: list[dict], skipped: list[str], *, done: bool) -> dict:
+    """Write ``pilot.json``, ``pilot.md`` and (once ``done``) ``budget.json``; return pilot.json's dict.
+
+    Called after every budget, so a pilot stopped part-way leaves the table of what it has.
+    """
     chosen = next((r for r in rows if r["significant"]), None)
     significant = chosen is not None
     if chosen is None:
@@ -243,6 +264,7 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
     budget = {
         "format": BUDGET_FORMAT,
         **chosen["budget"],
+        "label": chosen["label"],
         "method": cfg.method,
         "significant": significant,
         "delta": chosen["delta"],
@@ -261,15 +283,16 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": dataclasses.asdict(cfg),
         "rows": rows,
+        "skipped": skipped,
+        "complete": done,
         "chosen": budget,
     }
     root = Path(cfg.out)
     _write_json_atomic(root / "pilot.json", result)
-    _write_json_atomic(root / "budget.json", budget)
-    (root / "pilot.md").write_text(_markdown(cfg, rows, budget))
-    log.info("pilot done in %.1f s; chosen %s (significant: %s)", time.perf_counter() - t0, chosen["label"],
-             significant)  # fmt: skip
-    return {"stages": cache.events, "results": result, "wall_s": round(time.perf_counter() - t0, 2)}
+    if done:
+        _write_json_atomic(root / "budget.json", budget)
+    (root / "pilot.md").write_text(_markdown(cfg, rows, budget, skipped, done))
+    return result
 
 
 def _pct_ci(s: dict) -> str:
@@ -281,7 +304,7 @@ def _f3(x) -> str:
     return "–" if x is None else f"{x:.3f}"
 
 
-def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict) -> str:
+def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict, skipped: list[str], done: bool) -> str:
     lines = [
         "# Budget pilot: trained vs random frozen encoder",
         "",
@@ -307,6 +330,10 @@ def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict) -> str:
             f"{_f3(op['z'].get('random'))} | "
             f"{_f3(op['tokens'].get('trained'))} / {_f3(op['tokens'].get('random'))} | {r['seconds']:.0f} |"
         )
+    if not done:
+        return "\n".join([*lines, "", f"Incomplete: {len(rows)} of {len(cfg.budgets)} budgets so far."]) + "\n"
+    if skipped:
+        lines += ["", f"Not run: {', '.join(skipped)} (a cheaper budget was already significant)."]
     lines += [
         "",
         f"Chosen: {budget['demos_per_task']} demos per task, {budget['wm_steps']} WM steps, "

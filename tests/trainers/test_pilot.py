@@ -83,6 +83,30 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     assert "chosen by the pilot" in (out / "results.md").read_text()
 
 
+def test_pilot_stops_at_the_first_significant_budget(tmp_path, monkeypatch):
+    """A significant cheap budget ends the pilot: the costlier ones are listed as not run."""
+    import tclewm_rl.analysis.stats as stats
+
+    real = stats.compare_arms
+
+    def significant(*a, **kw):  # the real statistics, with a significant p (1 rollout cannot give one)
+        out = real(*a, **kw)
+        out["avg"].update(delta=0.5, ci=[0.1, 0.9], p=0.001)
+        return out
+
+    monkeypatch.setattr(stats, "compare_arms", significant)
+    out = tmp_path / "pilot"
+    res = run_pilot(PilotConfig(out=str(out), **TINY))["results"]
+    assert [r["label"] for r in res["rows"]] == ["2:2:2"] and res["skipped"] == ["2:3:2"] and res["complete"]
+    assert not list((out / "stages").glob("wm-*/done.json"))[1:]  # the 3-step WM never trained
+    budget = json.loads((out / "budget.json").read_text())
+    assert budget["label"] == "2:2:2" and budget["significant"] and budget["wm_steps"] == 2
+    assert "Not run: 2:3:2" in (out / "pilot.md").read_text()
+    # --no-stop-when-significant runs every budget
+    res = run_pilot(PilotConfig(out=str(out), **{**TINY, "stop_when_significant": False}))["results"]
+    assert [r["label"] for r in res["rows"]] == TINY["budgets"] and res["skipped"] == []
+
+
 def test_decisive_preset_needs_the_pilot_budget(tmp_path):
     with pytest.raises(ValueError, match="pilot_budget.py"):
         CompareConfig(suite=["spatial"], preset="decisive")
