@@ -12,12 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 
-from tclewm_rl import keys
 from tclewm_rl.analysis.report import analyze_checkpoints, load_encoder
 from tclewm_rl.collectors.evaluate import EvalConfig, evaluate
-from tclewm_rl.data import DemoDataset
 
 # The names trainers have always exported (re-exported from tclewm_rl.checkpoints), so that these
 # tests also run, and fail, on the code before the fix.
@@ -47,34 +44,12 @@ def write_crafted(path: Path, marker: Path, fmt: str) -> Path:
     return path
 
 
-def _episode(n: int, size: int, task: int, gen: torch.Generator) -> TensorDict:
-    px = torch.zeros(n, 3, size, size, dtype=torch.uint8)
-    pos = torch.randint(0, size - 8, (2,), generator=gen)
-    act = torch.rand(n, 7, generator=gen) * 2 - 1
-    for t in range(n):
-        pos = (pos + (act[t, :2] * 2).round().long()).clamp(0, size - 8)
-        px[t, :, pos[0] : pos[0] + 8, pos[1] : pos[1] + 8] = 255
-    return TensorDict(
-        {
-            keys.ACTION: act,
-            keys.TASK_ID: torch.full((n,), task, dtype=torch.long),
-            keys.PIXELS_AGENTVIEW: px,
-            keys.PIXELS_WRIST: px.flip(-1),
-            keys.EE_POS: torch.rand(n, 3, generator=gen),
-            (keys.NEXT, keys.DONE): torch.arange(n).eq(n - 1).unsqueeze(-1),
-        },
-        [n],
-    )
-
-
 @pytest.fixture(scope="module")
-def real(tmp_path_factory):
+def real(tmp_path_factory, make_square_dataset):
     """A tiny dataset and a real world-model checkpoint trained on it (2 steps)."""
     root = tmp_path_factory.mktemp("ckpt")
-    gen = torch.Generator().manual_seed(0)
     info = {"suite": "synthetic", "tasks": ["a", "b"], "env_config": {"image_size": 64}}
-    ds = DemoDataset.create(root / "data", capacity=6 * 30, info=info, val_fraction=0.2)
-    ds.append_episodes([_episode(25, 64, i % 2, gen) for i in range(6)])
+    make_square_dataset(root / "data", episodes=6, length=25, info=info)
     train_world_model(TrainWMConfig.from_preset(
         "cpu", data=str(root / "data"), out=str(root / "wm"), steps=2, batch_size=4, num_directions=16,
         progress=False, collect_if_missing=False, precision="fp32", val_every=0, logger="none",

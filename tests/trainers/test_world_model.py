@@ -1,7 +1,6 @@
 """World-model training end to end on a small synthetic dataset in the real on-disk format."""
 
 import json
-import math
 import socket
 import subprocess
 import sys
@@ -9,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from tclewm_rl import keys
 from tclewm_rl.data import DemoDataset
@@ -19,39 +17,9 @@ from tclewm_rl.trainers.world_model import TrainWMConfig, load_world_model, trai
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _episode(n: int, size: int, task: int, gen: torch.Generator, bad_action: bool = False) -> TensorDict:
-    # A moving bright square: frames change with the actions, like a real episode would.
-    px = torch.zeros(n, 3, size, size, dtype=torch.uint8)
-    pos = torch.randint(0, size - 8, (2,), generator=gen)
-    act = torch.rand(n, 7, generator=gen) * 2 - 1
-    for t in range(n):
-        pos = (pos + (act[t, :2] * 2).round().long()).clamp(0, size - 8)
-        px[t, :, pos[0] : pos[0] + 8, pos[1] : pos[1] + 8] = 255
-    if bad_action:
-        act[3, 0] = math.inf
-    return TensorDict(
-        {
-            keys.ACTION: act,
-            keys.TASK_ID: torch.full((n,), task, dtype=torch.long),
-            keys.PIXELS_AGENTVIEW: px,
-            keys.PIXELS_WRIST: px.flip(-1),
-            keys.EE_POS: torch.rand(n, 3, generator=gen),
-            (keys.NEXT, keys.DONE): torch.arange(n).eq(n - 1).unsqueeze(-1),
-        },
-        [n],
-    )
-
-
-def make_dataset(path: Path, *, size: int = 64, episodes: int = 10, bad: bool = False) -> Path:
-    gen = torch.Generator().manual_seed(0)
-    ds = DemoDataset.create(path, capacity=episodes * 40, info={"suite": "synthetic"}, val_fraction=0.2)
-    ds.append_episodes([_episode(40, size, i % 2, gen, bad_action=bad and i == 0) for i in range(episodes)])
-    return path
-
-
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return make_dataset(tmp_path_factory.mktemp("wm") / "data")
+def dataset(tmp_path_factory, make_square_dataset) -> Path:
+    return make_square_dataset(tmp_path_factory.mktemp("wm") / "data")
 
 
 def _cfg(data: Path, out: Path, **kw) -> TrainWMConfig:
@@ -101,16 +69,16 @@ def test_existing_run_needs_resume_or_overwrite(dataset, tmp_path):
         train_world_model(_cfg(dataset, tmp_path / "run", steps=2, lr=1e-2, resume=True))
 
 
-def test_bad_datasets_are_refused(tmp_path):
-    small = make_dataset(tmp_path / "small", size=32, episodes=4)
+def test_bad_datasets_are_refused(tmp_path, make_square_dataset):
+    small = make_square_dataset(tmp_path / "small", size=32, episodes=4)
     with pytest.raises(ValueError, match="--image-size 64"):
         train_world_model(_cfg(small, tmp_path / "r1"))
     with pytest.raises(FileNotFoundError, match="collect_demos.py"):
         train_world_model(_cfg(tmp_path / "nothing", tmp_path / "r2"))
 
 
-def test_non_finite_loss_stops_without_checkpoint(tmp_path):
-    bad = make_dataset(tmp_path / "bad", episodes=4, bad=True)
+def test_non_finite_loss_stops_without_checkpoint(tmp_path, make_square_dataset):
+    bad = make_square_dataset(tmp_path / "bad", episodes=4, bad=True)
     with pytest.raises(NonFiniteLossError, match="step 0"):
         train_world_model(_cfg(bad, tmp_path / "run"))
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
