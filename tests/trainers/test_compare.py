@@ -31,19 +31,6 @@ TINY = dict(
 )  # fmt: skip
 
 
-def _cli_args(cfg: dict, out: Path) -> list[str]:
-    args = ["--out", str(out)]
-    for k, v in cfg.items():
-        flag = "--" + k.replace("_", "-")
-        if isinstance(v, bool):
-            args.append(flag if v else "--no-" + k.replace("_", "-"))
-        elif isinstance(v, list):
-            args += [flag, *map(str, v)]
-        else:
-            args += [flag, str(v)]
-    return args
-
-
 def _markers(out: Path) -> dict[str, int]:
     return {p.parent.name: p.stat().st_mtime_ns for p in (out / "stages").glob(f"*/{DONE_NAME}")}
 
@@ -55,11 +42,11 @@ def _status(res: dict) -> dict[str, set[str]]:
     return by
 
 
-def test_compare_script_end_to_end_then_everything_is_cached(tmp_path):
+def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args):
     out = tmp_path / "cmp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "compare.py"), *_cli_args(TINY, out)],
+        [sys.executable, str(ROOT / "examples" / "compare.py"), *cli_args(TINY, out)],
         capture_output=True, text=True, timeout=300, cwd=ROOT, env=env,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]

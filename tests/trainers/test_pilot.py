@@ -19,23 +19,10 @@ TINY = dict(
 )  # fmt: skip
 
 
-def _args(cfg: dict, out: Path) -> list[str]:
-    args = ["--out", str(out)]
-    for k, v in cfg.items():
-        flag = "--" + k.replace("_", "-")
-        if isinstance(v, bool):
-            args.append(flag if v else "--no-" + k.replace("_", "-"))
-        elif isinstance(v, list):
-            args += [flag, *map(str, v)]
-        else:
-            args += [flag, str(v)]
-    return args
-
-
-def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_budget(tmp_path):
+def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_budget(tmp_path, cli_args):
     out = tmp_path / "pilot"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "pilot_budget.py"), *_args(TINY, out)],
+        [sys.executable, str(ROOT / "examples" / "pilot_budget.py"), *cli_args(TINY, out)],
         capture_output=True, text=True, timeout=400, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
