@@ -200,26 +200,46 @@ def encode_features(
     views: Sequence[str],
     *,
     grid: int = 4,
+    tokens: bool = True,
     batch_size: int = 256,
     device="cpu",
+    progress: bool = False,
 ) -> dict[str, dict[str, np.ndarray]]:
     """Per encoder, ``{"z": [N, D], "tokens": [N, V·(1 + grid²)·C]}`` of the frames ``rows``.
 
     ``tokens`` are the BC head's visual tokens (:func:`~tclewm_rl.modules.dit_policy.visual_tokens`,
-    float32, as evaluation feeds them), flattened.
+    float32, as evaluation feeds them), flattened; with ``tokens=False`` only ``"z"`` is returned and
+    the encoders skip their token outputs. Each batch of pixels is read once from the memory map and
+    passed through all encoders (set to eval mode).
+
+    Args:
+        encoders: label -> :class:`~tclewm_rl.modules.encoder.MultiViewEncoder`.
+        data: the dataset's rows (``DemoDataset.data``), holding ``("pixels", view)`` uint8 [3, H, W].
+        rows: [N] row indices.
+        views: camera names in the encoders' order.
     """
+    from tqdm.auto import tqdm
+
     from tclewm_rl.modules.dit_policy import visual_tokens
 
     rows = torch.as_tensor(np.asarray(rows), dtype=torch.long)
     pix = [data.get((keys.PIXELS, v)) for v in views]
-    out: dict[str, dict[str, list]] = {k: {"z": [], "tokens": []} for k in encoders}
-    for s in range(0, rows.numel(), batch_size):
+    fields = ("z", "tokens") if tokens else ("z",)
+    out: dict[str, dict[str, list]] = {k: {f: [] for f in fields} for k in encoders}
+    for m in encoders.values():
+        m.eval()
+    starts = range(0, rows.numel(), batch_size)
+    for s in tqdm(starts, desc="encode", disable=not progress, unit="batch"):
         idx = rows[s : s + batch_size]
-        batch = [p[idx].to(device) for p in pix]  # V x [b, 3, H, W] uint8
+        batch = [p[idx].to(device, non_blocking=True) for p in pix]  # V x [b, 3, H, W] uint8
         for label, enc in encoders.items():
-            z, cls, patch = enc.eval()(*batch)  # [b, D], [b, V, C], [b, V, P, C]
+            if tokens:
+                z, cls, patch = enc(*batch)  # [b, D], [b, V, C], [b, V, P, C]
+                tok = visual_tokens(patch, cls, grid=grid).flatten(1)  # [b, V·(1 + grid²)·C]
+                out[label]["tokens"].append(tok.float().cpu().numpy())
+            else:
+                z = enc(*batch, return_tokens=False)  # [b, D]
             out[label]["z"].append(z.float().cpu().numpy())
-            out[label]["tokens"].append(visual_tokens(patch, cls, grid=grid).flatten(1).float().cpu().numpy())
     return {k: {f: np.concatenate(v) for f, v in d.items()} for k, d in out.items()}
 
 

@@ -103,6 +103,7 @@ from tclewm_rl.analysis.anova import FACTORS, content_attribution
 from tclewm_rl.analysis.attention import attention_rollout
 from tclewm_rl.analysis.decodability import ORDERS, linear_decodability
 from tclewm_rl.analysis.latent_stats import latent_ep, latent_norms
+from tclewm_rl.analysis.object_poses import encode_features
 from tclewm_rl.analysis.plots import plot_attention_overlay, plot_norm_histograms, plot_task_pca
 from tclewm_rl.analysis.variance import variance_allocation
 from tclewm_rl.config import config_field as _f
@@ -388,21 +389,10 @@ def encode_frames(
         rows: [N] row indices.
         views: camera names in the encoders' order.
     """
-    from tqdm.auto import tqdm
-
-    rows = torch.as_tensor(np.asarray(rows), dtype=torch.long)
-    pix = [data.get((keys.PIXELS, v)) for v in views]
-    out: dict[str, list[np.ndarray]] = {k: [] for k in encoders}
-    for m in encoders.values():
-        m.eval()
-    starts = range(0, rows.numel(), batch_size)
-    for s in tqdm(starts, desc="encode", disable=not progress, unit="batch"):
-        idx = rows[s : s + batch_size]
-        batch = [p[idx].to(device, non_blocking=True) for p in pix]  # V x [b, 3, H, W] uint8
-        for label, enc in encoders.items():
-            z = enc(*batch, return_tokens=False)  # [b, D]
-            out[label].append(z.float().cpu().numpy())
-    return {k: np.concatenate(v) for k, v in out.items()}
+    feats = encode_features(
+        encoders, data, rows, views, tokens=False, batch_size=batch_size, device=device, progress=progress
+    )
+    return {k: d["z"] for k, d in feats.items()}
 
 
 def attention_frames(ds, episodes: Sequence[int], n: int) -> list[dict]:
@@ -874,7 +864,6 @@ def object_pose_section(ds, ckpts: Sequence[EncoderCheckpoint], eps, cfg: Report
     """Object-pose decodability (:mod:`tclewm_rl.analysis.object_poses`) of every checkpoint, and of
     an untrained twin when ``cfg.random_encoder_seed`` is set, on a task-balanced episode subset."""
     from tclewm_rl.analysis.object_poses import (
-        encode_features,
         object_pose_decodability,
         object_pose_targets,
         random_encoder,
