@@ -10,13 +10,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import platform
 import typing
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["config_field", "config_parser", "config_from_args", "resolve_device"]
+__all__ = [
+    "config_field",
+    "config_parser",
+    "config_from_args",
+    "resolve_device",
+    "cpu_supports_bf16",
+    "machine_info",
+    "describe_machine",
+]
 
 
 def config_field(default, help_: str, **kw):
@@ -111,3 +121,53 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"{device=} asked for CUDA but torch.cuda.is_available() is False; use 'cpu'")
     return dev
+
+
+def _cpuinfo() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def cpu_supports_bf16() -> bool:
+    """Whether this CPU has native bf16 matrix units (AMX-BF16 or AVX512-BF16).
+
+    Without them, bf16 autocast on CPU is emulated and far slower than fp32 (a cpu-preset encoder
+    step: 9 s against 0.7 s on a 2-core AVX2 AMD EPYC), so ``precision="auto"`` only picks bf16
+    where these flags are present.
+    """
+    flags = _cpuinfo()
+    return any(f in flags for f in (" amx_bf16", " avx512_bf16"))
+
+
+def machine_info(device: str | torch.device = "cpu") -> dict[str, Any]:
+    """What a timing or a precision choice depends on: CPU model, vector ISA, bf16 matrix units,
+    cores, torch version and, for a CUDA ``device``, the GPU. Stored with every stage of the
+    comparison and the pilot, so wall times from different machines are never mixed unlabelled.
+
+    Examples:
+        >>> sorted(machine_info())
+        ['bf16_matmul', 'cores', 'cpu', 'gpu', 'isa', 'torch']
+    """
+    model = next(
+        (line.split(":", 1)[1].strip() for line in _cpuinfo().splitlines() if line.startswith("model name")),
+        platform.processor() or platform.machine(),
+    )
+    dev = resolve_device(device)
+    return {
+        "cpu": model,
+        "isa": torch.backends.cpu.get_cpu_capability(),
+        "bf16_matmul": cpu_supports_bf16(),
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "torch": torch.__version__,
+        "gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else None,
+    }
+
+
+def describe_machine(info: dict[str, Any]) -> str:
+    """One line for a report: ``"AMD EPYC, 2 cores, AVX2, no bf16 matrix units, torch 2.13.0+cpu"``."""
+    bf16 = "bf16 matrix units" if info.get("bf16_matmul") else "no bf16 matrix units"
+    gpu = f", GPU {info['gpu']}" if info.get("gpu") else ""
+    cpu, cores, isa, torch_v = (info.get(k) for k in ("cpu", "cores", "isa", "torch"))
+    return f"{cpu}, {cores} cores, {isa}, {bf16}{gpu}, torch {torch_v}"

@@ -25,7 +25,13 @@ import torch
 # Moved below trainers (evaluation and analysis use them too); re-exported here for old imports.
 from tclewm_rl.checkpoints import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tclewm_rl.cli import setup_logging
-from tclewm_rl.config import config_field, config_from_args, config_parser, resolve_device
+from tclewm_rl.config import (
+    config_field,
+    config_from_args,
+    config_parser,
+    cpu_supports_bf16,  # noqa: F401  (re-exported)
+    resolve_device,
+)
 from tclewm_rl.errors import TclewmError
 
 log = logging.getLogger(__name__)
@@ -61,19 +67,6 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # Devices and precision
 # ----------------------------------------------------------------------------------------------
-def cpu_supports_bf16() -> bool:
-    """Whether this CPU has native bf16 matrix units (AMX-BF16 or AVX512-BF16).
-
-    Without them, bf16 autocast on CPU is emulated and slower than fp32, so ``precision="auto"``
-    only picks bf16 where these flags are present.
-    """
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return any(f in flags for f in (" amx_bf16", " avx512_bf16"))
-
-
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``"auto"`` → ``"bf16"`` on CUDA with bf16 support or on a CPU with AMX/AVX512-BF16, else
     ``"fp32"``. Explicit ``"fp32"``/``"bf16"`` are returned as given (bf16 on an unsupported CUDA

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from tclewm_rl.config import machine_info
 from tclewm_rl.trainers.common import config_field as _f
 
 log = logging.getLogger(__name__)
@@ -87,9 +88,11 @@ BASELINES: tuple[str, ...] = ("random", "oracle")
 # budget at which a trained encoder beats a random one (see README). 20 init states per task give
 # 200 rollouts per policy per 10-task suite, 600 per method per suite over 3 seeds.
 COMPARE_PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1, bc_steps=3000),
-    "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3, bc_steps=None),
-    "decisive": dict(rollouts_per_task=20, eval_seeds=1),
+    "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1, bc_steps=3000, precision="auto"),
+    "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3, bc_steps=None, precision="auto"),
+    # fp32: the decisive comparison spans sittings on machines that differ (AMX Xeons train in bf16
+    # under "auto", AVX2 EPYCs in fp32), and its arms must not differ in precision.
+    "decisive": dict(rollouts_per_task=20, eval_seeds=1, precision="fp32"),
 }
 MODEL_PRESETS = {"cpu": "cpu", "paper": "paper", "decisive": "cpu"}  # model sizes per compare preset
 BUDGET_KEYS: tuple[str, ...] = ("demos_per_task", "wm_steps", "bc_steps")  # what the pilot chooses
@@ -174,6 +177,11 @@ class CompareConfig:
     attention_episodes: int = _f(3, "episodes shown in the attention-rollout figures")
     stage: Literal["collect", "wm", "bc", "eval", "analyze", "report", "all"] = _f(
         "all", "run the stages up to and including this one"
+    )
+    precision: Literal["auto", "fp32", "bf16"] | None = _f(
+        None,
+        "training precision of the WM and BC stages (cpu/paper: auto = bf16 where this machine does it "
+        "natively; decisive: fp32). The concrete precision is part of each stage's key",
     )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
@@ -412,8 +420,9 @@ class StageCache:
         'cached'
     """
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, *, device: str = "cpu"):
         self.root = Path(root)
+        self.device = device
         self.stages = self.root / "stages"
         self.events: list[dict] = []
 
@@ -461,6 +470,7 @@ class StageCache:
             "outputs": outputs,
             "seconds": round(time.perf_counter() - t0, 2),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "machine": machine_info(self.device),  # what "seconds" was measured on
         }
         _write_json_atomic(done, rec)  # last act of the stage: its presence means "finished"
         return self._event({**rec, "dir": str(d), "status": "resumed" if resumed else "ran"}, label)
@@ -555,8 +565,24 @@ def _wm_config(cfg: CompareConfig, v: Variant, seed: int):
         # W alone; the predictor's context stays the preset's h = 3 (the trainer slides it).
         num_frames=cfg.clip_frames,
         collect_if_missing=False,
+        precision=_stage_precision(cfg, "wm"),
         **over,
     )
+
+
+def _stage_precision(cfg: CompareConfig, kind: Literal["wm", "bc"]) -> str:
+    """The concrete precision of a WM or BC stage on this machine: ``"auto"`` resolved as the
+    trainer would. It is part of the stage's key, so a stage trained in bf16 (an AMX CPU) is never
+    reused for, resumed as, or mixed with an fp32 one."""
+    from tclewm_rl.trainers.common import cpu_supports_bf16, resolve_device, resolve_precision
+
+    p = cfg.resolved("precision") or "auto"
+    if p != "auto":
+        return p
+    device = resolve_device(cfg.device)
+    if kind == "bc" and device.type == "cpu":
+        return "bf16" if cpu_supports_bf16() else "fp32"  # the BC trainer's "auto" with its fast step
+    return resolve_precision("auto", device)
 
 
 # Fields of the trainers' configs that never change a result (paths, I/O, resume mechanics).
@@ -665,7 +691,8 @@ def _bc_stage(
     wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute()) if wm else ""
     base = TrainBCConfig.from_preset(
         cfg.model_preset, wm_checkpoint=wm_ckpt if encoder != "oracle" else "", encoder=encoder,
-        data=_data_dir(cache, data), seed=seed, eval_rollouts=0, **over,
+        data=_data_dir(cache, data), seed=seed, eval_rollouts=0, precision=_stage_precision(cfg, "bc"),
+        **over,
     )  # fmt: skip
     conf = {k: val for k, val in base.to_dict().items() if k not in _BC_NON_KEY}
     inputs = {"data": data, "wm": wm} if encoder == "wm" else {"data": data}
@@ -1068,6 +1095,27 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
     return "\n".join(lines) + "\n"
 
 
+def stage_machines(records) -> dict[str, int]:
+    """How many of the stage ``records`` ran on each machine (``describe_machine`` lines; stages
+    recorded before machines were stored count as ``"unrecorded"``)."""
+    from tclewm_rl.config import describe_machine
+
+    out: dict[str, int] = {}
+    for r in records:
+        m = r.get("machine")
+        name = describe_machine(m) if m else "unrecorded"
+        out[name] = out.get(name, 0) + 1
+    return out
+
+
+def _machines_md(machines: dict[str, int]) -> str:
+    lines = ["", "Machines the stages ran on (stage count): "]
+    lines += [f"- {name}: {n}" for name, n in machines.items()]
+    if len(machines) > 1:
+        lines.append("- the seconds above add up stages from different machines; compare them per machine")
+    return "\n".join(lines) + "\n"
+
+
 def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dict) -> dict:
     upstream = {}
     for suite, s in per_suite.items():
@@ -1092,6 +1140,7 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
             t = timings.setdefault(r["stage"], {"runs": 0, "seconds": 0.0})
             t["runs"] += 1
             t["seconds"] += float(r.get("seconds") or 0.0)
+        machines = stage_machines(upstream.values())
         results = {
             "format": RESULTS_FORMAT,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -1121,9 +1170,10 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
                 for suite, s in per_suite.items()
             },
             "compute_seconds": timings,
+            "machines": machines,
         }
         _write_json_atomic(root / "results.json", results)
-        md = _markdown(cfg, variants, agg, per_suite, timings)
+        md = _markdown(cfg, variants, agg, per_suite, timings) + _machines_md(machines)
         tmp = root / "results.md.tmp"
         tmp.write_text(md)
         os.replace(tmp, root / "results.md")
@@ -1150,7 +1200,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cache = StageCache(cfg.out)
+    cache = StageCache(cfg.out, device=cfg.device)
     variants = make_variants(cfg)
     baselines = make_baselines(cfg)
     if cfg.budget and not json.loads(Path(cfg.budget).read_text()).get("significant"):

@@ -48,6 +48,7 @@ from tclewm_rl.trainers.compare import (
     _eval_stage,
     _wm_stage,
     _write_json_atomic,
+    stage_machines,
 )
 
 log = logging.getLogger(__name__)
@@ -103,8 +104,9 @@ class PilotConfig:
     min_rollouts: int = _f(200, "refuse a protocol with fewer closed-loop rollouts per encoder")
     alpha: float = _f(0.05, "significance level of the trained-vs-random test")
     stop_when_significant: bool = _f(
-        True, "stop at the first significant budget (the costlier ones cannot be chosen); "
-        "--no-stop-when-significant runs every budget"
+        True,
+        "stop at the first significant budget (the costlier ones cannot be chosen); "
+        "--no-stop-when-significant runs every budget",
     )
     wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
     num_directions: int | None = _f(None, "SIGReg random directions J (default: the WM preset's)")
@@ -113,6 +115,9 @@ class PilotConfig:
     eval_workers: int = _f(1, "env workers per task of the evaluation")
     object_pose_max_frames: int = _f(4000, "frames of the object-pose probe")
     n_boot: int = _f(10_000, "bootstrap resamples of the confidence intervals")
+    precision: Literal["auto", "fp32", "bf16"] = _f(
+        "fp32", "training precision of WM and BC; fp32 (default), like the decisive preset, on every machine"
+    )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     progress: bool = _f(True, "show progress bars")
@@ -141,7 +146,8 @@ class PilotConfig:
             wm_batch_size=self.wm_batch_size, num_directions=self.num_directions,
             bc_batch_size=self.bc_batch_size, eval_max_steps=self.eval_max_steps,
             eval_workers=self.eval_workers,
-            videos=0, n_boot=self.n_boot, device=self.device, threads=self.threads, progress=self.progress,
+            videos=0, n_boot=self.n_boot, precision=self.precision, device=self.device, threads=self.threads,
+            progress=self.progress,
             **budget,
         )  # fmt: skip
 
@@ -181,7 +187,7 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cache = StageCache(cfg.out)
+    cache = StageCache(cfg.out, device=cfg.device)
     t0 = time.perf_counter()
     variant = Variant(cfg.method, cfg.method, 4, 0.09)
     rows = []
@@ -238,12 +244,14 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
                 "seconds": round(sum(float(r.get("seconds") or 0.0) for r in stages.values()), 1),
                 "stage_seconds": {k: r.get("seconds") for k, r in stages.items()},
                 "stages": {k: r["key"] for k, r in stages.items()},
+                "machines": stage_machines(stages.values()),
+                "precision": {"wm": wm["config"]["precision"], "bc": bcs["trained"]["config"]["precision"]},
             }
         )
         _write_results(cfg, rows, [], done=False)
         if cfg.stop_when_significant and rows[-1]["significant"]:
             break
-    skipped = list(cfg.budgets[len(rows):])
+    skipped = list(cfg.budgets[len(rows) :])
     if skipped:
         log.info("budget %s is significant; not running the costlier %s", rows[-1]["label"], skipped)
     result = _write_results(cfg, rows, skipped, done=True)
@@ -330,8 +338,15 @@ def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict, skipped: list[st
             f"{_f3(op['z'].get('random'))} | "
             f"{_f3(op['tokens'].get('trained'))} / {_f3(op['tokens'].get('random'))} | {r['seconds']:.0f} |"
         )
+    machines: dict[str, int] = {}
+    for r in rows:
+        for name, n in r.get("machines", {}).items():
+            machines[name] = machines.get(name, 0) + n
+    lines += ["", f"Training precision: {cfg.precision}. Machines the stages ran on (stage count): "
+              + "; ".join(f"{k}: {v}" for k, v in machines.items()) + "."]  # fmt: skip
     if not done:
-        return "\n".join([*lines, "", f"Incomplete: {len(rows)} of {len(cfg.budgets)} budgets so far."]) + "\n"
+        lines += ["", f"Incomplete: {len(rows)} of {len(cfg.budgets)} budgets so far."]
+        return "\n".join(lines) + "\n"
     if skipped:
         lines += ["", f"Not run: {', '.join(skipped)} (a cheaper budget was already significant)."]
     lines += [

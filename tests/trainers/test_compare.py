@@ -8,12 +8,15 @@ from pathlib import Path
 
 import pytest
 
+from tclewm_rl.config import machine_info
 from tclewm_rl.trainers.compare import (
+    COMPARE_PRESETS,
     DONE_NAME,
     EVENTS_NAME,
     STAGES,
     CompareConfig,
     StageCache,
+    _stage_precision,
     _wm_config,
     make_variants,
     run_comparison,
@@ -171,12 +174,35 @@ def test_stage_cache_marks_done_last_and_resumes_unfinished(tmp_path):
     assert rec["status"] == "resumed" and calls == [False, True]
     done = json.loads((cache.path("s", key) / DONE_NAME).read_text())
     assert done["outputs"] == {"ok": True} and done["key"] == key
+    # the record says which machine its seconds were measured on
+    assert done["machine"] == machine_info() and done["machine"]["cpu"] and done["machine"]["isa"]
     # downstream keys follow upstream keys: a changed input changes the stage's key
     up1 = cache.run("u", {"n": 1}, {}, lambda d, r: {})
     up2 = cache.run("u", {"n": 2}, {}, lambda d, r: {})
     k1 = cache.run("v", {}, {"u": up1}, lambda d, r: {})["key"]
     k2 = cache.run("v", {}, {"u": up2}, lambda d, r: {})["key"]
     assert k1 != k2
+
+
+@pytest.mark.parametrize("bf16_cpu", [False, True])
+def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
+    """ "auto" is resolved as the trainers resolve it, so a bf16 (AMX) stage and an fp32 one never
+    share a key; the decisive preset trains in fp32 on every machine."""
+    import tclewm_rl.config as config
+    from tclewm_rl.trainers.bc import BCTrainer  # noqa: F401  (the trainers read the same flags)
+
+    monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
+    auto = CompareConfig(suite=["spatial"], device="cpu")
+    want = "bf16" if bf16_cpu else "fp32"
+    assert _stage_precision(auto, "wm") == _stage_precision(auto, "bc") == want
+    assert _wm_config(auto, make_variants(auto)[1], seed=0).precision == want
+    fixed = CompareConfig(suite=["spatial"], device="cpu", precision="fp32")
+    assert _stage_precision(fixed, "wm") == _stage_precision(fixed, "bc") == "fp32"
+    k_auto, k_fp32 = (
+        stage_key("wm", _wm_config(c, make_variants(c)[1], 0).to_dict(), {}) for c in (auto, fixed)
+    )
+    assert (k_auto != k_fp32) if bf16_cpu else (k_auto == k_fp32)
+    assert COMPARE_PRESETS["decisive"]["precision"] == "fp32"
 
 
 def test_config_validation_and_variants():
