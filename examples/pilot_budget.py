@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> dict:
     setup_logging()
     # Run every budget (cached stages are skipped), then print the table.
     out = run_pilot(cfg)
-    sys.stdout.write(open(os.path.join(cfg.out, "pilot.md")).read())
+    if out["results"] is None:  # one arm only: nothing to compare yet
+        print(f"the {cfg.arms[0]} arm's stages are in {cfg.out}/stages; run without --arms to compare")
+    else:
+        sys.stdout.write(open(os.path.join(cfg.out, "pilot.md")).read())
     return out
 
 

@@ -117,6 +117,11 @@ class TrainBCConfig(TrainConfig):
 
     preset: Literal["cpu", "paper"] = _f("cpu", "head size and training defaults: cpu or paper")
     wm_checkpoint: str = _f("", "world-model checkpoint (file or run dir); its encoder is frozen")
+    random_architecture: str = _f(
+        "",
+        "--encoder random without --wm-checkpoint: the world-model preset (cpu or paper) whose encoder "
+        "architecture is initialised at random",
+    )
     encoder: Literal["wm", "random", "oracle"] = _f(
         "wm", "wm (trained encoder), random (lower bound) or oracle (proprio + privileged state)"
     )
@@ -173,7 +178,18 @@ class TrainBCConfig(TrainConfig):
         )  # fmt: skip
         if self.encoder not in ("wm", "random", "oracle"):
             raise ValueError(f"encoder={self.encoder!r} must be 'wm', 'random' or 'oracle'")
-        if self.encoder in ("wm", "random") and not self.wm_checkpoint:
+        if self.random_architecture:
+            if self.encoder != "random" or self.wm_checkpoint:
+                raise ValueError(
+                    f"random_architecture={self.random_architecture!r} is for --encoder random without "
+                    "--wm-checkpoint; drop one of them"
+                )
+            from tclewm_rl.modules.presets import get_preset
+
+            get_preset(self.random_architecture)  # a clear error for an unknown preset
+            if not self.data:
+                raise ValueError("random_architecture needs --data (there is no world model to take it from)")
+        elif self.encoder in ("wm", "random") and not self.wm_checkpoint:
             raise ValueError(
                 f"encoder={self.encoder!r} needs --wm-checkpoint (the world model whose encoder, or whose "
                 "encoder architecture for 'random', the policy reads); train one with examples/train_wm.py"
@@ -394,8 +410,13 @@ class BCTrainer:
     # -- inputs --------------------------------------------------------------------------------
     def _token_inputs(self, cache: TokenCache | None) -> torch.Tensor:
         cfg, ds = self.cfg, self.dataset
+        arch = None
+        if cfg.random_architecture:
+            from tclewm_rl.modules.presets import get_preset
+
+            arch = dataclasses.asdict(get_preset(cfg.random_architecture).encoder)
         encoder, info = build_frozen_encoder(
-            cfg.encoder, cfg.wm_checkpoint, seed=cfg.seed, device=self.device
+            cfg.encoder, cfg.wm_checkpoint or None, encoder_config=arch, seed=cfg.seed, device=self.device
         )
         _check_pixels_fit(ds, info["encoder_config"])
         self.encoder_info = info

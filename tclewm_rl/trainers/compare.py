@@ -605,6 +605,9 @@ _WM_NON_KEY = {
 }
 _BC_NON_KEY = {
     "wm_checkpoint",
+    # where the random encoder's architecture comes from (a WM checkpoint of the preset, or the
+    # preset itself); the stage's "preset" key field already fixes the architecture
+    "random_architecture",
     "data",
     "out",
     "cache_dir",
@@ -688,9 +691,15 @@ def _bc_stage(
     from tclewm_rl.trainers.bc import CHECKPOINT_NAME, TrainBCConfig, train_bc
 
     over = {k: v for k, v in (("steps", cfg.resolved("bc_steps")), ("batch_size", cfg.bc_batch_size)) if v}
+    if encoder == "wm" and not wm:
+        raise ValueError("a BC stage on a trained encoder needs its world-model stage")
     wm_ckpt = str((cache.path("wm", wm["key"]) / wm["outputs"]["checkpoint"]).absolute()) if wm else ""
+    # a random encoder without a WM stage takes the preset's architecture (the same weights: the
+    # architecture and the seed fix them)
+    arch = cfg.model_preset if encoder == "random" and not wm else ""
     base = TrainBCConfig.from_preset(
         cfg.model_preset, wm_checkpoint=wm_ckpt if encoder != "oracle" else "", encoder=encoder,
+        random_architecture=arch,
         data=_data_dir(cache, data), seed=seed, eval_rollouts=0, precision=_stage_precision(cfg, "bc"),
         **over,
     )  # fmt: skip

@@ -103,6 +103,12 @@ class PilotConfig:
     eval_seeds: int = _f(1, "evaluation repetitions with fresh policy noise")
     min_rollouts: int = _f(200, "refuse a protocol with fewer closed-loop rollouts per encoder")
     alpha: float = _f(0.05, "significance level of the trained-vs-random test")
+    arms: tuple[str, ...] = _f(
+        ("trained", "random"),
+        "which arms to run: both (default) compare them; 'random' alone (or 'trained' alone) runs only that "
+        "arm's stages, e.g. in a second process beside the first (`--threads 1` in each); a later run with "
+        "both finds them cached",
+    )
     stop_when_significant: bool = _f(
         True,
         "stop at the first significant budget (the costlier ones cannot be chosen); "
@@ -124,6 +130,9 @@ class PilotConfig:
 
     def __post_init__(self):
         self.budgets = tuple(self.budgets)
+        self.arms = tuple(self.arms)
+        if not self.arms or set(self.arms) - {"trained", "random"} or len(set(self.arms)) != len(self.arms):
+            raise ValueError(f"arms={self.arms} must be 'trained', 'random' or both, each once")
         if not self.budgets:
             raise ValueError("budgets=[] gives the pilot nothing to try; pass --budgets D:W:B ...")
         parsed = [parse_budget(b) for b in self.budgets]
@@ -203,13 +212,19 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
                 f"{n} rollouts per encoder < min_rollouts={cfg.min_rollouts}; raise --rollouts-per-task"
             )
         tag = f"{cfg.suite}/{text}"
+        if cfg.arms == ("random",):  # only the random arm: it needs no world model
+            bc = _bc_stage(cache, ccfg, data, None, cfg.seed, f"{tag}/random", encoder="random")
+            _eval_stage(cache, ccfg, cfg.suite, tasks, bc, f"{tag}/random")
+            continue
         wm = _wm_stage(cache, ccfg, data, variant, cfg.seed)
-        bcs = {
-            "trained": _bc_stage(cache, ccfg, data, wm, cfg.seed, f"{tag}/{cfg.method}"),
-            "random": _bc_stage(cache, ccfg, data, wm, cfg.seed, f"{tag}/random", encoder="random"),
-        }
-        evs = {k: _eval_stage(cache, ccfg, cfg.suite, tasks, bc, f"{tag}/{k}") for k, bc in bcs.items()}
+        bcs = {"trained": _bc_stage(cache, ccfg, data, wm, cfg.seed, f"{tag}/{cfg.method}")}
+        evs = {"trained": _eval_stage(cache, ccfg, cfg.suite, tasks, bcs["trained"], f"{tag}/trained")}
         op = _objpose_stage(cache, cfg, data, wm, cfg.seed, tag)
+        if cfg.arms == ("trained",):
+            continue
+        # the random arm's stage does not depend on the world model (its key has no WM input)
+        bcs["random"] = _bc_stage(cache, ccfg, data, None, cfg.seed, f"{tag}/random", encoder="random")
+        evs["random"] = _eval_stage(cache, ccfg, cfg.suite, tasks, bcs["random"], f"{tag}/random")
         arms = {}
         for k, ev in evs.items():
             s, r = _eval_counts(ev, tasks)
@@ -251,6 +266,11 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
         _write_results(cfg, rows, [], done=False)
         if cfg.stop_when_significant and rows[-1]["significant"]:
             break
+    if len(cfg.arms) == 1:
+        log.info(
+            "the %s arm of every budget is done; run the pilot with both arms to compare them", cfg.arms[0]
+        )
+        return {"stages": cache.events, "results": None, "wall_s": round(time.perf_counter() - t0, 2)}
     skipped = list(cfg.budgets[len(rows) :])
     if skipped:
         log.info("budget %s is significant; not running the costlier %s", rows[-1]["label"], skipped)

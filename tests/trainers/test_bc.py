@@ -320,6 +320,12 @@ def test_pixel_policies_never_read_privileged_state(setup, tmp_path):
 def test_bad_inputs(setup, tmp_path):
     with pytest.raises(ValueError, match="--wm-checkpoint"):
         TrainBCConfig(encoder="wm")
+    with pytest.raises(ValueError, match="needs --data"):
+        TrainBCConfig(encoder="random", random_architecture="cpu")
+    with pytest.raises(ValueError, match="drop one of them"):
+        TrainBCConfig(encoder="random", random_architecture="cpu", wm_checkpoint="runs/wm", data="d")
+    with pytest.raises(ValueError, match="unknown world-model preset"):
+        TrainBCConfig(encoder="random", random_architecture="huge", data="d")
     with pytest.raises(FileNotFoundError, match="train_wm.py"):
         train_bc(_cfg(setup, tmp_path / "r0", wm_checkpoint=str(tmp_path / "nothing")))
     small = make_dataset(tmp_path / "small", size=32, episodes=3)

@@ -1,5 +1,6 @@
 """The budget pilot end to end on the real smoke env (tiny budgets), and the decisive preset it feeds."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -92,6 +93,35 @@ def test_pilot_stops_at_the_first_significant_budget(tmp_path, monkeypatch):
     # --no-stop-when-significant runs every budget
     res = run_pilot(PilotConfig(out=str(out), **{**TINY, "stop_when_significant": False}))["results"]
     assert [r["label"] for r in res["rows"]] == TINY["budgets"] and res["skipped"] == []
+
+
+def test_random_arm_alone_then_both_arms_reuse_it(tmp_path):
+    """`--arms random` (a second process beside the first) trains no world model; the full pilot
+    then finds that arm cached. Its encoder, built from the preset, is the one a WM checkpoint of
+    that preset gives."""
+    import torch
+
+    from tclewm_rl.checkpoints import build_frozen_encoder
+    from tclewm_rl.modules.presets import get_preset
+
+    out = tmp_path / "pilot"
+    one = {**TINY, "budgets": ["2:2:2"]}
+    alone = run_pilot(PilotConfig(out=str(out), arms=["random"], **one))
+    assert alone["results"] is None and not (out / "pilot.json").exists()
+    assert {e["stage"] for e in alone["stages"]} == {"collect", "bc", "eval"}
+    both = run_pilot(PilotConfig(out=str(out), **one))
+    st = {(e["stage"], e["label"].rsplit("/", 1)[-1]): e["status"] for e in both["stages"]}
+    assert st[("bc", "random")] == st[("eval", "random")] == "cached"
+    assert st[("wm", "seed1000")] == st[("bc", "tc")] == "ran"
+    wm = next((out / "stages").glob("wm-*"))
+    from_ckpt, info_ckpt = build_frozen_encoder("random", wm / "checkpoint.pt", seed=1000)
+    arch = dataclasses.asdict(get_preset("cpu").encoder)
+    from_preset, info_preset = build_frozen_encoder("random", encoder_config=arch, seed=1000)
+    assert info_ckpt["digest"] == info_preset["digest"]
+    x = {v: torch.randint(0, 255, (2, 3, 64, 64), dtype=torch.uint8) for v in arch["views"]}
+    assert all(torch.equal(a, b) for a, b in zip(from_ckpt.encode_tokens(x), from_preset.encode_tokens(x)))
+    with pytest.raises(ValueError, match="'trained', 'random' or both"):
+        PilotConfig(arms=["oracle"])
 
 
 def test_decisive_preset_needs_the_pilot_budget(tmp_path):
