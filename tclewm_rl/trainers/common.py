@@ -49,6 +49,7 @@ __all__ = [
     "set_rng_state",
     "seed_everything",
     "DistInfo",
+    "finite_on_all_ranks",
     "init_distributed",
     "shutdown_distributed",
     "wrap_data_parallel",
@@ -208,6 +209,22 @@ def init_distributed(device: torch.device) -> DistInfo:
     info = DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
     log.info("distributed: rank %d/%d (local %d)", info.rank, info.world_size, info.local_rank)
     return info
+
+
+def finite_on_all_ranks(x: torch.Tensor, dist_info: DistInfo) -> bool:
+    """Whether ``x`` is finite on every rank (one all-reduce under torchrun; local otherwise).
+
+    A rank that stops alone on a non-finite loss would leave the others waiting forever in the
+    backward's gradient all-reduce; deciding together makes every rank raise at the same step.
+    """
+    finite = bool(torch.isfinite(x).all())
+    if not dist_info.enabled:
+        return finite
+    import torch.distributed as dist
+
+    flag = torch.tensor([1.0 if finite else 0.0], device=x.device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item() > 0)
 
 
 def wrap_data_parallel(model: torch.nn.Module, device: torch.device):

@@ -48,6 +48,7 @@ from tclewm_rl.trainers.common import (
     NonFiniteLossError,
     TrainConfig,
     autocast,
+    finite_on_all_ranks,
     init_distributed,
     load_checkpoint,
     make_logger,
@@ -351,9 +352,11 @@ class WorldModelTrainer:
         ):
             out = self.loss(batch)
         total = out["loss_pred"] + out["loss_sigreg"]
-        if not torch.isfinite(total):
+        if not finite_on_all_ranks(total.detach(), self.dist):  # every rank stops, none waits
+            where = f" on rank {self.dist.rank}" if not torch.isfinite(total) else " on another rank"
             raise NonFiniteLossError(
-                f"non-finite loss at step {self.step}: loss_pred={float(out['loss_pred'].detach())}, "
+                f"non-finite loss{where if self.dist.enabled else ''} at step {self.step}: "
+                f"loss_pred={float(out['loss_pred'].detach())}, "
                 f"loss_sigreg={float(out['loss_sigreg'].detach())}; "
                 f"last finite values: {self.last_finite or 'none'}. "
                 "No checkpoint was written for this step; lower --lr, use --precision fp32, or check the "

@@ -160,3 +160,54 @@ def test_two_rank_ddp_step_of_the_real_world_model_equals_the_concatenated_batch
     # A worker's assertion is re-raised here (ProcessRaisedException). "fork" spares each worker
     # the re-import of torch + torchrl (see tests/losses/test_sigreg_distributed.py).
     mp.start_processes(_worker, args=(_free_port(),), nprocs=WORLD, join=True, start_method="fork")
+
+
+def _nonfinite_worker(rank: int, port: int, data: str, out: str) -> None:
+    """The real trainer under 2 ranks; rank 1's loss overflows. Both ranks must raise."""
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.trainers.common import DistInfo, NonFiniteLossError
+    from tclewm_rl.trainers.world_model import TrainWMConfig, WorldModelTrainer
+
+    os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    cfg = TrainWMConfig.from_preset(
+        "cpu", data=data, out=out, batch_size=4, num_directions=32, steps=2, threads=1, progress=False,
+        collect_if_missing=False, precision="fp32",
+    )  # fmt: skip
+    trainer = WorldModelTrainer(cfg, DemoDataset.open(data), dist=DistInfo(rank, WORLD))
+    trainer.update(trainer.train_sampler.sample())  # a finite step first: both ranks train
+    if rank == 1:  # an overflow local to rank 1 (a NaN in the data would reach rank 0 too,
+        # through the BatchNorm statistics pooled over ranks)
+        forward = trainer.loss.forward
+
+        def overflowing(td):
+            out = forward(td)
+            return out.set("loss_pred", out["loss_pred"] * float("inf"))
+
+        trainer.loss.forward = overflowing
+    try:
+        trainer.update(trainer.train_sampler.sample())
+    except NonFiniteLossError as e:
+        assert ("on rank 1" if rank == 1 else "on another rank") in str(e), str(e)
+    else:
+        raise AssertionError(f"rank {rank} went on past a non-finite loss")
+    del trainer
+    shutdown_distributed()
+
+
+def test_a_non_finite_loss_on_one_rank_stops_every_rank(tmp_path, make_square_dataset):
+    """Before the fix, rank 1 raised alone and rank 0 waited forever in the gradient all-reduce."""
+    import time
+
+    data = make_square_dataset(tmp_path / "data", episodes=4, length=20)
+    ctx = mp.start_processes(
+        _nonfinite_worker, args=(_free_port(), str(data), str(tmp_path / "run")), nprocs=WORLD, join=False,
+        start_method="fork",
+    )  # fmt: skip
+    deadline = time.monotonic() + 180
+    while not ctx.join(timeout=5):
+        if time.monotonic() > deadline:
+            for p in ctx.processes:
+                p.kill()
+            raise AssertionError("a rank hung after the other's non-finite loss")
