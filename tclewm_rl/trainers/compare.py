@@ -72,6 +72,7 @@ __all__ = [
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
 RESULTS_FORMAT = "tclewm-rl/compare/2"
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
+LOCK_NAME = ".lock"
 DONE_NAME = "done.json"
 EVENTS_NAME = "stages.jsonl"
 PAPER_SIGREG_WEIGHT = 0.09
@@ -184,6 +185,11 @@ class CompareConfig:
         "natively; decisive: fp32). The concrete precision is part of each stage's key",
     )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
+    order: Literal["forward", "reverse"] = _f(
+        "forward",
+        "order of the independent stages. A second process with --order reverse on the same --out "
+        "shares the work: each stage is locked while it runs, and the other process finds it done",
+    )
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     progress: bool = _f(True, "show progress bars")
 
@@ -407,6 +413,31 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
         raise
 
 
+class _StageLock:
+    """An exclusive ``fcntl.flock`` on a file, held while a stage runs (a no-op where flock is missing)."""
+
+    def __init__(self, path: Path, what: str):
+        self.path, self.what, self.fd = path, what, None
+
+    def __enter__(self):
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no cross-process exclusion
+            return self
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("stage %s is running in another process; waiting for it", self.what)
+            fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # releases the lock
+            self.fd = None
+
+
 class StageCache:
     """Content-addressed stage directories ``root/stages/<stage>-<key>/`` with a ``done.json`` marker.
 
@@ -448,13 +479,29 @@ class StageCache:
         key = stage_key(stage, config, in_keys)
         d = self.path(stage, key)
         done = d / DONE_NAME
-        if done.exists():
-            rec = json.loads(done.read_text())
-            if rec.get("key") == key:
-                return self._event({**rec, "dir": str(d), "status": "cached"}, label)
-            log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
-        resumed = d.exists() and any(p.name != "config.json" for p in d.iterdir())
+        rec = self._cached(done, key, d, label)
+        if rec is not None:
+            return rec
         d.mkdir(parents=True, exist_ok=True)
+        # One process per stage: a second process on the same --out (e.g. compare.py --order
+        # reverse) waits here, then finds the stage done. The OS drops the lock when a process dies.
+        with _StageLock(d / LOCK_NAME, f"{stage}-{key} ({label or '-'})"):
+            rec = self._cached(done, key, d, label)
+            if rec is not None:
+                return rec
+            return self._run_locked(stage, key, config, in_keys, work, d, done, label)
+
+    def _cached(self, done: Path, key: str, d: Path, label: str) -> dict | None:
+        if not done.exists():
+            return None
+        rec = json.loads(done.read_text())
+        if rec.get("key") == key:
+            return self._event({**rec, "dir": str(d), "status": "cached"}, label)
+        log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
+        return None
+
+    def _run_locked(self, stage, key, config, in_keys, work, d: Path, done: Path, label: str) -> dict:
+        resumed = any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir())
         _write_json_atomic(
             d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
         )
@@ -1199,6 +1246,35 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
 # ----------------------------------------------------------------------------------------------
 # The recipe
 # ----------------------------------------------------------------------------------------------
+def _baseline_bcs(cache: StageCache, cfg: CompareConfig, s: dict, data: dict, suite: str, jobs) -> None:
+    """BC on the baseline encoders; they read no world model (random: the preset's architecture,
+    initialised at the seed), so they can run before any world model has trained."""
+    for seed, b in jobs:
+        s["bc"][(b.label, seed)] = _bc_stage(
+            cache, cfg, data, None, seed, f"{suite}/{b.label}/seed{seed}", encoder=b.label
+        )
+
+
+def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -> dict:
+    """The per-suite records in the order ``--order forward`` makes them (tables and reports follow
+    insertion order), whatever order the stages ran in."""
+    wm_keys = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
+    bc_keys = wm_keys + [(b.label, seed) for seed in range(cfg.seeds) for b in baselines]
+    out = {}
+    for suite in cfg.suite:
+        if suite not in per_suite:
+            continue
+        s = per_suite[suite]
+        out[suite] = {
+            "collect": s["collect"],
+            "wm": {k: s["wm"][k] for k in wm_keys if k in s["wm"]},
+            "bc": {k: s["bc"][k] for k in bc_keys if k in s["bc"]},
+            "eval": {k: s["eval"][k] for k in bc_keys if k in s["eval"]},
+            "analyze": {k: s["analyze"][k] for k in range(cfg.seeds) if k in s["analyze"]},
+        }
+    return out
+
+
 def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     """Run (or resume) the comparison up to ``cfg.stage``; returns ``{"stages": [...], "results": ...}``.
 
@@ -1226,35 +1302,40 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     )
     t0 = time.perf_counter()
     per_suite: dict[str, dict] = {}
-    for suite in cfg.suite:
+    rev = cfg.order == "reverse"
+    for suite in cfg.suite[::-1] if rev else cfg.suite:
         s = per_suite[suite] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
         s["collect"] = data = _collect_stage(cache, cfg, suite)
         tasks = data["config"]["tasks"]
+
+        def ordered(items):
+            items = list(items)
+            return items[::-1] if rev else items
+
+        baseline_jobs = ordered((sd, b) for sd in range(cfg.seeds) for b in baselines)
+        if rev and last >= STAGES.index("bc"):  # first: the other process starts with the world models
+            _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
         if last >= STAGES.index("wm"):
-            for seed in range(cfg.seeds):
-                for v in variants:
-                    s["wm"][(v.label, seed)] = _wm_stage(cache, cfg, data, v, seed)
+            for seed, v in ordered((seed, v) for seed in range(cfg.seeds) for v in variants):
+                s["wm"][(v.label, seed)] = _wm_stage(cache, cfg, data, v, seed)
         if last >= STAGES.index("bc"):
-            for (lab, seed), wm in s["wm"].items():
+            for (lab, seed), wm in ordered(s["wm"].items()):
                 s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
-            for seed in range(cfg.seeds):
-                for b in baselines:  # the random encoder takes the architecture of this seed's first WM
-                    arch = s["wm"][(variants[0].label, seed)]
-                    s["bc"][(b.label, seed)] = _bc_stage(
-                        cache, cfg, data, arch, seed, f"{suite}/{b.label}/seed{seed}", encoder=b.label
-                    )
+            if not rev:
+                _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
         if last >= STAGES.index("eval"):
-            for (lab, seed), bc in s["bc"].items():
+            for (lab, seed), bc in ordered(s["bc"].items()):
                 s["eval"][(lab, seed)] = _eval_stage(
                     cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}"
                 )
         if last >= STAGES.index("analyze"):
-            for seed in range(cfg.seeds):
+            for seed in ordered(range(cfg.seeds)):
                 wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
                 s["analyze"][seed] = _analyze_stage(
                     cache, cfg, data, wms, f"{suite}/seed{seed}",
                     random_seed=seed if "random" in cfg.baselines else None,
                 )  # fmt: skip
+    per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
     results = None
     if last >= STAGES.index("report"):
         _report_stage(cache, cfg, [*variants, *baselines], per_suite)

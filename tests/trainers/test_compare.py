@@ -46,14 +46,25 @@ def _status(res: dict) -> dict[str, set[str]]:
 
 
 def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args):
+    """Two processes share the run (the second with --order reverse): every stage runs once (the
+    stage lock makes the other wait, then find it done), and both print the results."""
     out = tmp_path / "cmp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "compare.py"), *cli_args(TINY, out)],
-        capture_output=True, text=True, timeout=300, cwd=ROOT, env=env,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "| Raw LeWM |" in proc.stdout and "| Δ (TC-LeWM − Raw LeWM) |" in proc.stdout
+    cmd = [sys.executable, str(ROOT / "examples" / "compare.py"), *cli_args(TINY, out)]
+    procs = [
+        subprocess.Popen(
+            cmd + extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env
+        )
+        for extra in ([], ["--order", "reverse"])
+    ]
+    outs = [p.communicate(timeout=400) for p in procs]
+    for p, (stdout, stderr) in zip(procs, outs):
+        assert p.returncode == 0, stderr[-3000:]
+        assert "| Raw LeWM |" in stdout and "| Δ (TC-LeWM − Raw LeWM) |" in stdout
+    proc = subprocess.CompletedProcess(cmd, 0, *outs[0])
+    events = [json.loads(x) for x in (out / EVENTS_NAME).read_text().splitlines()]
+    computed = [e["key"] for e in events if e["status"] != "cached"]
+    assert len(computed) == len(set(computed)) == len(list((out / "stages").glob(f"*/{DONE_NAME}")))
 
     assert "| Random encoder (untrained) |" in proc.stdout and "| Oracle state |" in proc.stdout
     # one stage directory per instance: 1 collect, 2 WMs, 2 + 2 BCs (random, oracle), 4 evals, 1 analysis,
@@ -118,8 +129,6 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     assert set(_status(again)) == set(STAGES)
     assert _markers(out) == before
     assert again["results"]["success"] == res["success"]
-    events = [json.loads(x) for x in (out / EVENTS_NAME).read_text().splitlines()]
-    assert [e["status"] for e in events[: len(before)]] == ["ran"] * len(before)
 
 
 @pytest.mark.slow
