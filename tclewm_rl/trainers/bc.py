@@ -336,6 +336,17 @@ def _dataset_digest(ds) -> str:
     return file_digest(Path(ds.path) / MANIFEST_NAME)
 
 
+def resolve_bc_precision(precision: str, device: torch.device, *, fast: bool) -> str:
+    """The BC step's concrete precision: :func:`resolve_precision`, except that on CPU ``"auto"``
+    is bf16 only in the fast step on a CPU with AMX/AVX512-BF16. Eager bf16 was slower than fp32
+    there (0.18 vs 0.10 s CPU time per step at B = 64), because SDPA's bf16 backward is slow on
+    CPU; the DiT head now runs its attention as explicit bf16 matmuls, and the fast bf16 step was
+    1.3x faster than fp32 at B = 256 (benchmarks/train_step.py prints both)."""
+    if precision == "auto" and device.type == "cpu":
+        return "bf16" if fast and cpu_supports_bf16() else "fp32"
+    return resolve_precision(precision, device)
+
+
 class BCTrainer:
     """Policy, loss, optimiser and data of one BC run; :meth:`update` is one pure step.
 
@@ -348,15 +359,7 @@ class BCTrainer:
 
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
-        # On CPU, "auto" is bf16 only in the fast step on a CPU with AMX/AVX512-BF16: eager bf16 was
-        # slower than fp32 there (0.18 vs 0.10 s CPU time per step at B = 64), because SDPA's bf16
-        # backward is slow on CPU; the DiT head now runs its attention in fp32 under bf16, and the
-        # bf16 step was 1.3x faster than fp32 at B = 256 (benchmarks/train_step.py prints both).
-        auto_cpu = cfg.precision == "auto" and self.device.type == "cpu"
-        if auto_cpu:
-            self.precision = "bf16" if cfg.fast and cpu_supports_bf16() else "fp32"
-        else:
-            self.precision = resolve_precision(cfg.precision, self.device)
+        self.precision = resolve_bc_precision(cfg.precision, self.device, fast=cfg.fast)
         self.dataset = dataset
         if keys.ACTION not in dataset.stats:
             raise ValueError(f"dataset {dataset.path} has no action statistics; is it empty?")

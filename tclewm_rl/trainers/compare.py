@@ -617,19 +617,15 @@ def _wm_config(cfg: CompareConfig, v: Variant, seed: int):
     )
 
 
-def _stage_precision(cfg: CompareConfig, kind: Literal["wm", "bc"]) -> str:
-    """The concrete precision of a WM or BC stage on this machine: ``"auto"`` resolved as the
-    trainer would. It is part of the stage's key, so a stage trained in bf16 (an AMX CPU) is never
-    reused for, resumed as, or mixed with an fp32 one."""
-    from tclewm_rl.trainers.common import cpu_supports_bf16, resolve_device, resolve_precision
+def _stage_precision(cfg: CompareConfig, kind: Literal["wm", "bc"], *, fast: bool = True) -> str:
+    """The concrete precision of a WM or BC stage on this machine: ``"auto"`` resolved by the
+    trainer's own rule. It is part of the stage's key, so a stage trained in bf16 (an AMX CPU) is
+    never reused for, resumed as, or mixed with an fp32 one."""
+    from tclewm_rl.trainers.bc import resolve_bc_precision
+    from tclewm_rl.trainers.common import resolve_device, resolve_precision
 
-    p = cfg.resolved("precision") or "auto"
-    if p != "auto":
-        return p
-    device = resolve_device(cfg.device)
-    if kind == "bc" and device.type == "cpu":
-        return "bf16" if cpu_supports_bf16() else "fp32"  # the BC trainer's "auto" with its fast step
-    return resolve_precision("auto", device)
+    p, device = cfg.resolved("precision") or "auto", resolve_device(cfg.device)
+    return resolve_bc_precision(p, device, fast=fast) if kind == "bc" else resolve_precision(p, device)
 
 
 # Fields of the trainers' configs that never change a result (paths, I/O, resume mechanics).
