@@ -91,9 +91,9 @@ BASELINES: tuple[str, ...] = ("random", "oracle")
 COMPARE_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(demos_per_task=10, rollouts_per_task=10, eval_seeds=1, bc_steps=3000, precision="auto"),
     "paper": dict(demos_per_task=50, rollouts_per_task=50, eval_seeds=3, bc_steps=None, precision="auto"),
-    # fp32: the decisive comparison spans sittings on machines that differ (AMX Xeons train in bf16
-    # under "auto", AVX2 EPYCs in fp32), and its arms must not differ in precision.
-    "decisive": dict(rollouts_per_task=20, eval_seeds=1, precision="fp32"),
+    # decisive: precision too comes from the budget file (the concrete precision the pilot trained
+    # in), so the comparison trains as the pilot that chose its budget did; --precision overrides.
+    "decisive": dict(rollouts_per_task=20, eval_seeds=1),
 }
 MODEL_PRESETS = {"cpu": "cpu", "paper": "paper", "decisive": "cpu"}  # model sizes per compare preset
 BUDGET_KEYS: tuple[str, ...] = ("demos_per_task", "wm_steps", "bc_steps")  # what the pilot chooses
@@ -182,7 +182,8 @@ class CompareConfig:
     precision: Literal["auto", "fp32", "bf16"] | None = _f(
         None,
         "training precision of the WM and BC stages (cpu/paper: auto = bf16 where this machine does it "
-        "natively; decisive: fp32). The concrete precision is part of each stage's key",
+        "natively; decisive: the precision the pilot trained in, from --budget). The concrete precision "
+        "is part of each stage's key",
     )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
     order: Literal["forward", "reverse"] = _f(
@@ -287,6 +288,10 @@ class CompareConfig:
             return v
         if self.budget and name in BUDGET_KEYS:
             return read_budget(self.budget)[name]
+        if self.budget and name == "precision":
+            p = budget_precision(self.budget)
+            if p is not None:
+                return p
         return COMPARE_PRESETS[self.preset].get(name)
 
     @property
@@ -320,6 +325,19 @@ def read_budget(path: str | os.PathLike) -> dict[str, int]:
     if bad:
         raise ValueError(f"budget file {p}: {bad} must be integers >= 1 (keys {list(BUDGET_KEYS)})")
     return {k: int(rec[k]) for k in BUDGET_KEYS}
+
+
+def budget_precision(path: str | os.PathLike) -> str | None:
+    """The world model's concrete training precision in the pilot that wrote ``path`` (``"fp32"`` or
+    ``"bf16"``), or None for a budget file that does not record it."""
+    read_budget(path)  # the same checks and errors
+    rec = json.loads(Path(path).read_text()).get("precision")
+    p = rec.get("wm") if isinstance(rec, dict) else rec
+    if p is None:
+        return None
+    if p not in ("fp32", "bf16"):
+        raise ValueError(f"budget file {path}: precision {rec!r} must be 'fp32' or 'bf16' (or absent)")
+    return p
 
 
 @dataclass(frozen=True)
@@ -479,7 +497,7 @@ class StageCache:
         key = stage_key(stage, config, in_keys)
         d = self.path(stage, key)
         done = d / DONE_NAME
-        rec = self._cached(done, key, d, label)
+        rec = self._cached(done, key, d, label, warn=False)  # warned (once) under the lock below
         if rec is not None:
             return rec
         d.mkdir(parents=True, exist_ok=True)
@@ -491,13 +509,14 @@ class StageCache:
                 return rec
             return self._run_locked(stage, key, config, in_keys, work, d, done, label)
 
-    def _cached(self, done: Path, key: str, d: Path, label: str) -> dict | None:
+    def _cached(self, done: Path, key: str, d: Path, label: str, *, warn: bool = True) -> dict | None:
         if not done.exists():
             return None
         rec = json.loads(done.read_text())
         if rec.get("key") == key:
             return self._event({**rec, "dir": str(d), "status": "cached"}, label)
-        log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
+        if warn:
+            log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
         return None
 
     def _run_locked(self, stage, key, config, in_keys, work, d: Path, done: Path, label: str) -> dict:
@@ -1288,6 +1307,16 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         log.warning(
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )
+    if _stage_precision(cfg, "wm") == "bf16" and cfg.device in ("auto", "cpu") and not torch.cuda.is_available():
+        from tclewm_rl.trainers.common import cpu_supports_bf16
+
+        if not cpu_supports_bf16():
+            log.warning(
+                "training in bf16%s, but this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 is "
+                "emulated and about 12x slower than fp32; --precision fp32 trains in fp32 (a comparison "
+                "then differs in precision from the pilot that chose its budget)",
+                f" (the precision of the pilot in {cfg.budget})" if cfg.budget and cfg.precision is None else "",
+            )
     last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",

@@ -122,7 +122,9 @@ class PilotConfig:
     object_pose_max_frames: int = _f(4000, "frames of the object-pose probe")
     n_boot: int = _f(10_000, "bootstrap resamples of the confidence intervals")
     precision: Literal["auto", "fp32", "bf16"] = _f(
-        "fp32", "training precision of WM and BC; fp32 (default), like the decisive preset, on every machine"
+        "auto",
+        "training precision of WM and BC: auto (bf16 where this machine does it natively, else fp32), "
+        "fp32 or bf16. budget.json records the concrete one and the decisive comparison trains in it",
     )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
@@ -293,6 +295,8 @@ def _write_results(cfg: PilotConfig, rows: list[dict], skipped: list[str], *, do
         "format": BUDGET_FORMAT,
         **chosen["budget"],
         "label": chosen["label"],
+        # the concrete training precision the pilot ran in; the decisive comparison trains in it too
+        "precision": chosen["precision"],
         "method": cfg.method,
         "significant": significant,
         "delta": chosen["delta"],

@@ -193,10 +193,22 @@ def test_stage_cache_marks_done_last_and_resumes_unfinished(tmp_path):
     assert k1 != k2
 
 
+def test_stage_cache_recomputes_a_marker_of_another_key_and_warns_once(tmp_path, caplog):
+    cache = StageCache(tmp_path)
+    key = stage_key("s", {"a": 1}, {})
+    d = cache.path("s", key)
+    d.mkdir(parents=True)
+    (d / DONE_NAME).write_text(json.dumps({"stage": "s", "key": "0" * 16, "outputs": {"old": True}}))
+    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
+        rec = cache.run("s", {"a": 1}, {}, lambda d, resumed: {"new": True})
+    assert rec["status"] == "resumed" and json.loads((d / DONE_NAME).read_text())["outputs"] == {"new": True}
+    assert sum("marker of another key" in r.getMessage() for r in caplog.records) == 1
+
+
 @pytest.mark.parametrize("bf16_cpu", [False, True])
 def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
     """ "auto" is resolved as the trainers resolve it, so a bf16 (AMX) stage and an fp32 one never
-    share a key; the decisive preset trains in fp32 on every machine."""
+    share a key; the decisive preset takes its precision from the pilot's budget file."""
     import tclewm_rl.config as config
     from tclewm_rl.trainers.bc import BCTrainer  # noqa: F401  (the trainers read the same flags)
 
@@ -211,7 +223,7 @@ def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
         stage_key("wm", _wm_config(c, make_variants(c)[1], 0).to_dict(), {}) for c in (auto, fixed)
     )
     assert (k_auto != k_fp32) if bf16_cpu else (k_auto == k_fp32)
-    assert COMPARE_PRESETS["decisive"]["precision"] == "fp32"
+    assert "precision" not in COMPARE_PRESETS["decisive"]
 
 
 def test_config_validation_and_variants():

@@ -57,6 +57,12 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     assert cfg.resolved("bc_steps") == 2 and cfg.resolved("rollouts_per_task") == 20
     wm = _wm_config(cfg, make_variants(cfg)[1], seed=0)
     assert wm.steps == budget["wm_steps"] and wm.preset == "cpu"
+    # ... and trains in the precision the pilot trained in (--precision overrides it)
+    assert budget["precision"] == chosen["precision"] and budget["precision"]["wm"] in ("fp32", "bf16")
+    assert cfg.resolved("precision") == wm.precision == budget["precision"]["wm"]
+    other = "fp32" if wm.precision == "bf16" else "bf16"
+    over = CompareConfig(suite=["spatial"], preset="decisive", budget=str(out / "budget.json"), precision=other)
+    assert _wm_config(over, make_variants(over)[1], seed=0).precision == other
     # the decisive comparison in the same --out reuses the pilot's demonstrations, trains its own seeds
     dec_cfg = dict(
         suite=["smoke"], tasks=TINY["tasks"], preset="decisive", out=str(out),
@@ -133,6 +139,12 @@ def test_decisive_preset_needs_the_pilot_budget(tmp_path):
     bad.write_text(json.dumps({"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 0}))
     with pytest.raises(ValueError, match="integers >= 1"):
         CompareConfig(suite=["spatial"], preset="decisive", budget=str(bad))
+    ok = {"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 2, "wm_steps": 3, "bc_steps": 4}
+    bad.write_text(json.dumps({**ok, "precision": {"wm": "fp16", "bc": "fp16"}}))
+    with pytest.raises(ValueError, match="must be 'fp32' or 'bf16'"):
+        CompareConfig(suite=["spatial"], preset="decisive", budget=str(bad)).resolved("precision")
+    bad.write_text(json.dumps(ok))  # a budget file without a precision: the machine's (auto)
+    assert CompareConfig(suite=["spatial"], preset="decisive", budget=str(bad)).resolved("precision") is None
 
 
 def test_pilot_refuses_too_few_rollouts_and_bad_budgets():
