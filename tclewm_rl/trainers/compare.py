@@ -1290,6 +1290,21 @@ def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -
     return out
 
 
+def _warn_if_bf16_is_emulated(cfg: CompareConfig) -> None:
+    from tclewm_rl.trainers.common import cpu_supports_bf16, resolve_device
+
+    on_cpu = resolve_device(cfg.device).type == "cpu"
+    if _stage_precision(cfg, "wm") != "bf16" or not on_cpu or cpu_supports_bf16():
+        return
+    src = f" (the precision of the pilot in {cfg.budget})" if cfg.budget and cfg.precision is None else ""
+    log.warning(
+        "training in bf16%s, but this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 is emulated and "
+        "about 12x slower than fp32; --precision fp32 trains in fp32 (a comparison then differs in "
+        "precision from the pilot that chose its budget)",
+        src,
+    )
+
+
 def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     """Run (or resume) the comparison up to ``cfg.stage``; returns ``{"stages": [...], "results": ...}``.
 
@@ -1307,16 +1322,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         log.warning(
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )
-    if _stage_precision(cfg, "wm") == "bf16" and cfg.device in ("auto", "cpu") and not torch.cuda.is_available():
-        from tclewm_rl.trainers.common import cpu_supports_bf16
-
-        if not cpu_supports_bf16():
-            log.warning(
-                "training in bf16%s, but this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 is "
-                "emulated and about 12x slower than fp32; --precision fp32 trains in fp32 (a comparison "
-                "then differs in precision from the pilot that chose its budget)",
-                f" (the precision of the pilot in {cfg.budget})" if cfg.budget and cfg.precision is None else "",
-            )
+    _warn_if_bf16_is_emulated(cfg)
     last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",

@@ -226,6 +226,19 @@ def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
     assert "precision" not in COMPARE_PRESETS["decisive"]
 
 
+@pytest.mark.parametrize("bf16_cpu", [False, True])
+def test_bf16_on_a_cpu_without_bf16_units_warns(bf16_cpu, monkeypatch, caplog):
+    import tclewm_rl.config as config
+    from tclewm_rl.trainers.compare import _warn_if_bf16_is_emulated
+
+    monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
+    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
+        _warn_if_bf16_is_emulated(CompareConfig(suite=["spatial"], device="cpu", precision="bf16"))
+        _warn_if_bf16_is_emulated(CompareConfig(suite=["spatial"], device="cpu", precision="fp32"))
+    msgs = [r.getMessage() for r in caplog.records if "emulated" in r.getMessage()]
+    assert msgs == ([] if bf16_cpu else [msgs[0]]) and all("--precision fp32" in m for m in msgs)
+
+
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]

@@ -61,7 +61,9 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     assert budget["precision"] == chosen["precision"] and budget["precision"]["wm"] in ("fp32", "bf16")
     assert cfg.resolved("precision") == wm.precision == budget["precision"]["wm"]
     other = "fp32" if wm.precision == "bf16" else "bf16"
-    over = CompareConfig(suite=["spatial"], preset="decisive", budget=str(out / "budget.json"), precision=other)
+    over = CompareConfig(
+        suite=["spatial"], preset="decisive", budget=str(out / "budget.json"), precision=other
+    )
     assert _wm_config(over, make_variants(over)[1], seed=0).precision == other
     # the decisive comparison in the same --out reuses the pilot's demonstrations, trains its own seeds
     dec_cfg = dict(
