@@ -98,6 +98,9 @@ COMPARE_PRESETS: dict[str, dict[str, Any]] = {
 MODEL_PRESETS = {"cpu": "cpu", "paper": "paper", "decisive": "cpu"}  # model sizes per compare preset
 BUDGET_KEYS: tuple[str, ...] = ("demos_per_task", "wm_steps", "bc_steps")  # what the pilot chooses
 BUDGET_FORMAT = "tclewm-rl/pilot-budget/1"
+# The budget.json of the project's own pilot (README, "Choosing the budget"), shipped with the
+# package: the decisive preset's default when no --budget is given.
+DECISIVE_BUDGET = Path(__file__).with_name("decisive_budget.json")
 
 # Rows of the representation summary (keys of analyze_checkpoints' report.json "scalars").
 REPRESENTATION_KEYS: tuple[str, ...] = (
@@ -146,7 +149,9 @@ class CompareConfig:
         "cpu", "cpu, paper, or decisive (cpu model sizes, budget from the pilot's --budget file)"
     )
     budget: str | None = _f(
-        None, "budget.json of examples/pilot_budget.py: demos per task, WM and BC steps (preset decisive)"
+        None,
+        "budget.json of examples/pilot_budget.py: demos per task, WM and BC steps, precision (preset "
+        "decisive; default: the budget the project's pilot chose, tclewm_rl/trainers/decisive_budget.json)",
     )
     out: str = _f("runs/compare", "output directory: stages/, results.md, results.json")
     window: list[int] = _f(None, "TC centering windows W (one TC run per W; default: 4)")
@@ -230,10 +235,12 @@ class CompareConfig:
         if self.preset not in COMPARE_PRESETS:
             raise ValueError(f"preset={self.preset!r} must be one of {sorted(COMPARE_PRESETS)}")
         if self.preset == "decisive" and not self.budget:
-            raise ValueError(
-                "preset='decisive' takes its demonstrations per task and WM / BC steps from the pilot: "
-                "pass --budget DIR/budget.json as written by examples/pilot_budget.py (see README)"
-            )
+            if not DECISIVE_BUDGET.is_file():
+                raise ValueError(
+                    "preset='decisive' takes its demonstrations per task and WM / BC steps from the pilot: "
+                    "pass --budget DIR/budget.json as written by examples/pilot_budget.py (see README)"
+                )
+            self.budget = str(DECISIVE_BUDGET)  # the budget the project's pilot chose (README)
         if self.budget:
             read_budget(self.budget)  # fail early on a missing or malformed file
         if self.stage not in (*STAGES, "all"):

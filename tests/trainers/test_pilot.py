@@ -132,9 +132,19 @@ def test_random_arm_alone_then_both_arms_reuse_it(tmp_path):
         PilotConfig(arms=["oracle"])
 
 
-def test_decisive_preset_needs_the_pilot_budget(tmp_path):
+def test_decisive_preset_needs_the_pilot_budget(tmp_path, monkeypatch):
+    import tclewm_rl.trainers.compare as compare
+
+    monkeypatch.setattr(compare, "DECISIVE_BUDGET", tmp_path / "not-shipped.json")
     with pytest.raises(ValueError, match="pilot_budget.py"):
         CompareConfig(suite=["spatial"], preset="decisive")
+    shipped = tmp_path / "shipped.json"
+    shipped.write_text(json.dumps({"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 5, "wm_steps": 6,
+                                   "bc_steps": 7, "precision": {"wm": "fp32", "bc": "fp32"}}))  # fmt: skip
+    monkeypatch.setattr(compare, "DECISIVE_BUDGET", shipped)
+    cfg = CompareConfig(suite=["spatial"], preset="decisive")  # the shipped budget is the default
+    assert cfg.budget == str(shipped) and cfg.resolved("demos_per_task") == 5
+    assert cfg.resolved("precision") == "fp32" and cfg.resolved("bc_steps") == 7
     with pytest.raises(FileNotFoundError, match="run the pilot first"):
         CompareConfig(suite=["spatial"], preset="decisive", budget=str(tmp_path / "nope.json"))
     bad = tmp_path / "b.json"
