@@ -366,8 +366,9 @@ def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict, skipped: list[st
     for r in rows:
         for name, n in r.get("machines", {}).items():
             machines[name] = machines.get(name, 0) + n
-    lines += ["", f"Training precision: {cfg.precision}. Machines the stages ran on (stage count): "
-              + "; ".join(f"{k}: {v}" for k, v in machines.items()) + "."]  # fmt: skip
+    concrete = sorted({f"WM {r['precision']['wm']}, BC {r['precision']['bc']}" for r in rows})
+    lines += ["", f"Training precision: {cfg.precision} ({'; '.join(concrete)}). Machines the stages ran on "
+              "(stage count): " + "; ".join(f"{k}: {v}" for k, v in machines.items()) + "."]  # fmt: skip
     if not done:
         lines += ["", f"Incomplete: {len(rows)} of {len(cfg.budgets)} budgets so far."]
         return "\n".join(lines) + "\n"
