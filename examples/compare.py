@@ -1,13 +1,15 @@
 """Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
 
-    python examples/compare.py --suite goal --seeds 3 --preset cpu --out runs/cmp_goal
-    python examples/compare.py --suite goal --seeds 3 --out runs/cmp_goal --stage wm   # stage by stage
-    python examples/compare.py --suite long --seeds 3 --out runs/cmp_w --window 2 4 8  # TC window ablation:
+    python examples/compare.py --suite spatial --suite goal --seeds 3 --out ~/runs/decisive
+        # the default (decisive) preset: the budget the project's pilot chose (README)
+    python examples/compare.py --suite goal --seeds 3 --preset cpu --out runs/cmp_goal   # small budget
+    python examples/compare.py --suite goal --seeds 3 --preset cpu --out runs/cmp_goal --stage wm  # by stage
+    python examples/compare.py --suite long --preset cpu --out runs/cmp_w --window 2 4 8  # TC windows:
         # every arm (Raw too) trains on clips of T = 8 frames (--num-frames), only W differs
-    python examples/compare.py --suite long --seeds 3 --out runs/cmp_l --sigreg-weight 0.01 0.03 0.09
+    python examples/compare.py --suite long --preset cpu --out runs/cmp_l --sigreg-weight 0.01 0.03 0.09
     python examples/compare.py --suite spatial --suite object --suite goal --suite long --seeds 3 \
         --preset paper --device cuda --out runs/cmp_paper   # GPU, paper protocol
-    python examples/pilot_budget.py --out ~/runs/pilot     # choose the budget: writes budget.json
+    python examples/pilot_budget.py --out ~/runs/pilot     # choose a budget of your own: writes budget.json
     python examples/compare.py --suite spatial --suite goal --seeds 3 --preset decisive \
         --budget ~/runs/pilot/budget.json --out ~/runs/decisive   # the comparison at that budget
 

@@ -132,8 +132,8 @@ class CompareConfig:
 
     Examples:
         >>> cfg = CompareConfig(suite=["goal"], seeds=3, out="runs/cmp")
-        >>> cfg.resolved("demos_per_task"), cfg.resolved("rollouts_per_task"), cfg.resolved("eval_seeds")
-        (10, 10, 1)
+        >>> cfg.resolved("demos_per_task"), cfg.resolved("rollouts_per_task"), cfg.resolved("wm_steps")
+        (50, 20, 5000)
         >>> [v.label for v in make_variants(CompareConfig(suite=["goal"], window=[2, 4]))]
         ['raw', 'tc_w2', 'tc_w4']
         >>> CompareConfig(suite=["goal"], window=[1])
@@ -146,7 +146,9 @@ class CompareConfig:
     tasks: list[str] | None = _f(None, "restrict every suite to these tasks (default: all tasks)")
     seeds: int = _f(3, "training seeds 0..N-1 of the world models and BC heads")
     preset: Literal["cpu", "paper", "decisive"] = _f(
-        "cpu", "cpu, paper, or decisive (cpu model sizes, budget from the pilot's --budget file)"
+        "decisive",
+        "decisive (default: cpu model sizes at the budget the pilot chose, --budget), cpu (a small "
+        "budget: 10 demos per task, 3,000 BC steps) or paper (the paper's protocol)",
     )
     budget: str | None = _f(
         None,
@@ -297,6 +299,8 @@ class CompareConfig:
             return read_budget(self.budget)[name]
         if self.budget and name == "precision":
             p = budget_precision(self.budget)
+            if p == "bf16" and not _native_bf16(self.device):
+                return "fp32"  # emulated bf16 would be ~12x slower; run_comparison warns
             if p is not None:
                 return p
         return COMPARE_PRESETS[self.preset].get(name)
@@ -1297,19 +1301,28 @@ def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -
     return out
 
 
-def _warn_if_bf16_is_emulated(cfg: CompareConfig) -> None:
-    from tclewm_rl.trainers.common import cpu_supports_bf16, resolve_device
+def _native_bf16(device: str) -> bool:
+    """Whether ``device`` does bf16 natively (CUDA with bf16, a CPU with AMX / AVX512-BF16)."""
+    from tclewm_rl.trainers.common import resolve_device, resolve_precision
 
-    on_cpu = resolve_device(cfg.device).type == "cpu"
-    if _stage_precision(cfg, "wm") != "bf16" or not on_cpu or cpu_supports_bf16():
-        return
-    src = f" (the precision of the pilot in {cfg.budget})" if cfg.budget and cfg.precision is None else ""
-    log.warning(
-        "training in bf16%s, but this CPU has no bf16 units (AMX / AVX512-BF16), so bf16 is emulated and "
-        "about 12x slower than fp32; --precision fp32 trains in fp32 (a comparison then differs in "
-        "precision from the pilot that chose its budget)",
-        src,
-    )
+    return resolve_precision("auto", resolve_device(device)) == "bf16"
+
+
+def _warn_about_precision(cfg: CompareConfig) -> None:
+    """Say when the comparison's precision is not the pilot's, or when bf16 would be emulated."""
+    pilot = budget_precision(cfg.budget) if cfg.budget else None
+    if cfg.precision is None and pilot == "bf16" and not _native_bf16(cfg.device):
+        log.warning(
+            "the pilot in %s trained in bf16, but this machine has no native bf16 (AMX / AVX512-BF16 or "
+            "a bf16 GPU), so this comparison trains in fp32 and differs in precision from the pilot that "
+            "chose its budget; --precision bf16 forces emulated bf16 (about 12x slower)",
+            cfg.budget,
+        )
+    elif _stage_precision(cfg, "wm") == "bf16" and not _native_bf16(cfg.device):
+        log.warning(
+            "training in bf16, but this machine has no native bf16 (AMX / AVX512-BF16 on a CPU), so "
+            "bf16 is emulated and about 12x slower than fp32; --precision fp32 trains in fp32"
+        )
 
 
 def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
@@ -1329,7 +1342,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         log.warning(
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )
-    _warn_if_bf16_is_emulated(cfg)
+    _warn_about_precision(cfg)
     last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",

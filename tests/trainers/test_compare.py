@@ -30,7 +30,7 @@ SUITE, TASK = "smoke", "pick_place_bowl"
 TINY = dict(
     suite=[SUITE], tasks=[TASK], seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32,
     bc_steps=2, bc_batch_size=8, rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0,
-    attention_episodes=1, threads=1, progress=False, n_boot=200,
+    attention_episodes=1, threads=1, progress=False, n_boot=200, preset="cpu",
 )  # fmt: skip
 
 
@@ -213,11 +213,11 @@ def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
     from tclewm_rl.trainers.bc import BCTrainer  # noqa: F401  (the trainers read the same flags)
 
     monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
-    auto = CompareConfig(suite=["spatial"], device="cpu")
+    auto = CompareConfig(suite=["spatial"], device="cpu", preset="cpu")
     want = "bf16" if bf16_cpu else "fp32"
     assert _stage_precision(auto, "wm") == _stage_precision(auto, "bc") == want
     assert _wm_config(auto, make_variants(auto)[1], seed=0).precision == want
-    fixed = CompareConfig(suite=["spatial"], device="cpu", precision="fp32")
+    fixed = CompareConfig(suite=["spatial"], device="cpu", precision="fp32", preset="cpu")
     assert _stage_precision(fixed, "wm") == _stage_precision(fixed, "bc") == "fp32"
     k_auto, k_fp32 = (
         stage_key("wm", _wm_config(c, make_variants(c)[1], 0).to_dict(), {}) for c in (auto, fixed)
@@ -227,16 +227,29 @@ def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
 
 
 @pytest.mark.parametrize("bf16_cpu", [False, True])
-def test_bf16_on_a_cpu_without_bf16_units_warns(bf16_cpu, monkeypatch, caplog):
+def test_bf16_on_a_cpu_without_bf16_units_warns_and_a_bf16_pilot_falls_back_to_fp32(
+    bf16_cpu, monkeypatch, caplog, tmp_path
+):
     import tclewm_rl.config as config
-    from tclewm_rl.trainers.compare import _warn_if_bf16_is_emulated
+    from tclewm_rl.trainers.compare import _warn_about_precision
 
     monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
+    budget = tmp_path / "budget.json"
+    budget.write_text(json.dumps({"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 2, "wm_steps": 3,
+                                  "bc_steps": 4, "precision": {"wm": "bf16", "bc": "bf16"}}))  # fmt: skip
+    from_pilot = CompareConfig(suite=["spatial"], device="cpu", preset="decisive", budget=str(budget))
+    # the pilot's bf16 where this machine does it natively, else fp32 (emulated bf16 is ~12x slower)
+    assert _stage_precision(from_pilot, "wm") == ("bf16" if bf16_cpu else "fp32")
     with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
-        _warn_if_bf16_is_emulated(CompareConfig(suite=["spatial"], device="cpu", precision="bf16"))
-        _warn_if_bf16_is_emulated(CompareConfig(suite=["spatial"], device="cpu", precision="fp32"))
-    msgs = [r.getMessage() for r in caplog.records if "emulated" in r.getMessage()]
-    assert msgs == ([] if bf16_cpu else [msgs[0]]) and all("--precision fp32" in m for m in msgs)
+        _warn_about_precision(from_pilot)
+        _warn_about_precision(CompareConfig(suite=["spatial"], device="cpu", precision="bf16"))
+        _warn_about_precision(CompareConfig(suite=["spatial"], device="cpu", precision="fp32"))
+    msgs = [r.getMessage() for r in caplog.records]
+    if bf16_cpu:
+        assert msgs == []
+    else:
+        assert len(msgs) == 2 and "differs in precision from the pilot" in msgs[0]
+        assert "emulated" in msgs[1] and "--precision fp32" in msgs[1]
 
 
 def test_config_validation_and_variants():
