@@ -70,7 +70,7 @@ __all__ = [
 ]
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
-RESULTS_FORMAT = "tclewm-rl/compare/2"
+RESULTS_FORMAT = "tclewm-rl/compare/3"  # 3: per-stage wall times, concrete precision
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
 LOCK_NAME = ".lock"
 DONE_NAME = "done.json"
@@ -1190,6 +1190,21 @@ def stage_machines(records) -> dict[str, int]:
     return out
 
 
+def _stage_times_md(stage_times: list[dict]) -> str:
+    lines = [
+        "",
+        "Wall time of every stage:",
+        "",
+        "| stage | run | min | finished (UTC) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for t in stage_times:
+        sec = t.get("seconds")
+        minutes = "–" if sec is None else f"{sec / 60:.1f}"
+        lines.append(f"| {t['stage']} | {t['label']} | {minutes} | {t.get('finished') or '–'} |")
+    return "\n".join(lines) + "\n"
+
+
 def _machines_md(machines: dict[str, int]) -> str:
     lines = ["", "Machines the stages ran on (stage count): "]
     lines += [f"- {name}: {n}" for name, n in machines.items()]
@@ -1223,11 +1238,26 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
             t["runs"] += 1
             t["seconds"] += float(r.get("seconds") or 0.0)
         machines = stage_machines(upstream.values())
+        from tclewm_rl.config import describe_machine
+
+        stage_times = [
+            {
+                "stage": r["stage"],
+                "label": r.get("label") or name,
+                "seconds": r.get("seconds"),
+                "finished": r.get("finished"),
+                "machine": describe_machine(r["machine"]) if r.get("machine") else None,
+            }
+            for name, r in upstream.items()
+        ]
         results = {
             "format": RESULTS_FORMAT,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "config": cfg.to_dict(),
-            "resolved": {k: cfg.resolved(k) for k in (*COMPARE_PRESETS[cfg.preset], *BUDGET_KEYS)},
+            "resolved": {
+                **{k: cfg.resolved(k) for k in (*COMPARE_PRESETS[cfg.preset], *BUDGET_KEYS)},
+                "precision": {"wm": _stage_precision(cfg, "wm"), "bc": _stage_precision(cfg, "bc")},
+            },
             # the pilot's record of how the budget was chosen (None without --budget)
             "budget": json.loads(Path(cfg.budget).read_text()) if cfg.budget else None,
             "variants": [
@@ -1252,10 +1282,12 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
                 for suite, s in per_suite.items()
             },
             "compute_seconds": timings,
+            "stage_seconds": stage_times,  # the wall time of every stage, as recorded when it ran
             "machines": machines,
         }
         _write_json_atomic(root / "results.json", results)
-        md = _markdown(cfg, variants, agg, per_suite, timings) + _machines_md(machines)
+        md = _markdown(cfg, variants, agg, per_suite, timings) + _stage_times_md(stage_times)
+        md += _machines_md(machines)
         tmp = root / "results.md.tmp"
         tmp.write_text(md)
         os.replace(tmp, root / "results.md")

@@ -98,6 +98,11 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
         res["success"]["tc"][SUITE]["mean"] - res["success"]["raw"][SUITE]["mean"]
     )
     md = (out / "results.md").read_text()
+    # the wall time of every upstream stage, and the concrete precision the stages trained in
+    times = {(t["stage"], t["label"]): t for t in res["stage_seconds"]}
+    assert len(times) == 1 + 2 + 4 + 4 + 1 and all(t["seconds"] > 0 and t["machine"] for t in times.values())
+    assert f"| wm | {SUITE}/tc/seed0 |" in md and "Wall time of every stage" in md
+    assert set(res["resolved"]["precision"].values()) <= {"fp32", "bf16"}
     rep = res["representation"][SUITE]
     for k in ("variance/consecutive/residual_share", "ep/loss_1e2", "decodability/gripper/velocity",
               "decodability/ee/acceleration", "decodability/joints/state"):  # fmt: skip
