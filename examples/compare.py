@@ -12,6 +12,7 @@
     python examples/pilot_budget.py --out ~/runs/pilot     # choose a budget of your own: writes budget.json
     python examples/compare.py --suite spatial --suite goal --seeds 3 --preset decisive \
         --budget ~/runs/pilot/budget.json --out ~/runs/decisive   # the comparison at that budget
+    python examples/compare.py --suite spatial --out ~/runs/decisive --plan   # what is done, running, to do
 
 Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
 finished one), so re-running the same command resumes a killed run and skips finished stages,
@@ -55,7 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
     md = os.path.join(cfg.out, "results.md")
-    if out["results"] is not None:
+    if out.get("plan"):  # --plan: what would run, nothing ran
+        sys.stdout.write(out["plan"])
+    elif out["results"] is not None:
         sys.stdout.write(open(md).read())
     return out
 

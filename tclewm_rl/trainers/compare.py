@@ -38,6 +38,7 @@ Each run appends what it did (``ran`` / ``resumed`` / ``cached``) to ``out/stage
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import json
@@ -193,6 +194,11 @@ class CompareConfig:
         "is part of each stage's key",
     )
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
+    plan: bool = _f(
+        False,
+        "list every stage this command would run, with its key and status (done, running in another "
+        "process, partial, to do), and exit without running or writing anything",
+    )
     order: Literal["forward", "reverse"] = _f(
         "forward",
         "order of the independent stages. A second process with --order reverse on the same --out "
@@ -467,6 +473,28 @@ class _StageLock:
             self.fd = None
 
 
+def _unfinished_status(d: Path) -> str:
+    """``"running"`` (another process holds the stage's lock), ``"partial"`` (an attempt left files)
+    or ``"to do"``, for a stage directory without its ``done.json``."""
+    if not d.is_dir():
+        return "to do"
+    lock = d / LOCK_NAME
+    if lock.exists():
+        try:
+            import fcntl
+
+            fd = os.open(lock, os.O_RDWR)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return "running"
+            finally:
+                os.close(fd)  # releases the lock if it was taken
+        except ImportError:
+            pass
+    return "partial" if any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir()) else "to do"
+
+
 class StageCache:
     """Content-addressed stage directories ``root/stages/<stage>-<key>/`` with a ``done.json`` marker.
 
@@ -480,9 +508,10 @@ class StageCache:
         'cached'
     """
 
-    def __init__(self, root: str | os.PathLike, *, device: str = "cpu"):
+    def __init__(self, root: str | os.PathLike, *, device: str = "cpu", plan: bool = False):
         self.root = Path(root)
         self.device = device
+        self.plan = plan  # only list the stages: an unfinished one is not run (see ``run``)
         self.stages = self.root / "stages"
         self.events: list[dict] = []
 
@@ -511,6 +540,10 @@ class StageCache:
         rec = self._cached(done, key, d, label, warn=False)  # warned (once) under the lock below
         if rec is not None:
             return rec
+        if self.plan:  # a placeholder record: its outputs (paths) are unknown until the stage runs
+            outputs: dict = collections.defaultdict(str)
+            rec = {"stage": stage, "key": key, "config": dict(config), "inputs": in_keys, "outputs": outputs}
+            return self._event({**rec, "dir": str(d), "status": _unfinished_status(d)}, label)
         d.mkdir(parents=True, exist_ok=True)
         # One process per stage: a second process on the same --out (e.g. compare.py --order
         # reverse) waits here, then finds the stage done. The OS drops the lock when a process dies.
@@ -562,6 +595,8 @@ class StageCache:
             "seconds": rec.get("seconds"),
         }
         self.events.append(ev)
+        if self.plan:  # a plan writes nothing
+            return rec
         self.root.mkdir(parents=True, exist_ok=True)
         with open(self.root / EVENTS_NAME, "a") as f:
             f.write(json.dumps(ev) + "\n")
@@ -1333,6 +1368,18 @@ def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -
     return out
 
 
+def plan_markdown(events: list[dict]) -> str:
+    """The table of ``run_comparison(plan=True)``'s stages: status, stage, run, key, minutes if done."""
+    lines = ["| status | stage | run | key | min |", "| --- | --- | --- | --- | --- |"]
+    for e in events:
+        status = "done" if e["status"] == "cached" else e["status"]
+        minutes = f"{e['seconds'] / 60:.1f}" if e["status"] == "cached" and e.get("seconds") else ""
+        lines.append(f"| {status} | {e['stage']} | {e['label'] or '-'} | {e['key']} | {minutes} |")
+    counts = collections.Counter("done" if e["status"] == "cached" else e["status"] for e in events)
+    lines += ["", ", ".join(f"{n} {st}" for st, n in counts.items())]
+    return "\n".join(lines) + "\n"
+
+
 def _native_bf16(device: str) -> bool:
     """Whether ``device`` does bf16 natively (CUDA with bf16, a CPU with AMX / AVX512-BF16)."""
     from tclewm_rl.trainers.common import resolve_device, resolve_precision
@@ -1367,7 +1414,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cache = StageCache(cfg.out, device=cfg.device)
+    cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
     variants = make_variants(cfg)
     baselines = make_baselines(cfg)
     if cfg.budget and not json.loads(Path(cfg.budget).read_text()).get("significant"):
@@ -1375,7 +1422,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )
     _warn_about_precision(cfg)
-    last = cfg.last_stage
+    last = min(cfg.last_stage, STAGES.index("analyze")) if cfg.plan else cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",
         cfg.suite,
@@ -1419,6 +1466,8 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
                     random_seed=seed if "random" in cfg.baselines else None,
                 )  # fmt: skip
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
+    if cfg.plan:
+        return {"stages": cache.events, "results": None, "plan": plan_markdown(cache.events)}
     results = None
     if last >= STAGES.index("report"):
         _report_stage(cache, cfg, [*variants, *baselines], per_suite)

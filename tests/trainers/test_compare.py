@@ -13,10 +13,12 @@ from tclewm_rl.trainers.compare import (
     COMPARE_PRESETS,
     DONE_NAME,
     EVENTS_NAME,
+    LOCK_NAME,
     STAGES,
     CompareConfig,
     StageCache,
     _stage_precision,
+    _StageLock,
     _wm_config,
     make_variants,
     run_comparison,
@@ -134,6 +136,29 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     assert set(_status(again)) == set(STAGES)
     assert _markers(out) == before
     assert again["results"]["success"] == res["success"]
+
+    # --plan lists every stage with its status and runs or writes nothing: a stage whose marker is
+    # gone is "partial" (its files are there), one whose lock another process holds is "running",
+    # and a changed option's stages are "to do".
+    events_before = (out / "stages.jsonl").read_text()
+    wm_dir = next((out / "stages").glob("wm-*"))
+    (wm_dir / DONE_NAME).rename(wm_dir / "done.bak")
+    bc_dir = next((out / "stages").glob("bc-*"))
+    (bc_dir / DONE_NAME).rename(bc_dir / "done.bak")
+    with _StageLock(bc_dir / LOCK_NAME, "test"):
+        plan = run_comparison(CompareConfig(out=str(out), plan=True, **{**TINY, "seeds": 2}))
+    status = {(e["stage"], e["label"]): e["status"] for e in plan["stages"]}
+    method = json.loads((wm_dir / "config.json").read_text())["config"]["method"]
+    assert status[("wm", f"{SUITE}/{method}/seed0")] == "partial"
+    assert "running" in status.values() and status[("collect", SUITE)] == "cached"
+    assert {st for (_, lab), st in status.items() if lab.endswith("seed1")} == {"to do"}
+    assert plan["results"] is None
+    assert "| running | bc |" in plan["plan"] and "| done | collect |" in plan["plan"]
+    # nothing written: no event, no marker, no new stage directory
+    assert (out / "stages.jsonl").read_text() == events_before
+    assert _markers(out).keys() < before.keys() and len(list((out / "stages").iterdir())) == len(before)
+    (wm_dir / "done.bak").rename(wm_dir / DONE_NAME)
+    (bc_dir / "done.bak").rename(bc_dir / DONE_NAME)
 
 
 @pytest.mark.slow
