@@ -15,7 +15,8 @@ stratum are resampled with replacement within that stratum. Resampling ``n`` bin
 distribution, no per-rollout loop). The CI is the percentile interval of the resampled difference.
 It includes both sources of variance (which encoder a training seed gives, and which rollouts
 succeed); with few seeds (3) the seed part of a percentile bootstrap is known to be somewhat
-narrow, so the interval is reported beside the per-seed values.
+narrow, so the interval is reported beside the per-seed values and beside Welch's t interval over
+training seeds (``welch``), which treats the seeds as the units and is the conservative one.
 
 The p-value is Fisher's exact test (two-sided) on the pooled 2 x 2 table of successes and failures
 (scipy.stats.fisher_exact). It treats rollouts as independent draws and so tests "the two arms'
@@ -40,7 +41,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Arm", "arm_summary", "bootstrap_success", "compare_arms", "fisher_exact_p", "CONFIDENCE"]
+__all__ = [
+    "Arm",
+    "arm_summary",
+    "bootstrap_success",
+    "compare_arms",
+    "fisher_exact_p",
+    "welch_interval",
+    "CONFIDENCE",
+]
 
 CONFIDENCE = 0.95
 N_BOOT = 10_000
@@ -184,12 +193,23 @@ def compare_arms(
         out.append(_entry(a.seed_success(i).mean() - b.seed_success(i).mean(), ra - rb, q,
                           [int(a.successes[i].sum()), int(b.successes[i].sum())],
                           [int(a.rollouts[i].sum()), int(b.rollouts[i].sum())]))  # fmt: skip
+        out[-1]["welch"] = welch_interval(a.seed_success(i), b.seed_success(i), confidence)
     avg = _entry(
         float(np.mean([e["delta"] for e in out])),
         np.mean(reps, axis=0),
         q,
         [sum(e["successes"][0] for e in out), sum(e["successes"][1] for e in out)],
         [sum(e["rollouts"][0] for e in out), sum(e["rollouts"][1] for e in out)],
+    )
+    same_seeds = len({x.shape[0] for x in (*a.successes, *b.successes)}) == 1
+    avg["welch"] = (
+        welch_interval(
+            np.mean([a.seed_success(i) for i in range(a.num_suites)], axis=0),
+            np.mean([b.seed_success(i) for i in range(b.num_suites)], axis=0),
+            confidence,
+        )
+        if same_seeds
+        else None
     )
     return {
         "suites": out,
@@ -200,6 +220,33 @@ def compare_arms(
         "method": "stratified bootstrap (seeds within arm, rollouts within (task, seed)); "
         "Fisher exact two-sided on pooled counts",
     }
+
+
+def welch_interval(a: Sequence[float], b: Sequence[float], confidence: float = CONFIDENCE) -> dict | None:
+    """Welch's t interval of mean(a) − mean(b) from per-training-seed successes (None below 2 seeds).
+
+    The seeds are the units, so the interval carries the seed-to-seed variance (and, inside each
+    seed's success, the rollout noise) with the t distribution's small-sample width; with 3 seeds
+    per arm it is much wider than the stratified bootstrap, whose seed part is narrow at S = 3.
+
+    Examples:
+        >>> w = welch_interval([0.30, 0.34, 0.38], [0.20, 0.22, 0.24])
+        >>> round(w["delta"], 3), round(w["df"], 2), w["ci"][0] > 0
+        (0.12, 2.94, True)
+    """
+    from scipy.stats import t
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.size < 2 or b.size < 2:
+        return None
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    se = float(np.sqrt(va + vb))
+    delta = float(a.mean() - b.mean())
+    if se == 0.0:
+        return {"delta": delta, "ci": [delta, delta], "df": None, "se": 0.0}
+    df = float((va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1)))
+    h = float(t.ppf((1 + confidence) / 2, df)) * se
+    return {"delta": delta, "ci": [delta - h, delta + h], "df": df, "se": se}
 
 
 def _entry(delta, reps: np.ndarray, q, successes, rollouts) -> dict:

@@ -974,7 +974,11 @@ def _delta_cell(e: dict | None) -> str:
     if not e:
         return "–"
     lo, hi = e["ci"]
-    return f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {e['p']:.3g}"
+    cell = f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {e['p']:.3g}"
+    if e.get("welch"):
+        wlo, whi = e["welch"]["ci"]
+        cell += f"; t over seeds [{100 * wlo:+.1f}, {100 * whi:+.1f}]"
+    return cell
 
 
 def _partner(v: Variant, variants: Sequence[Variant]) -> Variant | None:
@@ -1155,7 +1159,9 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
             "",
             f"CI: stratified bootstrap ({c0['n_boot']} resamples; training seeds resampled within each arm, "
             "rollouts within each (task, seed)), percentile interval. p: two-sided Fisher exact test on "
-            "the pooled success counts (rollouts as independent draws). Avg.: mean of the per-suite Δ.",
+            "the pooled success counts (rollouts as independent draws). t over seeds: Welch's t interval "
+            "from the per-seed successes (the seeds as units; conservative with 3 seeds). Avg.: mean of "
+            "the per-suite Δ.",
             "",
             "| Comparison | " + " | ".join(suites) + " | Avg. |",
             "| --- | " + " | ".join("---" for _ in suites) + " | --- |",

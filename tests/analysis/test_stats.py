@@ -7,7 +7,14 @@ import statistics
 import numpy as np
 import pytest
 
-from tclewm_rl.analysis.stats import Arm, arm_summary, bootstrap_success, compare_arms, fisher_exact_p
+from tclewm_rl.analysis.stats import (
+    Arm,
+    arm_summary,
+    bootstrap_success,
+    compare_arms,
+    fisher_exact_p,
+    welch_interval,
+)
 
 
 def _arm(successes, rollouts):
@@ -56,6 +63,27 @@ def test_seed_variance_widens_the_interval():
     ref = _arm([[10], [10], [10]], [[40]] * 3)
     w = [np.diff(compare_arms(x, ref, n_boot=4000, seed=0)["avg"]["ci"])[0] for x in (agree, disagree)]
     assert w[1] > 1.5 * w[0]
+
+
+def test_welch_interval_matches_scipy_and_is_wider_than_the_bootstrap_at_three_seeds():
+    from scipy.stats import ttest_ind
+
+    a, b = [0.31, 0.42, 0.36], [0.25, 0.22, 0.30]
+    w = welch_interval(a, b, 0.9)
+    ref = ttest_ind(a, b, equal_var=False)
+    assert w["ci"] == pytest.approx(list(ref.confidence_interval(0.9))) and w["df"] == pytest.approx(ref.df)
+    assert welch_interval([0.3], [0.2]) is None  # one seed: no seed-level interval
+    # in compare_arms: per suite from the per-seed successes, and for the average over two suites
+    # from the per-seed means over suites
+    tc = Arm.from_counts([[[31], [42], [36]], [[20], [26], [23]]], [[[100]] * 3] * 2)
+    raw = Arm.from_counts([[[25], [22], [30]], [[15], [21], [12]]], [[[100]] * 3] * 2)
+    d = compare_arms(tc, raw, n_boot=4000, seed=0)
+    assert d["suites"][0]["welch"]["ci"] == pytest.approx(welch_interval(a, b)["ci"])
+    per_seed = lambda arm: np.mean([arm.seed_success(i) for i in range(2)], axis=0)  # noqa: E731
+    assert d["avg"]["welch"]["ci"] == pytest.approx(welch_interval(per_seed(tc), per_seed(raw))["ci"])
+    for e in (*d["suites"], d["avg"]):
+        assert e["welch"]["delta"] == pytest.approx(e["delta"])
+        assert np.diff(e["welch"]["ci"])[0] > np.diff(e["ci"])[0]  # t with ~3 df vs a 3-seed bootstrap
 
 
 def _fisher_by_hand(a, na, b, nb):

@@ -90,6 +90,7 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
         e = c[SUITE]
         assert e["ci"][0] <= e["delta"] <= e["ci"][1] and 0 <= e["p"] <= 1 and e["rollouts"] == [1, 1]
         assert c["avg"]["delta"] == e["delta"] and c["n_boot"] == TINY["n_boot"]
+        assert e["welch"] is None and c["avg"]["welch"] is None  # 1 seed: no interval over seeds
     assert "Differences (percentage points)" in proc.stdout
     for lab in ("raw", "tc"):
         cell = res["success"][lab][SUITE]
