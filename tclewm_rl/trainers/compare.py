@@ -652,7 +652,31 @@ def _collect_stage(cache: StageCache, cfg: CompareConfig, suite: str) -> dict:
             "expert_success_rate": rec.get("expert_success_rate"),
         }
 
+    _warn_about_other_collections(cache, conf)
     return cache.run("collect", conf, {}, work, label=suite)
+
+
+def _warn_about_other_collections(cache: StageCache, conf: dict) -> None:
+    """Before a new collection of a suite: name the fields in which other collections of that suite
+    in this ``--out`` differ (e.g. a second process given another ``--collect-workers``)."""
+    key = stage_key("collect", conf, {})
+    if (cache.path("collect", key) / DONE_NAME).exists() or not cache.stages.is_dir():
+        return
+    for p in sorted(cache.stages.glob("collect-*/config.json")):
+        try:
+            other = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        oc = other.get("config") or {}
+        if other.get("key") == key or oc.get("suite") != conf["suite"]:
+            continue
+        diff = {k: (oc.get(k), conf.get(k)) for k in conf.keys() | oc.keys() if oc.get(k) != conf.get(k)}
+        flags = {"workers": "--collect-workers", "seed": "--data-seed", "demos_per_task": "--demos-per-task"}
+        log.warning(
+            "collecting %s anew, although %s holds a collection of it that differs in %s "
+            "(theirs, this run's); pass the same %s to reuse it",
+            conf["suite"], p.parent, diff, ", ".join(flags.get(k, k) for k in diff),
+        )  # fmt: skip
 
 
 def _wm_config(cfg: CompareConfig, v: Variant, seed: int):

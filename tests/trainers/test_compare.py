@@ -236,6 +236,30 @@ def test_stage_cache_recomputes_a_marker_of_another_key_and_warns_once(tmp_path,
     assert sum("marker of another key" in r.getMessage() for r in caplog.records) == 1
 
 
+def test_a_second_collection_of_a_suite_names_what_differs(tmp_path, caplog):
+    from tclewm_rl.trainers.compare import _warn_about_other_collections
+
+    cache = StageCache(tmp_path)
+    theirs = {
+        "suite": "spatial",
+        "tasks": ["a"],
+        "demos_per_task": 50,
+        "image_size": 64,
+        "seed": 0,
+        "workers": 2,
+    }
+    d = cache.path("collect", stage_key("collect", theirs, {}))
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"stage": "collect", "key": d.name[8:], "config": theirs}))
+    mine = {**theirs, "workers": 1}
+    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
+        _warn_about_other_collections(cache, mine)
+        _warn_about_other_collections(cache, theirs)  # the same collection: nothing to say
+        _warn_about_other_collections(cache, {**mine, "suite": "goal"})  # another suite: nothing
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert "--collect-workers" in msg and "'workers': (2, 1)" in msg
+
+
 @pytest.mark.parametrize("bf16_cpu", [False, True])
 def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
     """ "auto" is resolved as the trainers resolve it, so a bf16 (AMX) stage and an fp32 one never
