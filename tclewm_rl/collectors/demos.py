@@ -283,6 +283,34 @@ def _quiet_weight_updater_deprecation():
         yield
 
 
+# Ray's weight synchronisation does not apply here: every actor builds its own scripted expert
+# from ``policy_factory`` (no parameters to sync), which is the case both warnings say to ignore.
+_RAY_WEIGHT_SYNC = (
+    r"RayCollector iteration started before weight synchronization was initialized",
+    r"The policy is not an nn\.Module\. TorchRL will assume that the parameter set is empty",
+)
+
+
+@contextlib.contextmanager
+def _quiet_ray_weight_sync():
+    with warnings.catch_warnings():
+        for msg in _RAY_WEIGHT_SYNC:
+            warnings.filterwarnings("ignore", message=msg, category=UserWarning)
+        yield
+
+
+def _batches(collector, backend: str):
+    """Iterate ``collector``; for Ray, without the weight-sync warnings its first step raises."""
+    it = iter(collector)
+    if backend == "ray":
+        with _quiet_ray_weight_sync():
+            first = next(it, None)
+        if first is None:
+            return
+        yield first
+    yield from it
+
+
 def torchrl_collectors():
     """``(Collector, MultiSyncCollector)``, imported without TorchRL's WeightUpdaterBase warnings.
 
@@ -334,7 +362,10 @@ def make_collector(
         # RayCollector loops while collected_frames < total_frames, so -1 ("endless") would yield
         # nothing; a practically endless budget instead (we stop the loop ourselves).
         common["total_frames"] = frames_per_batch * 10**12
-        with _quiet_weight_updater_deprecation():  # imports torchrl's distributed collectors
+        with (
+            _quiet_weight_updater_deprecation(),
+            _quiet_ray_weight_sync(),
+        ):  # imports torchrl's distributed collectors
             return Collector(
                 list(env_fns),
                 backend="ray",
@@ -507,7 +538,7 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
             try:
                 bar.set_description(f"collect {cfg.suite}/{task}")
                 stopped = True
-                for batch in collector:
+                for batch in _batches(collector, cfg.resolved_backend):
                     keep, infos = [], []
                     for ep in split_rollout(batch):
                         if counts[task] + len(keep) >= cfg.demos_per_task:

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -237,9 +238,15 @@ def test_ray_collection_on_loopback(tmp_path):
 
     demos._ray_init = spy
     try:
-        ds = collect_demonstrations(cfg)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ds = collect_demonstrations(cfg)
     finally:
         demos._ray_init = original
+    # the scripted experts have no weights: TorchRL's weight-sync warnings do not apply, and are not shown
+    sync = [str(w.message) for w in caught if "weight synchronization" in str(w.message)]
+    sync += [str(w.message) for w in caught if "not an nn.Module" in str(w.message)]
+    assert not sync, sync
     assert not ray.is_initialized()
     _check_demos(ds, 2)
     rec = ds.manifest["collection"]
