@@ -1,9 +1,9 @@
 import functools
 
 import torch
-from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv
 
+from tclewm_rl.collectors.demos import torchrl_collectors
 from tclewm_rl.envs import make_env, make_expert
 
 
@@ -22,11 +22,13 @@ def test_parallel_env_and_collector():
         penv.close()
 
     expert = make_expert(create(cameras=()), seed=0)
+    Collector, _ = torchrl_collectors()  # without TorchRL's WeightUpdaterBase deprecation warnings
     collector = Collector(
         functools.partial(make_env, "smoke", "pick_place_bowl", cameras=()),
         expert,
         frames_per_batch=40,
         total_frames=80,
+        auto_register_policy_transforms=False,  # as the library's collectors: the env is used as given
     )
     batches = list(collector)
     collector.shutdown()

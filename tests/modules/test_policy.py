@@ -340,8 +340,11 @@ def test_executor_in_a_torchrl_collector_with_auto_resets():
     """A real collector over Pendulum with InitTracker and a 5-step limit: after each auto-reset the
     executor starts a fresh chunk, otherwise it re-plans every 3 steps."""
     pytest.importorskip("gymnasium")
-    from torchrl.collectors import Collector
     from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
+
+    from tclewm_rl.collectors import torchrl_collectors
+
+    Collector, _ = torchrl_collectors()  # without TorchRL's WeightUpdaterBase deprecation warnings
 
     env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(InitTracker(), StepCounter(max_steps=5)))
     env.set_seed(0)
