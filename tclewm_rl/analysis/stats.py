@@ -107,6 +107,13 @@ def _mean_std(x: np.ndarray) -> dict:
     }
 
 
+def _per_seed_over_suites(arm: Arm) -> np.ndarray | None:
+    """[S] per training-seed index, the mean success over suites (None if suites differ in S)."""
+    if len({x.shape[0] for x in arm.successes}) != 1:
+        return None
+    return np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
+
+
 def arm_summary(arm: Arm) -> dict:
     """Per suite and averaged over suites: success mean ± std over seeds, rollouts and successes.
 
@@ -122,10 +129,9 @@ def arm_summary(arm: Arm) -> dict:
                 "successes": int(arm.successes[i].sum()),
             }
         )
-    seeds = {a.shape[0] for a in arm.successes}
+    per_seed = _per_seed_over_suites(arm)
     avg = None
-    if len(seeds) == 1:
-        per_seed = np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
+    if per_seed is not None:
         avg = {
             **_mean_std(per_seed),
             "rollouts": sum(s["rollouts"] for s in suites),
@@ -201,16 +207,8 @@ def compare_arms(
         [sum(e["successes"][0] for e in out), sum(e["successes"][1] for e in out)],
         [sum(e["rollouts"][0] for e in out), sum(e["rollouts"][1] for e in out)],
     )
-    same_seeds = len({x.shape[0] for x in (*a.successes, *b.successes)}) == 1
-    avg["welch"] = (
-        welch_interval(
-            np.mean([a.seed_success(i) for i in range(a.num_suites)], axis=0),
-            np.mean([b.seed_success(i) for i in range(b.num_suites)], axis=0),
-            confidence,
-        )
-        if same_seeds
-        else None
-    )
+    pa, pb = _per_seed_over_suites(a), _per_seed_over_suites(b)
+    avg["welch"] = None if pa is None or pb is None else welch_interval(pa, pb, confidence)
     return {
         "suites": out,
         "avg": avg,

@@ -472,27 +472,38 @@ class _StageLock:
             os.close(self.fd)  # releases the lock
             self.fd = None
 
+    @staticmethod
+    def held_elsewhere(path: Path) -> bool:
+        """Whether another open file description (another process) holds the lock at ``path``."""
+        try:
+            import fcntl
+        except ImportError:
+            return False
+        if not path.exists():
+            return False
+        fd = os.open(path, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # releases the lock if it was taken
+        return False
+
+
+def _attempt_left_files(d: Path) -> bool:
+    """Whether an unfinished attempt left files in stage directory ``d`` (beyond its config and lock)."""
+    return any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir())
+
 
 def _unfinished_status(d: Path) -> str:
     """``"running"`` (another process holds the stage's lock), ``"partial"`` (an attempt left files)
     or ``"to do"``, for a stage directory without its ``done.json``."""
     if not d.is_dir():
         return "to do"
-    lock = d / LOCK_NAME
-    if lock.exists():
-        try:
-            import fcntl
-
-            fd = os.open(lock, os.O_RDWR)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                return "running"
-            finally:
-                os.close(fd)  # releases the lock if it was taken
-        except ImportError:
-            pass
-    return "partial" if any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir()) else "to do"
+    if _StageLock.held_elsewhere(d / LOCK_NAME):
+        return "running"
+    return "partial" if _attempt_left_files(d) else "to do"
 
 
 class StageCache:
@@ -564,7 +575,7 @@ class StageCache:
         return None
 
     def _run_locked(self, stage, key, config, in_keys, work, d: Path, done: Path, label: str) -> dict:
-        resumed = any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir())
+        resumed = _attempt_left_files(d)
         _write_json_atomic(
             d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
         )
