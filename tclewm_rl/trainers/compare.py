@@ -250,7 +250,7 @@ class CompareConfig:
                 )
             self.budget = str(DECISIVE_BUDGET)  # the budget the project's pilot chose (README)
         if self.budget:
-            read_budget(self.budget)  # fail early on a missing or malformed file
+            self._budget_snapshot()  # fail early on a missing or malformed file
         if self.stage not in (*STAGES, "all"):
             raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
         for name in ("seeds", "collect_workers", "eval_workers"):
@@ -302,14 +302,29 @@ class CompareConfig:
         if v is not None:
             return v
         if self.budget and name in BUDGET_KEYS:
-            return read_budget(self.budget)[name]
+            return self._budget_snapshot()[0][name]
         if self.budget and name == "precision":
-            p = budget_precision(self.budget)
+            p = self._budget_snapshot()[1]
             if p == "bf16" and not _native_bf16(self.device):
                 return "fp32"  # emulated bf16 would be ~12x slower; run_comparison warns
             if p is not None:
                 return p
         return COMPARE_PRESETS[self.preset].get(name)
+
+    def _budget_snapshot(self) -> tuple[dict[str, int], str | None, dict]:
+        """(budget, precision, the whole record) of ``self.budget``, read once per path: every stage key
+        and report line of a run comes from the same reading, even if the file is rewritten meanwhile."""
+        snap = self.__dict__.get("_budget_read")  # not a dataclass field: to_dict() and keys ignore it
+        if snap is None or snap[0] != self.budget:
+            budget, precision = read_budget(self.budget), budget_precision(self.budget)
+            snap = (self.budget, budget, precision, json.loads(Path(self.budget).read_text()))
+            self.__dict__["_budget_read"] = snap
+        return snap[1], snap[2], snap[3]
+
+    @property
+    def budget_record(self) -> dict | None:
+        """The pilot's budget file as read when this config was made (None without ``--budget``)."""
+        return self._budget_snapshot()[2] if self.budget else None
 
     @property
     def model_preset(self) -> str:
@@ -992,7 +1007,7 @@ def _num(ms: dict | None) -> str:
 
 
 def _budget_lines(cfg: CompareConfig) -> list[str]:
-    b = json.loads(Path(cfg.budget).read_text())
+    b = cfg.budget_record
     verdict = (
         f"the trained ({b.get('method')}) encoder beat a random one there, p = {b.get('p', float('nan')):.3g}"
         if b.get("significant")
@@ -1335,7 +1350,7 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
                 "precision": {"wm": _stage_precision(cfg, "wm"), "bc": _stage_precision(cfg, "bc")},
             },
             # the pilot's record of how the budget was chosen (None without --budget)
-            "budget": json.loads(Path(cfg.budget).read_text()) if cfg.budget else None,
+            "budget": cfg.budget_record,
             "variants": [
                 {**dataclasses.asdict(v), "method": v.method, "display": v.display} for v in variants
             ],
@@ -1458,7 +1473,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
     variants = make_variants(cfg)
     baselines = make_baselines(cfg)
-    if cfg.budget and not json.loads(Path(cfg.budget).read_text()).get("significant"):
+    if cfg.budget and not cfg.budget_record.get("significant"):
         log.warning(
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )

@@ -307,6 +307,20 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_and_a_bf16_pilot_falls_back_to_f
         assert "emulated" in msgs[1] and "--precision fp32" in msgs[1]
 
 
+def test_budget_is_read_once_so_a_rewritten_file_cannot_change_a_running_comparison(tmp_path):
+    budget = tmp_path / "budget.json"
+    rec = {"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 2, "wm_steps": 3, "bc_steps": 4,
+           "precision": {"wm": "fp32", "bc": "fp32"}, "significant": True}  # fmt: skip
+    budget.write_text(json.dumps(rec))
+    cfg = CompareConfig(suite=["spatial"], device="cpu", preset="decisive", budget=str(budget))
+    key = stage_key("wm", _wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {})
+    budget.write_text(json.dumps({**rec, "wm_steps": 30, "significant": False}))  # rewritten mid-run
+    assert (cfg.resolved("wm_steps"), cfg.budget_record["significant"]) == (3, True)
+    assert stage_key("wm", _wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {}) == key
+    assert "_budget_read" not in cfg.to_dict()
+    # a new config reads the file anew
+    assert CompareConfig(suite=["spatial"], device="cpu", budget=str(budget)).resolved("wm_steps") == 30
+
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]
