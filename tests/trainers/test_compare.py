@@ -321,6 +321,7 @@ def test_budget_is_read_once_so_a_rewritten_file_cannot_change_a_running_compari
     # a new config reads the file anew
     assert CompareConfig(suite=["spatial"], device="cpu", budget=str(budget)).resolved("wm_steps") == 30
 
+
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]
