@@ -50,13 +50,14 @@ from tclewm_rl.modules.policy import (
     FlowMatchingPolicy,
     make_bc_policy,
 )
-from tclewm_rl.threads import ThreadGovernor, configure_threads
+from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
     NonFiniteLossError,
     TrainConfig,
     autocast,
+    check_resume_config,
     cpu_supports_bf16,
     load_checkpoint,
     make_logger,
@@ -64,7 +65,8 @@ from tclewm_rl.trainers.common import (
     resolve_device,
     resolve_precision,
     rng_state,
-    save_checkpoint,
+    run_training_loop,
+    save_if_finite,
     seed_everything,
     set_rng_state,
     warmup_cosine,
@@ -607,12 +609,7 @@ class BCTrainer:
         self.step = int(state["step"])
 
     def save(self, path: Path) -> None:
-        for name, p in self.policy.head.named_parameters():
-            if not torch.isfinite(p).all():
-                raise NonFiniteLossError(
-                    f"parameter {name} is not finite at step {self.step}; checkpoint not written"
-                )
-        save_checkpoint(path, self.state_dict())
+        save_if_finite(path, self.policy.head, self.step, self.state_dict())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -661,7 +658,6 @@ def _final_evaluation(cfg: TrainBCConfig, out: Path, ds) -> dict | None:
 
 def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     """Train a BC policy as configured; returns the final summary (also in ``out/summary.json``)."""
-    from tqdm.auto import tqdm
 
     from tclewm_rl.data import DemoDataset
     from tclewm_rl.modules.factories import parameter_count
@@ -675,17 +671,11 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     logger_state = None
     if cfg.resume:
         state = load_checkpoint(ckpt_path, expect_format=BC_CHECKPOINT_FORMAT)
-        saved = TrainBCConfig(**state["train_config"])
-        changed = {
-            k: (getattr(saved, k), getattr(cfg, k))
-            for k in ("preset", "encoder", "steps", "batch_size", "lr", "weight_decay", "horizon", "seed",
-                      "mask_padding", "grid")
-            if getattr(saved, k) != getattr(cfg, k)
-        }  # fmt: skip
-        if changed:
-            raise ValueError(
-                f"--resume with a different config than the checkpoint's: {changed} (saved, given)"
-            )
+        check_resume_config(
+            TrainBCConfig(**state["train_config"]), cfg,
+            ("preset", "encoder", "steps", "batch_size", "lr", "weight_decay", "horizon", "seed",
+             "mask_padding", "grid"),
+        )  # fmt: skip
         trainer.load_state_dict(state)
         logger_state = state.get("logger")
         log.info("resumed %s at step %d", ckpt_path, trainer.step)
@@ -700,45 +690,12 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
     if trainer.logger is not None and trainer.step == 0:
         trainer.logger.log_hparams({**cfg.to_dict(), "params/head": n_head})
 
-    t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not cfg.progress, desc=f"bc[{cfg.encoder}]")
-    last: TensorDictBase | None = None
-    sample_s = step_s = 0.0
-    stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
-    steady_s, steady_n = 0.0, 0
-    governor = ThreadGovernor.for_run(cfg.threads)  # threads follow the free cores (tclewm_rl.threads)
-    while trainer.step < stop_at:
-        governor.poll()
-        ts = time.perf_counter()
-        batch = trainer.data.sample(cfg.batch_size)
-        tu = time.perf_counter()
-        first = trainer.warmup_s is None
-        last = trainer.update(batch)
-        te = time.perf_counter()
-        sample_s += tu - ts
-        step_s += te - tu
-        if not first:
-            steady_s, steady_n = steady_s + te - tu, steady_n + 1
-        step = trainer.step
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            if trainer.logger is not None:
-                for k, v in last.items():
-                    trainer.logger.log_scalar(f"train/{k}", float(v), step=step)
-                trainer.logger.log_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step=step)
-                trainer.logger.log_scalar("time/sample_s", sample_s / cfg.log_every, step=step)
-                trainer.logger.log_scalar("time/update_s", step_s / cfg.log_every, step=step)
-            bar.set_postfix(loss=f"{float(last['loss_bc']):.4f}", gn=f"{float(last['grad_norm']):.2f}")
-            sample_s = step_s = 0.0
-        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
-            val = trainer.validate()
-            if trainer.logger is not None:
-                for k, v in val.items():
-                    trainer.logger.log_scalar(f"val/{k}", v, step=step)
-        if step % cfg.ckpt_every == 0 or step == stop_at:
-            trainer.save(ckpt_path)
-        bar.update(1)
-    bar.close()
-    wall = time.perf_counter() - t0
+    loop = run_training_loop(
+        trainer, cfg, sample=lambda: trainer.data.sample(cfg.batch_size),
+        update=lambda b, _log_now: trainer.update(b), ckpt_path=ckpt_path, desc=f"bc[{cfg.encoder}]",
+        postfix=lambda o: {"loss": f"{float(o['loss_bc']):.4f}", "gn": f"{float(o['grad_norm']):.2f}"},
+    )  # fmt: skip
+    last, wall = loop.last, loop.wall_s
     val = trainer.validate()
     if trainer.logger is not None:
         for k, v in val.items():
@@ -751,7 +708,7 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
         "train_wall_s_this_session": round(wall, 2),
         # the first step of a session pays compilation / warm-up; steps/s is over the others
         "warmup_s": round(trainer.warmup_s, 3) if trainer.warmup_s is not None else None,
-        "steps_per_s": round(steady_n / steady_s, 3) if steady_s > 0 else None,
+        "steps_per_s": round(loop.steady_steps_per_s, 3) if loop.steady_steps_per_s else None,
         "fast": cfg.fast,
         "compiled": bool(trainer._compiled),
         "precision": trainer.precision,

@@ -15,6 +15,7 @@ import logging
 import math
 import os
 import random
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -62,6 +63,10 @@ __all__ = [
     "config_field",
     "prepare_run_dir",
     "TrainConfig",
+    "check_resume_config",
+    "save_if_finite",
+    "run_training_loop",
+    "LoopResult",
 ]
 
 
@@ -346,3 +351,101 @@ def prepare_run_dir(out: str | os.PathLike, *, resume: bool, overwrite: bool) ->
         )
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop both trainers run
+# ----------------------------------------------------------------------------------------------
+def check_resume_config(saved: TrainConfig, cfg: TrainConfig, fields: Sequence[str]) -> None:
+    """Refuse ``--resume`` where a field that shapes the run differs from the checkpoint's."""
+    changed = {k: (getattr(saved, k), getattr(cfg, k)) for k in fields}
+    changed = {k: v for k, v in changed.items() if v[0] != v[1]}
+    if changed:
+        raise ValueError(f"--resume with a different config than the checkpoint's: {changed} (saved, given)")
+
+
+def save_if_finite(path: Path, module: torch.nn.Module, step: int, state: dict[str, Any]) -> None:
+    """Write ``state`` to ``path`` unless a parameter of ``module`` is NaN / inf (then raise, so that a
+    diverged run never replaces its last good checkpoint)."""
+    for name, p in module.named_parameters():
+        if not torch.isfinite(p).all():
+            raise NonFiniteLossError(f"parameter {name} is not finite at step {step}; checkpoint not written")
+    save_checkpoint(path, state)
+
+
+@dataclasses.dataclass
+class LoopResult:
+    """What :func:`run_training_loop` measured: the last step's outputs, the wall time of this session
+    and the steady rate (the first step of a session pays compilation / warm-up, so it is left out)."""
+
+    last: Any
+    wall_s: float
+    steady_steps_per_s: float | None
+
+
+def run_training_loop(
+    trainer,
+    cfg,
+    *,
+    sample,
+    update,
+    ckpt_path: Path,
+    desc: str,
+    postfix,
+    is_main: bool = True,
+) -> LoopResult:
+    """Step ``trainer`` from its current step to ``cfg.steps`` (or ``cfg.stop_after`` more), logging every
+    ``cfg.log_every``, validating every ``cfg.val_every`` and checkpointing every ``cfg.ckpt_every`` and
+    at the last step; the loop of world-model and BC training alike.
+
+    ``sample()`` returns a batch and ``update(batch, log_now)`` runs one step and returns its outputs
+    (``log_now``: this step's outputs will be logged). ``postfix(outputs)`` gives the progress bar's
+    fields. Only the main rank (``is_main``) logs, shows progress and writes checkpoints; every rank
+    validates (validation may be collective).
+    """
+    from tqdm.auto import tqdm
+
+    from tclewm_rl.threads import ThreadGovernor
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not (cfg.progress and is_main), desc=desc)
+    last = None
+    sample_s = step_s = 0.0
+    stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
+    steady_s, steady_n = 0.0, 0
+    governor = ThreadGovernor.for_run(cfg.threads)  # threads follow the free cores (tclewm_rl.threads)
+    logger = trainer.logger if is_main else None
+    while trainer.step < stop_at:
+        governor.poll()
+        nxt = trainer.step + 1
+        log_now = nxt % cfg.log_every == 0 or nxt in (cfg.steps, stop_at)
+        ts = time.perf_counter()
+        batch = sample()
+        tu = time.perf_counter()
+        first = trainer.warmup_s is None
+        last = update(batch, log_now)
+        te = time.perf_counter()
+        sample_s += tu - ts
+        step_s += te - tu
+        if not first:
+            steady_s, steady_n = steady_s + te - tu, steady_n + 1
+        step = trainer.step
+        if is_main and (step % cfg.log_every == 0 or step == cfg.steps):
+            if logger is not None:
+                for k, v in last.items():
+                    logger.log_scalar(f"train/{k}", float(v), step=step)
+                logger.log_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step=step)
+                logger.log_scalar("time/sample_s", sample_s / cfg.log_every, step=step)
+                logger.log_scalar("time/update_s", step_s / cfg.log_every, step=step)
+            bar.set_postfix(**postfix(last))
+            sample_s = step_s = 0.0
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+            val = trainer.validate()
+            if logger is not None:
+                for k, v in val.items():
+                    logger.log_scalar(f"val/{k}", v, step=step)
+        if is_main and (step % cfg.ckpt_every == 0 or step == stop_at):
+            trainer.save(ckpt_path)
+        bar.update(1)
+    bar.close()
+    return LoopResult(last, time.perf_counter() - t0, steady_n / steady_s if steady_s > 0 else None)

@@ -40,7 +40,7 @@ from tclewm_rl import keys
 from tclewm_rl.checkpoints import WM_CHECKPOINT_FORMAT, build_world_model, load_world_model
 from tclewm_rl.config import config_field as _f
 from tclewm_rl.modules.action_norm import StackedActionStandardizer
-from tclewm_rl.threads import ThreadGovernor, configure_threads
+from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
     SUMMARY_NAME,
@@ -48,6 +48,7 @@ from tclewm_rl.trainers.common import (
     NonFiniteLossError,
     TrainConfig,
     autocast,
+    check_resume_config,
     finite_on_all_ranks,
     init_distributed,
     load_checkpoint,
@@ -56,7 +57,8 @@ from tclewm_rl.trainers.common import (
     resolve_device,
     resolve_precision,
     rng_state,
-    save_checkpoint,
+    run_training_loop,
+    save_if_finite,
     seed_everything,
     set_rng_state,
     shutdown_distributed,
@@ -429,12 +431,7 @@ class WorldModelTrainer:
         self.step = int(state["step"])
 
     def save(self, path: Path) -> None:
-        for name, p in self.world_model.named_parameters():
-            if not torch.isfinite(p).all():
-                raise NonFiniteLossError(
-                    f"parameter {name} is not finite at step {self.step}; checkpoint not written"
-                )
-        save_checkpoint(path, self.state_dict())
+        save_if_finite(path, self.world_model, self.step, self.state_dict())
 
 
 def _prepare_out(cfg: TrainWMConfig) -> Path:
@@ -443,7 +440,6 @@ def _prepare_out(cfg: TrainWMConfig) -> Path:
 
 def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
     """Train a world model as configured; returns the final summary (also in ``out/summary.json``)."""
-    from tqdm.auto import tqdm
 
     from tclewm_rl.modules.factories import parameter_count
 
@@ -459,17 +455,11 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
     logger_state = None
     if cfg.resume:
         state = load_checkpoint(ckpt_path, expect_format=CHECKPOINT_FORMAT)
-        saved = TrainWMConfig(**state["train_config"])
-        changed = {
-            k: (getattr(saved, k), getattr(cfg, k))
-            for k in ("preset", "method", "window", "sigreg_weight", "num_directions", "steps", "batch_size",
-                      "lr", "num_frames", "frame_skip", "seed")
-            if getattr(saved, k) != getattr(cfg, k)
-        }  # fmt: skip
-        if changed:
-            raise ValueError(
-                f"--resume with a different config than the checkpoint's: {changed} (saved, given)"
-            )
+        check_resume_config(
+            TrainWMConfig(**state["train_config"]), cfg,
+            ("preset", "method", "window", "sigreg_weight", "num_directions", "steps", "batch_size", "lr",
+             "num_frames", "frame_skip", "seed"),
+        )  # fmt: skip
         trainer.load_state_dict(state)
         logger_state = state.get("logger")
         log.info("resumed %s at step %d", ckpt_path, trainer.step)
@@ -486,55 +476,16 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
         if trainer.logger is not None and trainer.step == 0:
             trainer.logger.log_hparams({**cfg.to_dict(), "params/encoder": n_enc, "params/predictor": n_pred})
 
-    t0 = time.perf_counter()
-    bar = tqdm(
-        total=cfg.steps,
-        initial=trainer.step,
-        disable=not (cfg.progress and dist.is_main),
-        desc=f"wm[{cfg.method}]",
-    )
-    last: TensorDictBase | None = None
-    sample_s = step_s = 0.0
-    stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)
-    steady_s, steady_n = 0.0, 0
-    governor = ThreadGovernor.for_run(cfg.threads)  # threads follow the free cores (tclewm_rl.threads)
-    while trainer.step < stop_at:
-        governor.poll()
-        nxt = trainer.step + 1
-        log_now = nxt % cfg.log_every == 0 or nxt in (cfg.steps, stop_at)
-        ts = time.perf_counter()
-        batch = trainer.train_sampler.sample()
-        tu = time.perf_counter()
-        first = trainer.warmup_s is None
-        last = trainer.update(batch, diagnostics=log_now or not cfg.fast)
-        te = time.perf_counter()
-        sample_s += tu - ts
-        step_s += te - tu
-        if not first:
-            steady_s, steady_n = steady_s + te - tu, steady_n + 1
-        step = trainer.step
-        if dist.is_main and (step % cfg.log_every == 0 or step == cfg.steps):
-            if trainer.logger is not None:
-                for k, v in last.items():
-                    trainer.logger.log_scalar(f"train/{k}", float(v), step=step)
-                trainer.logger.log_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step=step)
-                trainer.logger.log_scalar("time/sample_s", sample_s / cfg.log_every, step=step)
-                trainer.logger.log_scalar("time/update_s", step_s / cfg.log_every, step=step)
-            bar.set_postfix(
-                pred=f"{float(last['loss_pred']):.4f}", sigreg=f"{float(last['sigreg']):.3f}",
-                r_var=f"{float(last.get('var_residual', torch.nan)):.3f}",
-            )  # fmt: skip
-            sample_s = step_s = 0.0
-        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
-            val = trainer.validate()
-            if dist.is_main and trainer.logger is not None:
-                for k, v in val.items():
-                    trainer.logger.log_scalar(f"val/{k}", v, step=step)
-        if dist.is_main and (step % cfg.ckpt_every == 0 or step == stop_at):
-            trainer.save(ckpt_path)
-        bar.update(1)
-    bar.close()
-    wall = time.perf_counter() - t0
+    loop = run_training_loop(
+        trainer, cfg, sample=trainer.train_sampler.sample,
+        update=lambda b, log_now: trainer.update(b, diagnostics=log_now or not cfg.fast),
+        ckpt_path=ckpt_path, desc=f"wm[{cfg.method}]", is_main=dist.is_main,
+        postfix=lambda o: {
+            "pred": f"{float(o['loss_pred']):.4f}", "sigreg": f"{float(o['sigreg']):.3f}",
+            "r_var": f"{float(o.get('var_residual', torch.nan)):.3f}",
+        },
+    )  # fmt: skip
+    last, wall = loop.last, loop.wall_s
     val = trainer.validate()
     summary = {
         "steps": trainer.step,
@@ -543,7 +494,7 @@ def train_world_model(cfg: TrainWMConfig) -> dict[str, Any]:
         "train_wall_s_this_session": round(wall, 2),
         # the first step of a session pays compilation / warm-up; steps/s is over the others
         "warmup_s": round(trainer.warmup_s, 3) if trainer.warmup_s is not None else None,
-        "steps_per_s": round(steady_n / steady_s, 3) if steady_s > 0 else None,
+        "steps_per_s": round(loop.steady_steps_per_s, 3) if loop.steady_steps_per_s else None,
         "fast": cfg.fast,
         "compiled": bool(trainer._compiled),
         "precision": trainer.precision,

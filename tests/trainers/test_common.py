@@ -86,3 +86,15 @@ def test_precision_validation():
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16", torch.device("cpu"))
     assert resolve_precision("auto", torch.device("cpu")) in ("fp32", "bf16")
+
+
+def test_save_if_finite_keeps_the_last_good_checkpoint(tmp_path):
+    from tclewm_rl.trainers.common import NonFiniteLossError, save_if_finite
+
+    net, path = torch.nn.Linear(2, 1), tmp_path / "checkpoint.pt"
+    save_if_finite(path, net, 3, {"w": net.weight.detach().clone(), "step": 3})
+    with torch.no_grad():
+        net.bias.fill_(float("nan"))
+    with pytest.raises(NonFiniteLossError, match="bias is not finite at step 4"):
+        save_if_finite(path, net, 4, {"w": net.weight.detach().clone(), "step": 4})
+    assert load_checkpoint(path)["step"] == 3
