@@ -24,6 +24,7 @@ __all__ = [
     "plot_norm_histograms",
     "plot_task_pca",
     "plot_attention_overlay",
+    "plot_comparison",
 ]
 
 
@@ -203,4 +204,91 @@ def plot_attention_overlay(
         ax.imshow(heat, cmap="jet", alpha=alpha, extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
         ax.set_title(name)
         ax.axis("off")
+    return _save(fig, path)
+
+
+_ARM_COLORS = {"raw": "#4c72b0", "tc": "#dd8452", "random": "#8c8c8c", "oracle": "#55a868"}
+
+
+def _arm_color(label: str, i: int) -> str:
+    base = label.split("_")[0]
+    return _ARM_COLORS.get(base, f"C{i % 10}")
+
+
+def plot_comparison(results: Mapping, path) -> Path:
+    """The comparison's result at a glance, from ``compare.py``'s ``results.json``.
+
+    Left: success per arm in every suite and on average; the bar is the mean over training seeds,
+    each dot one seed. Right: every difference of ``results["statistics"]["comparisons"]`` (TC − Raw,
+    trained − random) per column, with its 95 % stratified-bootstrap CI (thick) and Welch's t interval
+    over seeds (thin), in percentage points.
+
+    Examples:
+        >>> arm = {"mean": 0.4, "std": 0.0, "n_seeds": 1, "per_seed": [0.4], "rollouts": 200, "successes": 80}
+        >>> e = {"delta": 0.1, "ci": [0.02, 0.18], "p": 0.04, "welch": None}
+        >>> res = {"suites": ["spatial"], "variants": [{"label": "tc", "display": "TC"},
+        ...        {"label": "random", "display": "Random"}],
+        ...        "statistics": {"arms": {"tc": {"spatial": arm, "avg": arm},
+        ...                                "random": {"spatial": arm, "avg": arm}},
+        ...                       "comparisons": [{"a": "tc", "b": "random", "spatial": e, "avg": e}]}}
+        >>> import tempfile, os
+        >>> plot_comparison(res, os.path.join(tempfile.mkdtemp(), "r.png")).name
+        'r.png'
+    """
+    suites = list(results["suites"])
+    cols = [*suites, "avg"] if len(suites) > 1 else suites
+    col_names = [*suites, "average"] if len(suites) > 1 else suites
+    display = {v["label"]: v.get("display", v["label"]) for v in results["variants"]}
+    arms = results["statistics"]["arms"]
+    labels = [lab for lab in display if lab in arms]
+    comps = results["statistics"]["comparisons"]
+    fig = _new_figure((11, 4.2))
+    ax, axd = fig.subplots(1, 2, width_ratios=[1.25, 1])
+    width = 0.8 / max(len(labels), 1)
+    for i, lab in enumerate(labels):
+        color = _arm_color(lab, i)
+        for j, col in enumerate(cols):
+            e = arms[lab].get(col)
+            if not e:
+                continue
+            x = j + (i - (len(labels) - 1) / 2) * width
+            ax.bar(
+                x,
+                100 * e["mean"],
+                width * 0.9,
+                color=color,
+                alpha=0.75,
+                label=display[lab] if j == 0 else None,
+            )
+            pts = 100 * np.asarray(e["per_seed"], dtype=float)
+            ax.scatter(np.full(pts.shape, x), pts, s=12, color="black", zorder=3)
+    ax.set_xticks(range(len(cols)), col_names)
+    ax.set_ylabel("success rate (%)")
+    ax.set_title("success per arm (bar: mean over seeds, dots: seeds)", fontsize=10)
+    top = max((100 * max(e["per_seed"]) for lab in labels for e in arms[lab].values() if e), default=100)
+    ax.set_ylim(0, min(100, 1.3 * top + 2))  # room for the legend above the bars
+    ax.legend(fontsize=8, frameon=False, loc="upper left", ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    rows = [(c, col, name) for c in comps for col, name in zip(cols, col_names) if c.get(col)]
+    for k, (c, col, _name) in enumerate(rows):
+        e = c[col]
+        y = len(rows) - 1 - k
+        lo, hi = (100 * v for v in e["ci"])
+        axd.plot([lo, hi], [y, y], lw=4, color=_arm_color(c["a"], 0), solid_capstyle="butt")
+        right = hi
+        if e.get("welch"):
+            wl, wh = (100 * v for v in e["welch"]["ci"])
+            axd.plot([wl, wh], [y, y], lw=1, color="black")
+            right = max(hi, wh)
+        axd.plot(100 * e["delta"], y, "o", color="black", ms=4)
+        axd.annotate(
+            f"p={e['p']:.2g}", (right, y), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7
+        )
+    ticks = [f"{display[c['a']]} − {display[c['b']]}, {name}" for c, _, name in rows]
+    axd.set_yticks(range(len(rows)), ticks[::-1], fontsize=7)
+    axd.axvline(0, color="black", lw=0.8, ls="--")
+    axd.set_xlabel("Δ success (percentage points)")
+    axd.set_title("Δ: 95 % bootstrap CI (thick), Welch t over seeds (thin)", fontsize=10)
+    axd.grid(axis="x", alpha=0.3)
+    axd.margins(x=0.15)  # room for the p-values right of the intervals
     return _save(fig, path)

@@ -72,6 +72,7 @@ __all__ = [
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
 RESULTS_FORMAT = "tclewm-rl/compare/3"  # 3: per-stage wall times, concrete precision
+RESULTS_FIGURE = "results.png"  # beside results.md / results.json (analysis.plots.plot_comparison)
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
 LOCK_NAME = ".lock"
 DONE_NAME = "done.json"
@@ -1181,6 +1182,8 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
         f"{cfg.resolved('rollouts_per_task')} init states × {cfg.resolved('eval_seeds')} seed(s) per task.",
         "",
         *(_budget_lines(cfg) if cfg.budget else []),
+        f"![success per arm and every difference with its intervals]({RESULTS_FIGURE})",
+        "",
         "## Success rate (%) — mean ± std over training seeds",
         "",
         "| Method | " + " | ".join(suites) + " | Avg. | rollouts per suite |",
@@ -1304,6 +1307,13 @@ def _machines_md(machines: dict[str, int]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _results_figure(results: dict, root: Path) -> Path:
+    """``root/results.png``: success per arm and every difference with its intervals."""
+    from tclewm_rl.analysis.plots import plot_comparison
+
+    return plot_comparison(results, root / RESULTS_FIGURE)
+
+
 def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dict) -> dict:
     upstream = {}
     for suite, s in per_suite.items():
@@ -1377,6 +1387,7 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
             "machines": machines,
         }
         _write_json_atomic(root / "results.json", results)
+        _results_figure(results, root)
         md = _markdown(cfg, variants, agg, per_suite, timings) + _stage_times_md(stage_times)
         md += _machines_md(machines)
         tmp = root / "results.md.tmp"
@@ -1389,6 +1400,9 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
         (root / "results.json").exists() and (root / "results.md").exists()
     ):
         work(Path(rec["dir"]), False)  # the marker survived but the tables were deleted: rewrite them
+    elif rec["status"] == "cached" and not (root / RESULTS_FIGURE).exists():
+        # results of an older version, or a deleted figure: draw it from the results file
+        _results_figure(json.loads((root / "results.json").read_text()), root)
     return rec
 
 

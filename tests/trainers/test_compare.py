@@ -137,6 +137,11 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     assert set(_status(again)) == set(STAGES)
     assert _markers(out) == before
     assert again["results"]["success"] == res["success"]
+    # the figure of the result: linked from results.md, and redrawn from results.json when deleted
+    assert "](results.png)" in md and (out / "results.png").stat().st_size > 10_000
+    (out / "results.png").unlink()
+    run_comparison(CompareConfig(out=str(out), **TINY))
+    assert (out / "results.png").is_file() and _markers(out) == before
 
     # --plan lists every stage with its status and runs or writes nothing: a stage whose marker is
     # gone is "partial" (its files are there), one whose lock another process holds is "running",
