@@ -1447,7 +1447,34 @@ def plan_markdown(events: list[dict]) -> str:
         lines.append(f"| {status} | {e['stage']} | {e['label'] or '-'} | {e['key']} | {minutes} |")
     counts = collections.Counter("done" if e["status"] == "cached" else e["status"] for e in events)
     lines += ["", ", ".join(f"{n} {st}" for st, n in counts.items())]
+    left = _time_left(events)
+    if left is not None:
+        lines += ["", left]
     return "\n".join(lines) + "\n"
+
+
+def _time_left(events: list[dict]) -> str | None:
+    """A rough estimate of the stage time the unfinished stages need: per stage kind, the median
+    seconds of its finished stages (as recorded where they ran) times the number left."""
+    done: dict[str, list[float]] = collections.defaultdict(list)
+    for e in events:
+        if e["status"] == "cached" and e.get("seconds"):
+            done[e["stage"]].append(float(e["seconds"]))
+    left = [e["stage"] for e in events if e["status"] != "cached"]
+    if not left:
+        return None
+    known = [k for k in left if k in done]
+    sec = sum(statistics.median(done[k]) for k in known)
+    unknown = collections.Counter(k for k in left if k not in done)
+    text = (
+        f"Left: about {sec / 3600:.1f} h of stage time for {len(known)} stage(s) (each kind's median over "
+        "its finished stages; running and partial stages counted whole; divide by the processes that "
+        "share it)"
+    )
+    if unknown:
+        kinds = ", ".join(f"{n} {k}" for k, n in unknown.items())
+        text += f"; no estimate yet for {kinds} (none of their kind finished)"
+    return text + "."
 
 
 def _native_bf16(device: str) -> bool:

@@ -327,6 +327,19 @@ def test_budget_is_read_once_so_a_rewritten_file_cannot_change_a_running_compari
     assert CompareConfig(suite=["spatial"], device="cpu", budget=str(budget)).resolved("wm_steps") == 30
 
 
+def test_plan_estimates_the_time_left_from_the_finished_stages_of_each_kind():
+    from tclewm_rl.trainers.compare import plan_markdown
+
+    ev = [dict(stage="wm", status="cached", seconds=t, label="x", key="k") for t in (600, 1200, 3000)]
+    ev += [{"stage": "wm", "status": st, "label": "y", "key": "k"} for st in ("running", "to do")]
+    ev += [{"stage": "eval", "status": "to do", "label": "z", "key": "k"}]
+    md = plan_markdown(ev)
+    assert "3 done, 1 running, 2 to do" in md
+    assert "about 0.7 h of stage time for 2 stage(s)" in md  # 2 x the median (1200 s)
+    assert "no estimate yet for 1 eval" in md
+    assert "Left:" not in plan_markdown(ev[:3])  # nothing left
+
+
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]
