@@ -1536,24 +1536,30 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         tasks = data["config"]["tasks"]
 
         def ordered(items):
+            """Forward's order, or its reverse: every kind of stage is walked over one canonical list,
+            so the two processes meet once per kind instead of queueing behind each other."""
             items = list(items)
             return items[::-1] if rev else items
 
+        method_jobs = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
+        by_label = {v.label: v for v in variants}
         baseline_jobs = ordered((sd, b) for sd in range(cfg.seeds) for b in baselines)
         if rev and last >= STAGES.index("bc"):  # first: the other process starts with the world models
             _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
         if last >= STAGES.index("wm"):
-            for seed, v in ordered((seed, v) for seed in range(cfg.seeds) for v in variants):
-                s["wm"][(v.label, seed)] = _wm_stage(cache, cfg, data, v, seed)
+            for lab, seed in ordered(method_jobs):
+                s["wm"][(lab, seed)] = _wm_stage(cache, cfg, data, by_label[lab], seed)
         if last >= STAGES.index("bc"):
-            for (lab, seed), wm in ordered(s["wm"].items()):
+            for lab, seed in ordered(method_jobs):
+                wm = s["wm"][(lab, seed)]
                 s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
             if not rev:
                 _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
         if last >= STAGES.index("eval"):
-            for (lab, seed), bc in ordered(s["bc"].items()):
+            eval_jobs = [*method_jobs, *((b.label, sd) for sd in range(cfg.seeds) for b in baselines)]
+            for lab, seed in ordered(eval_jobs):
                 s["eval"][(lab, seed)] = _eval_stage(
-                    cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}"
+                    cache, cfg, suite, tasks, s["bc"][(lab, seed)], f"{suite}/{lab}/seed{seed}"
                 )
         if last >= STAGES.index("analyze"):
             for seed in ordered(range(cfg.seeds)):

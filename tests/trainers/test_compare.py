@@ -340,6 +340,23 @@ def test_plan_estimates_the_time_left_from_the_finished_stages_of_each_kind():
     assert "Left:" not in plan_markdown(ev[:3])  # nothing left
 
 
+def test_reverse_order_walks_every_stage_kind_in_the_opposite_direction(tmp_path):
+    """A second process (--order reverse) meets the first once per stage kind: were both to take the
+    BCs or evaluations in one order, the second would wait behind the first at every stage."""
+    runs = {}
+    for order in ("forward", "reverse"):
+        cfg = CompareConfig(out=str(tmp_path / "cmp"), plan=True, order=order, **{**TINY, "seeds": 2})
+        runs[order] = run_comparison(cfg)["stages"]
+    assert not (tmp_path / "cmp" / "stages.jsonl").exists()  # the plan wrote nothing
+    for kind in ("wm", "bc", "eval", "analyze"):
+        fwd = [e["key"] for e in runs["forward"] if e["stage"] == kind]
+        rev = [e["key"] for e in runs["reverse"] if e["stage"] == kind]
+        assert len(fwd) > 1 and rev == fwd[::-1], kind
+    # the baselines' BCs, which need no world model, come first in reverse, last in forward
+    assert runs["reverse"][1]["label"].split("/")[1] in ("random", "oracle")
+    assert runs["forward"][1]["stage"] == "wm"
+
+
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]
