@@ -50,6 +50,7 @@ import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -464,11 +465,15 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
         raise
 
 
+class StageBusy(RuntimeError):
+    """A stage another process is running, raised instead of waiting (``StageCache(wait=False)``)."""
+
+
 class _StageLock:
     """An exclusive ``fcntl.flock`` on a file, held while a stage runs (a no-op where flock is missing)."""
 
-    def __init__(self, path: Path, what: str):
-        self.path, self.what, self.fd = path, what, None
+    def __init__(self, path: Path, what: str, *, wait: bool = True):
+        self.path, self.what, self.fd, self.wait = path, what, None, wait
 
     def __enter__(self):
         try:
@@ -479,6 +484,10 @@ class _StageLock:
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            if not self.wait:
+                os.close(self.fd)
+                self.fd = None
+                raise StageBusy(self.what) from None
             log.info("stage %s is running in another process; waiting for it", self.what)
             fcntl.flock(self.fd, fcntl.LOCK_EX)
         return self
@@ -535,10 +544,13 @@ class StageCache:
         'cached'
     """
 
-    def __init__(self, root: str | os.PathLike, *, device: str = "cpu", plan: bool = False):
+    def __init__(
+        self, root: str | os.PathLike, *, device: str = "cpu", plan: bool = False, wait: bool = True
+    ):
         self.root = Path(root)
         self.device = device
         self.plan = plan  # only list the stages: an unfinished one is not run (see ``run``)
+        self.wait = wait  # False: a stage another process runs raises StageBusy instead of waiting
         self.stages = self.root / "stages"
         self.events: list[dict] = []
 
@@ -574,7 +586,7 @@ class StageCache:
         d.mkdir(parents=True, exist_ok=True)
         # One process per stage: a second process on the same --out (e.g. compare.py --order
         # reverse) waits here, then finds the stage done. The OS drops the lock when a process dies.
-        with _StageLock(d / LOCK_NAME, f"{stage}-{key} ({label or '-'})"):
+        with _StageLock(d / LOCK_NAME, f"{stage}-{key} ({label or '-'})", wait=self.wait):
             rec = self._cached(done, key, d, label)
             if rec is not None:
                 return rec
@@ -1409,13 +1421,73 @@ def _report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: di
 # ----------------------------------------------------------------------------------------------
 # The recipe
 # ----------------------------------------------------------------------------------------------
-def _baseline_bcs(cache: StageCache, cfg: CompareConfig, s: dict, data: dict, suite: str, jobs) -> None:
-    """BC on the baseline encoders; they read no world model (random: the preset's architecture,
-    initialised at the seed), so they can run before any world model has trained."""
-    for seed, b in jobs:
-        s["bc"][(b.label, seed)] = _bc_stage(
-            cache, cfg, data, None, seed, f"{suite}/{b.label}/seed{seed}", encoder=b.label
-        )
+@dataclass(frozen=True)
+class _Job:
+    """One stage of the recipe: its id, the ids it reads, and how to run it (which files its record)."""
+
+    id: tuple
+    deps: tuple
+    run: Callable[[], None]
+
+
+def _baseline_bc(cache, cfg, s, data, suite, lab, seed) -> None:
+    s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, None, seed, f"{suite}/{lab}/seed{seed}", encoder=lab)
+
+
+def _method_wm(cache, cfg, s, data, v, seed) -> None:
+    s["wm"][(v.label, seed)] = _wm_stage(cache, cfg, data, v, seed)
+
+
+def _method_bc(cache, cfg, s, data, suite, lab, seed) -> None:
+    wm = s["wm"][(lab, seed)]
+    s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
+
+
+def _eval_job(cache, cfg, s, suite, tasks, lab, seed) -> None:
+    bc = s["bc"][(lab, seed)]
+    s["eval"][(lab, seed)] = _eval_stage(cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}")
+
+
+def _analyze_job(cache, cfg, s, data, variants, suite, seed) -> None:
+    wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
+    s["analyze"][seed] = _analyze_stage(
+        cache, cfg, data, wms, f"{suite}/seed{seed}", random_seed=seed if "random" in cfg.baselines else None
+    )
+
+
+BUSY_POLL_S = 20.0  # how often a process with nothing else to do looks again at the stages others hold
+
+
+def _run_jobs(cache: StageCache, jobs: Sequence[_Job]) -> None:
+    """Run ``jobs`` in their order, each once its inputs are done. A stage another process holds is
+    passed over for the next one that is ready (another kind of stage included, e.g. an evaluation
+    while the other process trains the last BC), and taken up again when it is done there: the
+    processes sharing a comparison wait only when nothing else is left to do."""
+    pending, done = list(jobs), set()
+    known = {j.id for j in jobs}
+    busy_logged: set = set()
+    while pending:
+        ready = [j for j in pending if all(d in done or d not in known for d in j.deps)]
+        ran = False
+        for j in ready:
+            previous, cache.wait = cache.wait, False
+            try:
+                j.run()
+            except StageBusy as e:
+                if j.id not in busy_logged:
+                    log.info("stage %s is running in another process; going on with the next one", e)
+                    busy_logged.add(j.id)
+                continue
+            finally:
+                cache.wait = previous
+            pending.remove(j)
+            done.add(j.id)
+            ran = True
+            break  # from the top: an earlier job of this order may have become ready
+        if not ran:
+            if not ready:
+                raise RuntimeError(f"stages {[j.id for j in pending]} wait on inputs no job makes")
+            time.sleep(BUSY_POLL_S)  # everything ready is held elsewhere: look again
 
 
 def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -> dict:
@@ -1464,17 +1536,19 @@ def _time_left(events: list[dict]) -> str | None:
     if not left:
         return None
     known = [k for k in left if k in done]
-    sec = sum(statistics.median(done[k]) for k in known)
     unknown = collections.Counter(k for k in left if k not in done)
-    text = (
-        f"Left: about {sec / 3600:.1f} h of stage time for {len(known)} stage(s) (each kind's median over "
-        "its finished stages; running and partial stages counted whole; divide by the processes that "
-        "share it)"
-    )
+    parts = []
+    if known:
+        sec = sum(statistics.median(done[k]) for k in known)
+        parts.append(
+            f"about {sec / 3600:.1f} h of stage time for {len(known)} stage(s) (each kind's median over its "
+            "finished stages; running and partial stages counted whole; divide by the processes that "
+            "share it)"
+        )
     if unknown:
         kinds = ", ".join(f"{n} {k}" for k, n in unknown.items())
-        text += f"; no estimate yet for {kinds} (none of their kind finished)"
-    return text + "."
+        parts.append(f"no estimate yet for {kinds} (none of their kind finished)")
+    return "Left: " + "; ".join(parts) + "."
 
 
 def _native_bf16(device: str) -> bool:
@@ -1543,31 +1617,44 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
 
         method_jobs = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
         by_label = {v.label: v for v in variants}
-        baseline_jobs = ordered((sd, b) for sd in range(cfg.seeds) for b in baselines)
-        if rev and last >= STAGES.index("bc"):  # first: the other process starts with the world models
-            _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
+        base_jobs = [(b.label, sd) for sd in range(cfg.seeds) for b in baselines]
+        jobs: list[_Job] = []  # in this process's order of preference
+        bc_jobs = [
+            _Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, suite, lab, sd))
+            for lab, sd in ordered(base_jobs)
+        ] if last >= STAGES.index("bc") else []  # fmt: skip
+        jobs += bc_jobs if rev else []  # first: the other process starts with the world models
         if last >= STAGES.index("wm"):
-            for lab, seed in ordered(method_jobs):
-                s["wm"][(lab, seed)] = _wm_stage(cache, cfg, data, by_label[lab], seed)
+            jobs += [
+                _Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, s, data, by_label[lab], sd))
+                for lab, sd in ordered(method_jobs)
+            ]
         if last >= STAGES.index("bc"):
-            for lab, seed in ordered(method_jobs):
-                wm = s["wm"][(lab, seed)]
-                s["bc"][(lab, seed)] = _bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
-            if not rev:
-                _baseline_bcs(cache, cfg, s, data, suite, baseline_jobs)
-        if last >= STAGES.index("eval"):
-            eval_jobs = [*method_jobs, *((b.label, sd) for sd in range(cfg.seeds) for b in baselines)]
-            for lab, seed in ordered(eval_jobs):
-                s["eval"][(lab, seed)] = _eval_stage(
-                    cache, cfg, suite, tasks, s["bc"][(lab, seed)], f"{suite}/{lab}/seed{seed}"
+            jobs += [
+                _Job(
+                    ("bc", lab, sd),
+                    (("wm", lab, sd),),
+                    partial(_method_bc, cache, cfg, s, data, suite, lab, sd),
                 )
+                for lab, sd in ordered(method_jobs)
+            ]
+            jobs += [] if rev else bc_jobs
+        if last >= STAGES.index("eval"):
+            jobs += [
+                _Job(
+                    ("eval", lab, sd),
+                    (("bc", lab, sd),),
+                    partial(_eval_job, cache, cfg, s, suite, tasks, lab, sd),
+                )
+                for lab, sd in ordered([*method_jobs, *base_jobs])
+            ]
         if last >= STAGES.index("analyze"):
-            for seed in ordered(range(cfg.seeds)):
-                wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
-                s["analyze"][seed] = _analyze_stage(
-                    cache, cfg, data, wms, f"{suite}/seed{seed}",
-                    random_seed=seed if "random" in cfg.baselines else None,
-                )  # fmt: skip
+            jobs += [
+                _Job(("analyze", sd), tuple(("wm", v.label, sd) for v in variants),
+                     partial(_analyze_job, cache, cfg, s, data, variants, suite, sd))
+                for sd in ordered(range(cfg.seeds))
+            ]  # fmt: skip
+        _run_jobs(cache, jobs)
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
     if cfg.plan:
         return {"stages": cache.events, "results": None, "plan": plan_markdown(cache.events)}

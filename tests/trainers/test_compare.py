@@ -338,6 +338,7 @@ def test_plan_estimates_the_time_left_from_the_finished_stages_of_each_kind():
     assert "about 0.7 h of stage time for 2 stage(s)" in md  # 2 x the median (1200 s)
     assert "no estimate yet for 1 eval" in md
     assert "Left:" not in plan_markdown(ev[:3])  # nothing left
+    assert "Left: no estimate yet for 1 eval" in plan_markdown(ev[-1:])  # nothing of its kind finished
 
 
 def test_reverse_order_walks_every_stage_kind_in_the_opposite_direction(tmp_path):
@@ -355,6 +356,35 @@ def test_reverse_order_walks_every_stage_kind_in_the_opposite_direction(tmp_path
     # the baselines' BCs, which need no world model, come first in reverse, last in forward
     assert runs["reverse"][1]["label"].split("/")[1] in ("random", "oracle")
     assert runs["forward"][1]["stage"] == "wm"
+
+
+def test_a_stage_another_process_holds_is_passed_over_until_it_is_free(tmp_path, monkeypatch):
+    """The scheduler of run_comparison: with stage a held elsewhere, this process runs c (ready, later
+    in its order) instead of waiting, then a once its lock is free, then b, which reads a."""
+    import threading
+
+    import tclewm_rl.trainers.compare as compare
+
+    monkeypatch.setattr(compare, "BUSY_POLL_S", 0.05)
+    cache, order = StageCache(tmp_path), []
+
+    def job(name, deps=()):
+        def run():
+            rec = cache.run("demo", {"n": name}, {}, lambda d, resumed: {"v": name})
+            order.append((rec["outputs"]["v"], rec["status"]))
+
+        return compare._Job((name,), deps, run)
+
+    d = cache.path("demo", stage_key("demo", {"n": "a"}, {}))
+    d.mkdir(parents=True)
+    # another open file description: flock conflicts within a process as it does across processes
+    held = _StageLock(d / LOCK_NAME, "a").__enter__()
+    threading.Timer(0.5, held.__exit__, args=(None, None, None)).start()
+    compare._run_jobs(cache, [job("a"), job("b", (("a",),)), job("c")])
+    assert order == [("c", "ran"), ("a", "ran"), ("b", "ran")]
+    assert cache.wait  # restored
+    with pytest.raises(RuntimeError, match="wait on inputs no job makes"):
+        compare._run_jobs(cache, [compare._Job(("x",), (("y",),), lambda: None), job("y", (("x",),))])
 
 
 def test_config_validation_and_variants():
