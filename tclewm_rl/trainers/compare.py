@@ -78,6 +78,8 @@ STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidate
 LOCK_NAME = ".lock"
 DONE_NAME = "done.json"
 EVENTS_NAME = "stages.jsonl"
+ATTEMPTS_NAME = ".attempts.json"  # seconds of every attempt at a stage, kept up while it runs
+HEARTBEAT_S = 30.0
 PAPER_SIGREG_WEIGHT = 0.09
 PAPER_WINDOW = 4
 BASELINES: tuple[str, ...] = ("random", "oracle")
@@ -518,7 +520,47 @@ class _StageLock:
 
 def _attempt_left_files(d: Path) -> bool:
     """Whether an unfinished attempt left files in stage directory ``d`` (beyond its config and lock)."""
-    return any(p.name not in ("config.json", LOCK_NAME) for p in d.iterdir())
+    return any(
+        p.name not in ("config.json", LOCK_NAME) and not p.name.startswith(ATTEMPTS_NAME) for p in d.iterdir()
+    )
+
+
+class _AttemptClock:
+    """The seconds of this attempt at a stage, written to ``d/.attempts.json`` every ``HEARTBEAT_S``
+    (and at the end) beside those of earlier attempts, so that a stage resumed after a stop reports
+    the time of all its attempts (a stopped one to within a heartbeat), not only of the last."""
+
+    def __init__(self, d: Path):
+        import threading
+
+        self.path = d / ATTEMPTS_NAME
+        try:
+            self.earlier = {k: float(v) for k, v in json.loads(self.path.read_text()).items()}
+        except (FileNotFoundError, ValueError, AttributeError):
+            self.earlier = {}
+        self.name = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) + f"/{os.getpid()}/{len(self.earlier)}"
+        self.t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="stage-attempt-clock", daemon=True)
+        self._thread.start()
+
+    def seconds(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def _write(self) -> dict[str, float]:
+        attempts = {**self.earlier, self.name: round(self.seconds(), 2)}
+        _write_json_atomic(self.path, attempts)
+        return attempts
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            self._write()
+
+    def stop(self) -> dict[str, float]:
+        """Stop the clock; every attempt's seconds, this one's last."""
+        self._stop.set()
+        self._thread.join()
+        return self._write()
 
 
 def _unfinished_status(d: Path) -> str:
@@ -608,8 +650,11 @@ class StageCache:
             d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
         )
         log.info("stage %s-%s (%s): %s", stage, key, label or "-", "resuming" if resumed else "running")
-        t0 = time.perf_counter()
-        outputs = work(d, resumed)
+        clock = _AttemptClock(d)
+        try:
+            outputs = work(d, resumed)
+        finally:
+            attempts = clock.stop()
         rec = {
             "stage": stage,
             "key": key,
@@ -617,7 +662,9 @@ class StageCache:
             "config": dict(config),
             "inputs": in_keys,
             "outputs": outputs,
-            "seconds": round(time.perf_counter() - t0, 2),
+            # every attempt's wall time (a stopped one's to within HEARTBEAT_S), and their sum
+            "seconds": round(sum(attempts.values()), 2),
+            "attempt_seconds": list(attempts.values()),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": machine_info(self.device),  # what "seconds" was measured on
         }

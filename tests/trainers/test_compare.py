@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -385,6 +386,30 @@ def test_a_stage_another_process_holds_is_passed_over_until_it_is_free(tmp_path,
     assert cache.wait  # restored
     with pytest.raises(RuntimeError, match="wait on inputs no job makes"):
         compare._run_jobs(cache, [compare._Job(("x",), (("y",),), lambda: None), job("y", (("x",),))])
+
+
+def test_a_resumed_stage_reports_the_seconds_of_all_its_attempts(tmp_path, monkeypatch):
+    import tclewm_rl.trainers.compare as compare
+
+    monkeypatch.setattr(compare, "HEARTBEAT_S", 0.05)
+    cache = StageCache(tmp_path)
+
+    def stopped(d, resumed):  # the first attempt is stopped after ~0.3 s, with files left
+        (d / "checkpoint.pt").write_bytes(b"x")
+        time.sleep(0.3)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cache.run("demo", {"n": 1}, {}, stopped)
+    rec = cache.run("demo", {"n": 1}, {}, lambda d, resumed: (time.sleep(0.1), {"resumed": resumed})[1])
+    assert rec["status"] == "resumed" and rec["outputs"]["resumed"] is True
+    first, second = rec["attempt_seconds"]
+    assert (
+        first >= 0.25 and 0.1 <= second < first and rec["seconds"] == pytest.approx(first + second, abs=0.02)
+    )
+    # the clock's own file does not count as files left by an attempt
+    fresh = StageCache(tmp_path / "other").run("demo", {"n": 2}, {}, lambda d, resumed: {"resumed": resumed})
+    assert fresh["outputs"]["resumed"] is False and len(fresh["attempt_seconds"]) == 1
 
 
 def test_config_validation_and_variants():
