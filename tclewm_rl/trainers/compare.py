@@ -320,8 +320,8 @@ class CompareConfig:
         and report line of a run comes from the same reading, even if the file is rewritten meanwhile."""
         snap = self.__dict__.get("_budget_read")  # not a dataclass field: to_dict() and keys ignore it
         if snap is None or snap[0] != self.budget:
-            budget, precision = read_budget(self.budget), budget_precision(self.budget)
-            snap = (self.budget, budget, precision, json.loads(Path(self.budget).read_text()))
+            rec = _budget_file(self.budget)  # one reading of the file
+            snap = (self.budget, _budget_of(rec, self.budget), _precision_of(rec, self.budget), rec)
             self.__dict__["_budget_read"] = snap
         return snap[1], snap[2], snap[3]
 
@@ -343,8 +343,8 @@ class CompareConfig:
         return dataclasses.asdict(self)
 
 
-def read_budget(path: str | os.PathLike) -> dict[str, int]:
-    """The budget (``demos_per_task``, ``wm_steps``, ``bc_steps``) of a pilot's ``budget.json``."""
+def _budget_file(path: str | os.PathLike) -> dict:
+    """The parsed record of a pilot's ``budget.json``, with its format checked."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(
@@ -357,23 +357,37 @@ def read_budget(path: str | os.PathLike) -> dict[str, int]:
         raise ValueError(f"budget file {p} is not JSON ({e}); pass the budget.json the pilot wrote") from e
     if not isinstance(rec, dict) or rec.get("format") != BUDGET_FORMAT:
         raise ValueError(f"{p} is not a pilot budget file (expected format {BUDGET_FORMAT!r})")
+    return rec
+
+
+def _budget_of(rec: dict, path) -> dict[str, int]:
     bad = {k: rec.get(k) for k in BUDGET_KEYS if not (isinstance(rec.get(k), int) and rec[k] >= 1)}
     if bad:
-        raise ValueError(f"budget file {p}: {bad} must be integers >= 1 (keys {list(BUDGET_KEYS)})")
+        raise ValueError(f"budget file {path}: {bad} must be integers >= 1 (keys {list(BUDGET_KEYS)})")
     return {k: int(rec[k]) for k in BUDGET_KEYS}
+
+
+def _precision_of(rec: dict, path) -> str | None:
+    prec = rec.get("precision")
+    p = prec.get("wm") if isinstance(prec, dict) else prec
+    if p is None:
+        return None
+    if p not in ("fp32", "bf16"):
+        raise ValueError(f"budget file {path}: precision {prec!r} must be 'fp32' or 'bf16' (or absent)")
+    return p
+
+
+def read_budget(path: str | os.PathLike) -> dict[str, int]:
+    """The budget (``demos_per_task``, ``wm_steps``, ``bc_steps``) of a pilot's ``budget.json``."""
+    return _budget_of(_budget_file(path), path)
 
 
 def budget_precision(path: str | os.PathLike) -> str | None:
     """The world model's concrete training precision in the pilot that wrote ``path`` (``"fp32"`` or
     ``"bf16"``), or None for a budget file that does not record it."""
-    read_budget(path)  # the same checks and errors
-    rec = json.loads(Path(path).read_text()).get("precision")
-    p = rec.get("wm") if isinstance(rec, dict) else rec
-    if p is None:
-        return None
-    if p not in ("fp32", "bf16"):
-        raise ValueError(f"budget file {path}: precision {rec!r} must be 'fp32' or 'bf16' (or absent)")
-    return p
+    rec = _budget_file(path)
+    _budget_of(rec, path)  # the same checks and errors
+    return _precision_of(rec, path)
 
 
 @dataclass(frozen=True)
@@ -627,7 +641,8 @@ class StageCache:
             return self._event({**rec, "dir": str(d), "status": _unfinished_status(d)}, label)
         d.mkdir(parents=True, exist_ok=True)
         # One process per stage: a second process on the same --out (e.g. compare.py --order
-        # reverse) waits here, then finds the stage done. The OS drops the lock when a process dies.
+        # reverse) waits here, then finds the stage done, or with wait=False raises StageBusy and
+        # goes on with another stage (_run_jobs). The OS drops the lock when a process dies.
         with _StageLock(d / LOCK_NAME, f"{stage}-{key} ({label or '-'})", wait=self.wait):
             rec = self._cached(done, key, d, label)
             if rec is not None:
@@ -1513,28 +1528,27 @@ def _run_jobs(cache: StageCache, jobs: Sequence[_Job]) -> None:
     pending, done = list(jobs), set()
     known = {j.id for j in jobs}
     busy_logged: set = set()
-    while pending:
-        ready = [j for j in pending if all(d in done or d not in known for d in j.deps)]
-        ran = False
-        for j in ready:
-            previous, cache.wait = cache.wait, False
-            try:
-                j.run()
-            except StageBusy as e:
-                if j.id not in busy_logged:
-                    log.info("stage %s is running in another process; going on with the next one", e)
-                    busy_logged.add(j.id)
-                continue
-            finally:
-                cache.wait = previous
-            pending.remove(j)
-            done.add(j.id)
-            ran = True
-            break  # from the top: an earlier job of this order may have become ready
-        if not ran:
+    previous, cache.wait = cache.wait, False
+    try:
+        while pending:
+            ready = [j for j in pending if all(d in done or d not in known for d in j.deps)]
             if not ready:
                 raise RuntimeError(f"stages {[j.id for j in pending]} wait on inputs no job makes")
-            time.sleep(BUSY_POLL_S)  # everything ready is held elsewhere: look again
+            for j in ready:
+                try:
+                    j.run()
+                except StageBusy as e:
+                    if j.id not in busy_logged:
+                        log.info("stage %s is running in another process; going on with the next one", e)
+                        busy_logged.add(j.id)
+                    continue
+                pending.remove(j)
+                done.add(j.id)
+                break  # from the top: an earlier job of this order may have become ready
+            else:
+                time.sleep(BUSY_POLL_S)  # everything ready is held elsewhere: look again
+    finally:
+        cache.wait = previous
 
 
 def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -> dict:
