@@ -18,6 +18,10 @@ robomimic names (``agentview_image``, ``robot0_eye_in_hand_image``, ``robot0_eef
 Image convention: robosuite renders with OpenGL's bottom-left origin, so frames in files whose
 ``macros_image_convention`` is ``"opengl"`` (and, by robosuite's default, files without the
 attribute) are upside down; they are flipped vertically here so that imported frames are upright.
+This is a vertical flip, not the 180-degree turn of OpenVLA's RLDS conversion: point clouds from
+LIBERO's two cameras line up with the recorded camera poses only after a vertical flip
+(openvla/openvla#295; the upside-down demo frames: Lifelong-Robot-Learning/LIBERO#11), while the turn
+also mirrors left and right.
 Images are then resized to ``image_size`` (``cv2.INTER_AREA``) and stored as uint8 [3, H, W].
 Quaternions are stored w, x, y, z (MuJoCo order). Entries the file does not have (LIBERO has no
 joint velocities) are left out of the dataset rather than invented.
