@@ -288,7 +288,8 @@ def plot_comparison(results: Mapping, path) -> Path:
     axd.set_yticks(range(len(rows)), ticks[::-1], fontsize=7)
     axd.axvline(0, color="black", lw=0.8, ls="--")
     axd.set_xlabel("Δ success (percentage points)")
-    axd.set_title("Δ: 95 % bootstrap CI (thick), Welch t over seeds (thin)", fontsize=10)
+    # two short lines: the long tick labels push this axis right, and one long line ran off the figure
+    axd.set_title("Δ with 95 % intervals\nthick: stratified bootstrap; thin: Welch t over seeds", fontsize=9)
     axd.grid(axis="x", alpha=0.3)
-    axd.margins(x=0.15)  # room for the p-values right of the intervals
+    axd.margins(x=0.25)  # room for the p-values right of the intervals
     return _save(fig, path)
