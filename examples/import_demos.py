@@ -45,12 +45,21 @@ def main(argv=None) -> None:
         default="auto",
         help="HDF5: 'auto' reads data.attrs['macros_image_convention'] (opengl = stored upside down)",
     )
+    parser.add_argument(
+        "--task-order",
+        choices=["auto", "libero", "files"],
+        default="auto",
+        help="HDF5: task ids in LIBERO's benchmark order when the files are one LIBERO suite's (auto), "
+        "always (libero: an error otherwise) or in the order of the files (files)",
+    )
     parser.add_argument("--max-demos-per-file", type=int, default=None)
     parser.add_argument("--val-fraction", type=float, default=0.1)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     args = parser.parse_args(argv)
     if args.camera_map and not args.lerobot:
         parser.error("--camera-map applies to --lerobot only")
+    if args.task_order != "auto" and not args.hdf5:
+        parser.error("--task-order applies to --hdf5 only")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import import_hdf5, import_mcap  # after argparse: --help stays instant
 
@@ -79,6 +88,7 @@ def main(argv=None) -> None:
             suite=args.suite or "libero",
             image_convention=args.image_convention,
             max_demos_per_file=args.max_demos_per_file,
+            task_order=args.task_order,
             overwrite=args.overwrite,
             val_fraction=args.val_fraction,
         )

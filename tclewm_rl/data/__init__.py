@@ -4,6 +4,7 @@
 - :class:`WindowSampler`: [B, T] windows with frame skip on TorchRL's ``SliceSampler``.
 - :func:`export_mcap` / :func:`import_mcap`: Foxglove-viewable MCAP and back.
 - :func:`import_hdf5`: LIBERO / robomimic HDF5 (needs the ``hdf5`` extra).
+- :data:`LIBERO_TASKS`: LIBERO's task names per suite, in its benchmark order.
 - :func:`export_lerobot` / :func:`import_lerobot`: LeRobot v3.0 datasets (parquet + MP4) and back.
 """
 
@@ -26,6 +27,7 @@ from tclewm_rl.data.dataset import (
 )
 from tclewm_rl.data.hdf5_import import import_hdf5, read_hdf5_demos
 from tclewm_rl.data.lerobot import export_lerobot, import_lerobot
+from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
 from tclewm_rl.data.mcap_io import export_mcap, import_mcap, mcap_summary, read_mcap_episodes
 from tclewm_rl.data.sampler import WindowConfig, WindowSampler, window_table
 
@@ -34,6 +36,7 @@ __all__ = [
     "STORAGE_DIRNAME",
     "DatasetError",
     "DemoDataset",
+    "LIBERO_TASKS",
     "WindowConfig",
     "WindowSampler",
     "export_lerobot",
@@ -41,6 +44,7 @@ __all__ = [
     "import_hdf5",
     "import_lerobot",
     "import_mcap",
+    "libero_suite_of",
     "mcap_summary",
     "read_hdf5_demos",
     "read_manifest",

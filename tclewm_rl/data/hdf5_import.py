@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
 from tclewm_rl.data.dataset import DatasetError, DemoDataset
+from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
 
 logger = logging.getLogger(__name__)
 
@@ -116,6 +117,60 @@ def _task_name(data_group, path: Path) -> tuple[str, str]:
     return path.stem.removesuffix("_demo"), instruction
 
 
+def peek_hdf5_task(path: str | os.PathLike) -> str:
+    """The task name of one LIBERO/robomimic file, read from its attributes alone (no frames)."""
+    path = Path(path)
+    with _open_file(path) as f:
+        return _task_name(f["data"], path)[0]
+
+
+def _open_file(path: Path):
+    """The open h5py file at ``path``, checked to hold the LIBERO/robomimic ``data`` group."""
+    h5py = _h5py()
+    if not path.exists():
+        raise FileNotFoundError(f"HDF5 file {path} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from err
+    if "data" not in f:
+        keys = list(f.keys())
+        f.close()
+        raise DatasetError(
+            f"{path} has no 'data' group (top-level groups: {keys}); expected the "
+            "LIBERO/robomimic layout data/demo_N/{actions, obs/...}"
+        )
+    return f
+
+
+def _order_tasks(paths: list[Path], task_order: str) -> tuple[list[Path], str | None]:
+    """(the files in task-id order, the LIBERO suite whose benchmark ids they follow or None)."""
+    if task_order not in ("auto", "libero", "files"):
+        raise ValueError(f"{task_order=} must be 'auto', 'libero' or 'files'")
+    if task_order == "files":
+        return paths, None
+    tasks = [peek_hdf5_task(p) for p in paths]
+    suite = libero_suite_of(tasks)
+    if suite is None:
+        if task_order == "libero":
+            known = sorted({t for names in LIBERO_TASKS.values() for t in names})
+            unknown = [t for t in tasks if t not in known]
+            twice = sorted({t for t in tasks if tasks.count(t) > 1})
+            raise DatasetError(
+                "task_order='libero' needs files of one LIBERO suite, each task once; "
+                + (f"not LIBERO tasks: {unknown}; " if unknown else "")
+                + (f"tasks given twice: {twice}; " if twice else "")
+                + ("" if unknown or twice else f"the tasks {tasks} span several suites; ")
+                + "import one suite at a time, or pass task_order='files' (--task-order files) to number "
+                "the tasks in the order of the files"
+            )
+        logger.info("tasks are not one LIBERO suite's; task ids follow the order of the files")
+        return paths, None
+    rank = {name: i for i, name in enumerate(LIBERO_TASKS[suite])}
+    order = sorted(range(len(paths)), key=lambda i: rank[tasks[i]])
+    return [paths[i] for i in order], suite
+
+
 def read_hdf5_demos(
     path: str | os.PathLike,
     *,
@@ -132,20 +187,8 @@ def read_hdf5_demos(
     """
     if image_convention not in ("auto", "opengl", "opencv"):
         raise ValueError(f"{image_convention=} must be 'auto', 'opengl' or 'opencv'")
-    h5py = _h5py()
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"HDF5 file {path} does not exist")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from err
-    with f:
-        if "data" not in f:
-            raise DatasetError(
-                f"{path} has no 'data' group (top-level groups: {list(f.keys())}); expected the "
-                "LIBERO/robomimic layout data/demo_N/{actions, obs/...}"
-            )
+    with _open_file(path) as f:
         data = f["data"]
         convention = image_convention
         if convention == "auto":
@@ -246,11 +289,18 @@ def import_hdf5(
     val_fraction: float = 0.1,
     split_seed: int = 0,
     control_hz: float = 20.0,
+    task_order: str = "auto",
     progress: bool = True,
 ) -> DemoDataset:
     """Import LIBERO/robomimic HDF5 file(s) (one task per file) into a new dataset at ``out``.
 
-    Task ids follow the order of ``paths``; a directory is expanded to its sorted ``*.hdf5`` files.
+    A directory is expanded to its sorted ``*.hdf5`` files. Task ids: with ``task_order="auto"``
+    (the default), files whose tasks all belong to one LIBERO suite (:data:`LIBERO_TASKS`) are
+    numbered in that suite's benchmark order, so that with the whole suite task ``i`` is LIBERO's
+    task ``i`` whatever order the files came in (with part of a suite, the ids are 0..n-1 in
+    LIBERO's order; ``manifest["source"]["libero_task_ids"]`` has LIBERO's own); other files are
+    numbered in the order of ``paths``. ``"libero"`` insists on one LIBERO suite (a clear error
+    otherwise); ``"files"`` always follows ``paths``.
     """
     if isinstance(paths, (str, os.PathLike)):
         p = Path(paths)
@@ -258,6 +308,7 @@ def import_hdf5(
         if not paths:
             raise DatasetError(f"no .hdf5 files in {p}")
     paths = [Path(p) for p in paths]
+    paths, libero_suite = _order_tasks(paths, task_order)
     files, episodes, infos = [], [], []
     for task_id, path in enumerate(tqdm(paths, desc="import hdf5", unit="file", disable=not progress)):
         info, eps, ep_infos = read_hdf5_demos(
@@ -284,7 +335,19 @@ def import_hdf5(
             "tasks": [f["task"] for f in files],
             "instructions": [f["instruction"] for f in files],
             "env_config": {"image_size": image_size, "cameras": cameras, "control_hz": control_hz},
-            "source": {"kind": "hdf5", "files": files},
+            "source": {
+                "kind": "hdf5",
+                "files": files,
+                "task_order": "libero" if libero_suite else "files",
+                **(
+                    {
+                        "libero_suite": libero_suite,
+                        "libero_task_ids": [LIBERO_TASKS[libero_suite].index(f["task"]) for f in files],
+                    }
+                    if libero_suite
+                    else {}
+                ),
+            },
         },
     )
     ds.append_episodes(episodes, episode_info=infos, status="complete")

@@ -43,3 +43,23 @@ def test_import_hdf5_cli(tmp_path):
     assert res.returncode == 0, res.stderr
     ds = DemoDataset.open(tmp_path / "ds")
     assert ds.num_episodes == 2 and ds.schema["pixels/agentview"]["shape"] == [3, 16, 16]
+
+
+def test_import_hdf5_cli_task_order(tmp_path):
+    bad = _run(
+        "import_demos.py", "--mcap", tmp_path / "x.mcap", "--out", tmp_path / "ds", "--task-order", "files"
+    )
+    assert bad.returncode != 0 and "--task-order applies to --hdf5 only" in bad.stderr
+    path = write_libero_file(tmp_path / "t.hdf5", bddl="x/MY_TASK.bddl")
+    res = _run(
+        "import_demos.py",
+        "--hdf5",
+        path,
+        "--out",
+        tmp_path / "ds",
+        "--image-size",
+        8,
+        "--task-order",
+        "libero",
+    )
+    assert res.returncode != 0 and "not LIBERO tasks" in res.stderr and not (tmp_path / "ds").exists()

@@ -11,6 +11,7 @@ import torch
 from tclewm_rl import keys as K
 from tclewm_rl.data import DatasetError, import_hdf5, read_hdf5_demos
 from tclewm_rl.data.hdf5_import import axis_angle_to_quat_wxyz
+from tclewm_rl.data.libero_tasks import LIBERO_TASKS
 
 h5py = pytest.importorskip("h5py")
 
@@ -97,6 +98,58 @@ def test_two_files_two_tasks(tmp_path):
     ds = import_hdf5(tmp_path, tmp_path / "ds", image_size=16, progress=False)
     assert ds.manifest["tasks"] == ["TASK_A", "TASK_B"]
     assert ds.episode_task_ids.tolist() == [0, 0, 1]
+
+
+def test_libero_files_are_numbered_in_libero_benchmark_order(tmp_path):
+    """Task ids follow LIBERO's benchmark ids, whatever order the files come in; others, the files'."""
+    goal = LIBERO_TASKS["libero_goal"]
+    # given in reverse alphabetical order of file names, which is not LIBERO's order either
+    picks = [
+        goal[7],
+        goal[1],
+        goal[4],
+    ]  # turn_on_the_stove, put_the_bowl_on_the_stove, ..._on_top_of_the_cabinet
+    paths = [
+        write_libero_file(tmp_path / f"{name}_demo.hdf5", demos=(5 + i,), bddl=f"libero_goal/{name}.bddl")
+        for i, name in enumerate(picks)
+    ]
+    ds = import_hdf5(paths, tmp_path / "ds", image_size=8, progress=False)
+    assert ds.manifest["tasks"] == [goal[1], goal[4], goal[7]]
+    src = ds.manifest["source"]
+    assert src["task_order"] == "libero" and src["libero_suite"] == "libero_goal"
+    assert src["libero_task_ids"] == [1, 4, 7]
+    # each task's episodes kept their own file: lengths 6 (goal[1]), 7 (goal[4]), 5 (goal[7])
+    assert ds.episode_lengths.tolist() == [6, 7, 5] and ds.episode_task_ids.tolist() == [0, 1, 2]
+    files = [f["file"] for f in src["files"]]
+    assert files == [str(paths[1]), str(paths[2]), str(paths[0])]
+    # the order of the files does not matter
+    again = import_hdf5(paths[::-1], tmp_path / "ds2", image_size=8, progress=False)
+    assert again.manifest["tasks"] == ds.manifest["tasks"]
+    # task_order="files" keeps the order given
+    kept = import_hdf5(paths, tmp_path / "ds3", image_size=8, task_order="files", progress=False)
+    assert kept.manifest["tasks"] == picks and kept.manifest["source"]["task_order"] == "files"
+    assert "libero_suite" not in kept.manifest["source"]
+
+
+def test_libero_task_order_bad_inputs_are_clear_and_write_nothing(tmp_path):
+    goal, spatial = LIBERO_TASKS["libero_goal"], LIBERO_TASKS["libero_spatial"]
+    a = write_libero_file(tmp_path / "a.hdf5", demos=(4,), bddl=f"x/{goal[0]}.bddl")
+    b = write_libero_file(tmp_path / "b.hdf5", demos=(4,), bddl=f"x/{spatial[0]}.bddl")
+    c = write_libero_file(tmp_path / "c.hdf5", demos=(4,), bddl="x/MY_OWN_TASK.bddl")
+    d = write_libero_file(tmp_path / "d.hdf5", demos=(4,), bddl=f"y/{goal[0]}.bddl")
+    for paths, match in [
+        ([a, b], "span several suites"),
+        ([a, c], "not LIBERO tasks: .'MY_OWN_TASK'"),
+        ([a, d], "tasks given twice"),
+    ]:
+        with pytest.raises(DatasetError, match=match):
+            import_hdf5(paths, tmp_path / "out", image_size=8, task_order="libero", progress=False)
+        assert not (tmp_path / "out").exists()
+    # auto falls back to the files' order for a mix
+    ds = import_hdf5([c, a], tmp_path / "mixed", image_size=8, progress=False)
+    assert ds.manifest["tasks"] == ["MY_OWN_TASK", goal[0]] and ds.manifest["source"]["task_order"] == "files"
+    with pytest.raises(ValueError, match="task_order="):
+        import_hdf5([a], tmp_path / "out", task_order="alphabetical", progress=False)
 
 
 def test_missing_groups_are_clear_errors(tmp_path):
