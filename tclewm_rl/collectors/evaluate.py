@@ -28,6 +28,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -97,6 +98,11 @@ class EvalConfig:
     seed: int = _f(0, "base seed: each rollout's policy noise and each env worker derive their own from it")
     encoder_checkpoint: str = _f("", "world-model checkpoint to use instead of the path stored in the policy")
     device: str = _f("cpu", "device of the policy")
+    reuse: str = _f(
+        "",
+        "an earlier evaluation (its results.json or folder) of the same policy and settings with fewer "
+        "eval seeds: its rollouts are taken as they are and only the missing eval seeds run",
+    )
     out: str = _f("runs/eval", "output directory: results.json, results.md, videos/")
     overwrite: bool = _f(False, "replace existing results in --out")
     progress: bool = _f(True, "show a progress bar")
@@ -615,6 +621,53 @@ def _episode_video(ep: TensorDictBase, cameras: Sequence[str]) -> tuple[list[tor
     return views, success
 
 
+# what must agree between an evaluation and the earlier one whose rollouts it reuses
+_REUSE_MUST_MATCH = (
+    "suite", "rollouts_per_task", "execution_horizon", "image_size", "max_steps", "seed",
+    "encoder_checkpoint",
+)  # fmt: skip
+
+
+def _reusable_rollouts(
+    cfg: EvalConfig, meta: dict, tasks: Sequence[str]
+) -> tuple[list[dict], list[str], Path]:
+    """The rollouts (and videos) of ``cfg.reuse``, checked to be those this evaluation would run.
+
+    A rollout is a pure function of (policy, task, seed, eval seed, init state) and the settings in
+    ``_REUSE_MUST_MATCH`` (:class:`RolloutSeeder`), so the earlier evaluation's rollouts of eval seeds
+    ``0..S'-1`` are exactly those of this one's first ``S'`` eval seeds. Its rollouts of tasks this
+    evaluation leaves out are dropped; tasks it did not evaluate run in full.
+    """
+    src = Path(cfg.reuse)
+    path = src / RESULTS_JSON if src.is_dir() else src
+    if not path.is_file():
+        raise FileNotFoundError(f"reuse={cfg.reuse!r}: no evaluation results at {path}")
+    try:
+        prior = json.loads(path.read_text())
+        old_cfg, old_policy, old_rollouts = prior["config"], prior["policy"], prior["rollouts"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"reuse={cfg.reuse!r}: {path} is not an evaluation's results.json ({err})") from err
+    now = cfg.to_dict()
+    differ = [k for k in _REUSE_MUST_MATCH if old_cfg.get(k) != now[k]]
+    new_policy = {k: v for k, v in meta.items() if k != "train_config"}
+    if json.dumps(old_policy, sort_keys=True, default=str) != json.dumps(
+        new_policy, sort_keys=True, default=str
+    ):
+        differ.append("policy (its checkpoint's metadata)")
+    if int(old_cfg.get("eval_seeds", 0)) > cfg.eval_seeds:
+        differ.append(f"eval_seeds ({old_cfg.get('eval_seeds')} > {cfg.eval_seeds})")
+    if differ:
+        raise ValueError(
+            f"reuse={cfg.reuse!r}: that evaluation differs from this one in {differ}, so its rollouts "
+            "are not this evaluation's; reuse only an evaluation of the same policy and settings with "
+            "fewer eval seeds"
+        )
+    R, S = cfg.rollouts_per_task, cfg.eval_seeds
+    records = [r for r in old_rollouts if r["task"] in tasks and 0 <= r["slot"] < R * S]
+    videos = [v for v in prior.get("videos", []) if (path.parent / v).is_file()]
+    return records, videos, path.parent
+
+
 def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Run the evaluation; writes ``results.json``, ``results.md`` and videos to ``cfg.out`` and
     returns the results dict (``{"config", "policy", "tasks", "overall", "rollouts", "videos",
@@ -679,9 +732,21 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
 
     records: list[dict] = []
     videos: list[str] = []
+    reused: list[dict] = []
+    if cfg.reuse:
+        reused, old_videos, old_dir = _reusable_rollouts(cfg, meta, tasks)
+        for v in old_videos:
+            if Path(v).parent != Path("videos"):
+                continue
+            (out / "videos").mkdir(exist_ok=True)
+            if (old_dir / v).resolve() != (out / v).resolve():
+                shutil.copyfile(old_dir / v, out / v)
+            videos.append(v)
     env_steps_total = 0
     t_start = time.perf_counter()
-    bar = tqdm(total=len(tasks) * R * S, desc=f"eval {cfg.suite}", unit="ep", disable=not cfg.progress)
+    bar = tqdm(
+        total=len(tasks) * R * S - len(reused), desc=f"eval {cfg.suite}", unit="ep", disable=not cfg.progress
+    )
     try:
         for task in tasks:
             # probe: action space and task id of this env fit the policy
@@ -691,19 +756,25 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             finally:
                 probe.close()
             lift_stage = get_task(cfg.suite, task).has_lift_stage
-            slots = list(range(R * S))
+            taken = [r for r in reused if r["task"] == task]
+            records += taken
+            done_slots = {r["slot"] for r in taken}
+            slots = [s for s in range(R * S) if s not in done_slots]
+            if not slots:
+                continue  # every rollout of this task was reused
             tid = suite_tasks.index(task)
+            nw = min(W, len(slots))  # fewer slots than workers when most were reused
             # Each worker's env and each rollout's policy noise get their own stream (derive_seed); the
             # noise is re-seeded per rollout from (seed, task, eval seed, init state), so results do not
             # depend on the number of workers. The env's own generator only samples random layouts,
             # which the fixed init states replace.
             env_fns = [
                 functools.partial(
-                    make_eval_env, cfg.suite, task, slots=slots[w::W], num_states=R, image_size=image_size,
+                    make_eval_env, cfg.suite, task, slots=slots[w::nw], num_states=R, image_size=image_size,
                     cameras=cameras, max_steps=cfg.max_steps or None,
                     seed=derive_seed(cfg.seed, ENV_STREAM, tid, w),
                 )
-                for w in range(W)
+                for w in range(nw)
             ]  # fmt: skip
             seeding = dict(seed=cfg.seed, task_index=tid, rollouts_per_task=R)
             if expert:
@@ -714,7 +785,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                     encoder_checkpoint=cfg.encoder_checkpoint, device=cfg.device,
                 )  # fmt: skip
             collector = make_collector(
-                env_fns, factory, backend=backend, frames_per_batch=64, trajs_per_batch=W
+                env_fns, factory, backend=backend, frames_per_batch=64, trajs_per_batch=nw
             )
             pending = set(slots)
             bar.set_description(f"eval {cfg.suite}/{task}")
@@ -753,8 +824,6 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     finally:
         bar.close()
         if backend == "ray":
-            import shutil
-
             import ray
 
             if ray.is_initialized():
@@ -776,6 +845,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             "env_steps_per_s": env_steps_total / wall if wall > 0 else math.nan,
             "workers": W,
             "backend": backend,
+            "reused_rollouts": len(reused),
         },
     }
     (out / RESULTS_JSON).write_text(json.dumps(results, indent=2, default=str))

@@ -858,6 +858,7 @@ _BC_NON_KEY = {
 }
 _EVAL_NON_KEY = {
     "policy",
+    "reuse",  # where the first eval seeds' rollouts come from; they are the same either way
     "suite",
     "encoder_checkpoint",
     "device",
@@ -957,6 +958,17 @@ def _bc_stage(
     return cache.run("bc", conf, inputs, work, label=label)
 
 
+def _fewer_eval_seeds(cache: StageCache, conf: dict, bc: dict) -> str:
+    """The results of the finished evaluation of the same policy and settings with the most eval seeds
+    below ``conf``'s, or "" if there is none: raising ``--eval-seeds`` on a finished comparison then
+    runs only the new eval seeds' rollouts (the first ones are the same rollouts, replayed from it)."""
+    for k in range(int(conf["eval_seeds"]) - 1, 0, -1):
+        d = cache.path("eval", stage_key("eval", {**conf, "eval_seeds": k}, {"bc": bc["key"]}))
+        if (d / DONE_NAME).is_file() and (d / "results.json").is_file():
+            return str(d / "results.json")
+    return ""
+
+
 def _eval_stage(
     cache: StageCache, cfg: CompareConfig, suite: str, tasks: list[str], bc: dict, label: str
 ) -> dict:
@@ -986,6 +998,7 @@ def _eval_stage(
             device=dev,
             threads=cfg.threads or base.threads,
             progress=cfg.progress,
+            reuse=_fewer_eval_seeds(cache, conf, bc),
         )  # --threads 0 keeps the evaluation's own default (1)
         res = evaluate(run)
         o = res["overall"]

@@ -123,6 +123,46 @@ def test_eval_seeds_and_workers_have_their_own_streams(tmp_path):
     assert {r["noise_seed"] for r in other}.isdisjoint(r["noise_seed"] for r in two)
 
 
+def test_reuse_takes_earlier_eval_seeds_and_runs_only_the_missing_ones(tmp_path):
+    """Extending an evaluation by eval seeds gives exactly the rollouts of running them all at once."""
+    kw = dict(rollouts_per_task=1, seed=0)
+    full = evaluate(_cfg(tmp_path / "full", eval_seeds=3, **kw))
+    first = evaluate(_cfg(tmp_path / "first", eval_seeds=1, videos=1, **kw))
+    more = evaluate(
+        _cfg(tmp_path / "more", eval_seeds=3, workers=2, videos=1, reuse=str(tmp_path / "first"), **kw)
+    )
+    assert more["rollouts"] == full["rollouts"]  # the same records, slot by slot
+    assert more["rollouts"][0] == first["rollouts"][0]
+    assert len({r["steps"] for r in full["rollouts"]}) > 1  # the eval seeds differ, so the check has teeth
+    assert more["overall"] == full["overall"]
+    assert more["throughput"]["reused_rollouts"] == 1
+    assert more["videos"] == first["videos"] and (tmp_path / "more" / more["videos"][0]).is_file()
+    # everything reused: nothing runs
+    same = evaluate(
+        _cfg(tmp_path / "same", eval_seeds=3, reuse=str(tmp_path / "more" / "results.json"), **kw)
+    )
+    assert same["rollouts"] == full["rollouts"] and same["throughput"]["env_steps"] == 0
+
+
+def test_reuse_refuses_another_evaluations_rollouts(tmp_path, bc_policies):
+    kw = dict(rollouts_per_task=1)
+    evaluate(_cfg(tmp_path / "first", eval_seeds=2, **kw))
+    for bad, match in [
+        (dict(seed=1), r"\['seed'\]"),
+        (dict(max_steps=50), "max_steps"),
+        (dict(eval_seeds=1), r"eval_seeds \(2 > 1\)"),
+        (dict(policy=str(bc_policies[SUITE]), max_steps=5), "policy"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            evaluate(_cfg(tmp_path / "bad", **{"eval_seeds": 3, **kw, **bad}, reuse=str(tmp_path / "first")))
+        assert not (tmp_path / "bad" / "results.json").exists()
+    with pytest.raises(FileNotFoundError, match="no evaluation results"):
+        evaluate(_cfg(tmp_path / "bad", eval_seeds=3, reuse=str(tmp_path / "nowhere"), **kw))
+    (tmp_path / "junk.json").write_text("{}")
+    with pytest.raises(ValueError, match="not an evaluation's results.json"):
+        evaluate(_cfg(tmp_path / "bad", eval_seeds=3, reuse=str(tmp_path / "junk.json"), **kw))
+
+
 def test_rollout_seeder_reseeds_per_episode_and_bc_noise_follows():
     from tclewm_rl.collectors.evaluate import NOISE_STREAM, RolloutSeeder, derive_seed
 

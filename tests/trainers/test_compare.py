@@ -167,6 +167,18 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     (wm_dir / "done.bak").rename(wm_dir / DONE_NAME)
     (bc_dir / "done.bak").rename(bc_dir / DONE_NAME)
 
+    # More eval seeds on a finished comparison: only the evaluations run, and each replays the first
+    # eval seed's rollouts from the finished evaluation instead of running them again.
+    more = run_comparison(CompareConfig(out=str(out), **{**TINY, "eval_seeds": 2}))
+    status = _status(more)
+    assert set(status["eval"]) == {"ran"} and set(status["wm"]) == set(status["bc"]) == {"cached"}
+    firsts = {e["label"]: e for e in again["stages"] if e["stage"] == "eval"}
+    for e in (e for e in more["stages"] if e["stage"] == "eval"):
+        new = json.loads((out / "stages" / f"eval-{e['key']}" / "results.json").read_text())
+        old = json.loads((out / "stages" / f"eval-{firsts[e['label']]['key']}" / "results.json").read_text())
+        assert new["throughput"]["reused_rollouts"] == len(old["rollouts"]) == 1
+        assert new["rollouts"][0] == old["rollouts"][0] and len(new["rollouts"]) == 2
+
 
 @pytest.mark.slow
 def test_stage_by_stage_resume_and_changed_option_reruns_only_affected(tmp_path):
