@@ -72,7 +72,7 @@ __all__ = [
 ]
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
-RESULTS_FORMAT = "tclewm-rl/compare/3"  # 3: per-stage wall times, concrete precision
+RESULTS_FORMAT = "tclewm-rl/compare/4"  # 3: per-stage wall times, concrete precision; 4: per-task success
 RESULTS_FIGURE = "results.png"  # beside results.md / results.json (analysis.plots.plot_comparison)
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
 LOCK_NAME = ".lock"
@@ -1213,6 +1213,22 @@ def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
             for suite, s in per_suite.items()
             if s["eval"]
         }
+    # per task: each arm's success, mean ± std over training seeds (where an arm wins or loses)
+    per_task: dict[str, dict] = {}
+    for suite, s in per_suite.items():
+        tasks = [t for r in s["eval"].values() for t in r.get("outputs", {}).get("tasks", {})]
+        per_task[suite] = {
+            t: {
+                v.label: _mean_std(
+                    [
+                        s["eval"].get((v.label, i), {}).get("outputs", {}).get("tasks", {}).get(t)
+                        for i in range(cfg.seeds)
+                    ]
+                )
+                for v in variants
+            }
+            for t in dict.fromkeys(tasks)
+        }
     delta: dict[str, dict] = {}
     methods = [v for v in variants if isinstance(v, Variant)]
     for v in methods:
@@ -1251,6 +1267,7 @@ def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
         "delta": delta,
         "statistics": _statistics(cfg, variants, per_suite),
         "stagewise": stagewise,
+        "per_task": per_task,
         "representation": representation,
         "metric_names": names,
     }
@@ -1322,6 +1339,17 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
             for s in suites
         ]
         lines.append(f"| {v.display} | " + " | ".join(cells) + " |")
+    for suite in suites:
+        pt = agg["per_task"].get(suite)
+        if not pt:
+            continue
+        lines += ["", f"Success per task (%) — {suite}, mean ± std over training seeds", ""]
+        lines += [
+            "| Task | " + " | ".join(v.display for v in variants) + " |",
+            "| --- | " + " | ".join("---" for _ in variants) + " |",
+        ]
+        for task, row in pt.items():
+            lines.append(f"| {task} | " + " | ".join(_pct(row.get(v.label)) for v in variants) + " |")
     names = agg["metric_names"]
     for suite in suites:
         rep = agg["representation"].get(suite)

@@ -106,6 +106,11 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     times = {(t["stage"], t["label"]): t for t in res["stage_seconds"]}
     assert len(times) == 1 + 2 + 4 + 4 + 1 and all(t["seconds"] > 0 and t["machine"] for t in times.values())
     assert f"| wm | {SUITE}/tc/seed0 |" in md and "Wall time of every stage" in md
+    # per task, every arm's success over the seeds, the same numbers as the suite's (one task here)
+    assert list(res["per_task"][SUITE]) == [TASK]
+    for lab in ("raw", "tc", "random", "oracle"):
+        assert res["per_task"][SUITE][TASK][lab]["per_seed"] == res["success"][lab][SUITE]["per_seed"]
+    assert f"Success per task (%) — {SUITE}" in md and f"| {TASK} | " in md
     assert set(res["resolved"]["precision"].values()) <= {"fp32", "bf16"}
     rep = res["representation"][SUITE]
     for k in ("variance/consecutive/residual_share", "ep/loss_1e2", "decodability/gripper/velocity",
