@@ -735,7 +735,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     reused: list[dict] = []
     if cfg.reuse:
         reused, old_videos, old_dir = _reusable_rollouts(cfg, meta, tasks)
-        for v in old_videos:
+        for v in old_videos if cfg.videos and cameras else ():  # its videos are of the reused first seed
             if Path(v).parent != Path("videos"):
                 continue
             (out / "videos").mkdir(exist_ok=True)
