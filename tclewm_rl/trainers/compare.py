@@ -1180,16 +1180,18 @@ def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
     return {"arms": out_arms, "comparisons": comparisons}
 
 
+def _eval_outputs(s: dict, label: str, seed: int) -> dict:
+    """The outputs of one suite's evaluation of arm ``label`` at training seed ``seed`` ({} if none)."""
+    return s["eval"].get((label, seed), {}).get("outputs", {})
+
+
 def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
     """``variants``: every row of the table, methods (:class:`Variant`) and baselines (:class:`Baseline`)."""
     success: dict[str, dict] = {}
     for v in variants:
         row = {}
         for suite, s in per_suite.items():
-            vals = [
-                s["eval"].get((v.label, seed), {}).get("outputs", {}).get("success_mean")
-                for seed in range(cfg.seeds)
-            ]
+            vals = [_eval_outputs(s, v.label, seed).get("success_mean") for seed in range(cfg.seeds)]
             if any(x is not None for x in vals):
                 row[suite] = _mean_std(vals)
         suites_done = [su for su in per_suite if su in row and row[su]["n"] == cfg.seeds]
@@ -1205,9 +1207,7 @@ def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
     for v in variants:
         stagewise[v.label] = {
             suite: {
-                k: _mean_std(
-                    [s["eval"].get((v.label, i), {}).get("outputs", {}).get(k) for i in range(cfg.seeds)]
-                )
+                k: _mean_std([_eval_outputs(s, v.label, i).get(k) for i in range(cfg.seeds)])
                 for k in ("grasp_rate", "place_given_grasp")
             }
             for suite, s in per_suite.items()
@@ -1220,10 +1220,7 @@ def _aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
         per_task[suite] = {
             t: {
                 v.label: _mean_std(
-                    [
-                        s["eval"].get((v.label, i), {}).get("outputs", {}).get("tasks", {}).get(t)
-                        for i in range(cfg.seeds)
-                    ]
+                    [_eval_outputs(s, v.label, i).get("tasks", {}).get(t) for i in range(cfg.seeds)]
                 )
                 for v in variants
             }
