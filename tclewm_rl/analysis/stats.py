@@ -114,11 +114,16 @@ def _per_seed_over_suites(arm: Arm) -> np.ndarray | None:
     return np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
 
 
-def arm_summary(arm: Arm) -> dict:
+def arm_summary(
+    arm: Arm, *, n_boot: int | None = None, seed: int = 0, confidence: float = CONFIDENCE
+) -> dict:
     """Per suite and averaged over suites: success mean ± std over seeds, rollouts and successes.
 
     ``avg`` takes, per training-seed index, the mean over suites, then mean ± std over seeds (the
-    suites must have the same number of seeds); its ``rollouts`` are the total.
+    suites must have the same number of seeds); its ``rollouts`` are the total. With ``n_boot``,
+    every entry also has ``ci``: the percentile interval of the arm's success under the stratified
+    bootstrap of :func:`compare_arms` (``seed`` seeds its generator), the average's of the mean
+    over suites.
     """
     suites = []
     for i in range(arm.num_suites):
@@ -137,7 +142,28 @@ def arm_summary(arm: Arm) -> dict:
             "rollouts": sum(s["rollouts"] for s in suites),
             "successes": sum(s["successes"] for s in suites),
         }
+    if n_boot is not None:
+        _check_bootstrap(n_boot, confidence)
+        rng = np.random.default_rng(seed)
+        q = [(1 - confidence) / 2, (1 + confidence) / 2]
+        reps = [bootstrap_success(arm, i, n_boot, rng) for i in range(arm.num_suites)]
+        for entry, r in zip(suites, reps):
+            entry["ci"] = _percentile_interval(r, q)
+        if avg is not None:
+            avg["ci"] = _percentile_interval(np.mean(reps, axis=0), q)
     return {"suites": suites, "avg": avg}
+
+
+def _check_bootstrap(n_boot: int, confidence: float) -> None:
+    if n_boot < 100:
+        raise ValueError(f"{n_boot=} is too few for a percentile interval; use >= 100 (default {N_BOOT})")
+    if not 0 < confidence < 1:
+        raise ValueError(f"{confidence=} must be in (0, 1)")
+
+
+def _percentile_interval(reps: np.ndarray, q) -> list[float]:
+    lo, hi = np.quantile(reps, q)
+    return [float(lo), float(hi)]
 
 
 def bootstrap_success(arm: Arm, suite: int, n_boot: int, rng: np.random.Generator) -> np.ndarray:
@@ -186,10 +212,7 @@ def compare_arms(
         raise ValueError(
             f"arms cover {a.num_suites} and {b.num_suites} suites; compare them on the same suites"
         )
-    if n_boot < 100:
-        raise ValueError(f"{n_boot=} is too few for a percentile interval; use >= 100 (default {N_BOOT})")
-    if not 0 < confidence < 1:
-        raise ValueError(f"{confidence=} must be in (0, 1)")
+    _check_bootstrap(n_boot, confidence)
     rng = np.random.default_rng(seed)
     q = [(1 - confidence) / 2, (1 + confidence) / 2]
     out, reps = [], []
@@ -248,10 +271,9 @@ def welch_interval(a: Sequence[float], b: Sequence[float], confidence: float = C
 
 
 def _entry(delta, reps: np.ndarray, q, successes, rollouts) -> dict:
-    lo, hi = np.quantile(reps, q)
     return {
         "delta": float(delta),
-        "ci": [float(lo), float(hi)],
+        "ci": _percentile_interval(reps, q),
         "p": fisher_exact_p(successes[0], rollouts[0], successes[1], rollouts[1]),
         "successes": successes,
         "rollouts": rollouts,

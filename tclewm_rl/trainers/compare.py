@@ -72,7 +72,8 @@ __all__ = [
 ]
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
-RESULTS_FORMAT = "tclewm-rl/compare/4"  # 3: per-stage wall times, concrete precision; 4: per-task success
+# 3: per-stage wall times, concrete precision; 4: per-task success; 5: every arm's success with a CI
+RESULTS_FORMAT = "tclewm-rl/compare/5"
 RESULTS_FIGURE = "results.png"  # beside results.md / results.json (analysis.plots.plot_comparison)
 STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
 LOCK_NAME = ".lock"
@@ -1158,8 +1159,9 @@ def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
         else:
             counts[a.label] = Arm.from_counts(succ, roll)
     out_arms = {}
-    for lab, arm in counts.items():
-        summ = arm_summary(arm)
+    for j, (lab, arm) in enumerate(counts.items()):
+        # per arm a fixed bootstrap stream, apart from the comparisons' (seeds 0, 1, ...)
+        summ = arm_summary(arm, n_boot=cfg.n_boot, seed=_ARM_BOOT_SEED + j)
         out_arms[lab] = {**dict(zip(suites, summ["suites"])), "avg": summ["avg"]}
     pairs = []
     for a in arms:
@@ -1178,6 +1180,9 @@ def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
              **{k: d[k] for k in ("n_boot", "confidence", "seed", "method")}}
         )  # fmt: skip
     return {"arms": out_arms, "comparisons": comparisons}
+
+
+_ARM_BOOT_SEED = 1000
 
 
 def _eval_outputs(s: dict, label: str, seed: int) -> dict:
@@ -1306,6 +1311,23 @@ def _markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, ti
             cells = [f"{100 * d[c]:+.1f}" if c in d else "–" for c in [*suites, "avg"]]
             lines.append(f"| Δ ({v.display} − {vs.display}) | " + " | ".join(cells) + " | |")
     lines += ["", "Std is the sample standard deviation over training seeds (0 with one seed).", ""]
+    if any("ci" in (st["arms"].get(v.label, {}).get(s) or {}) for v in variants for s in suites):
+        lines += [
+            "Success rate (%) — 95 % CI (the stratified bootstrap of the differences below), "
+            "successes / rollouts",
+            "",
+            "| Method | " + " | ".join(suites) + " | Avg. |",
+            "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
+        ]
+        for v in variants:
+            arm = st["arms"].get(v.label, {})
+            cells = [
+                f"[{100 * e['ci'][0]:.1f}, {100 * e['ci'][1]:.1f}] ({e['successes']}/{e['rollouts']})"
+                if (e := arm.get(col)) and "ci" in e else "–"
+                for col in [*suites, "avg"]
+            ]  # fmt: skip
+            lines.append(f"| {v.display} | " + " | ".join(cells) + " |")
+        lines.append("")
     if st["comparisons"]:
         c0 = st["comparisons"][0]
         lines += [

@@ -113,6 +113,21 @@ def test_summary_mean_std_over_seeds_and_rollouts():
     assert d == compare_arms(arm, arm, n_boot=500, seed=0)  # seeded: reproducible
 
 
+def test_summary_ci_covers_the_mean_and_matches_the_binomial_width():
+    # one seed, 10 tasks x 100 rollouts at 30 %: the bootstrap is the rollout binomial alone
+    arm = Arm.from_counts([[[30] * 10], [[60] * 10]], [[[100] * 10]] * 2)
+    s = arm_summary(arm, n_boot=4000, seed=3)
+    for e, p in zip(s["suites"], (0.3, 0.6)):
+        lo, hi = e["ci"]
+        assert lo < e["mean"] < hi
+        assert (hi - lo) / 2 == pytest.approx(1.96 * (p * (1 - p) / 1000) ** 0.5, rel=0.1)
+    assert s["avg"]["mean"] == pytest.approx(0.45) and s["avg"]["ci"][0] < 0.45 < s["avg"]["ci"][1]
+    assert s == arm_summary(arm, n_boot=4000, seed=3)  # seeded: reproducible
+    assert "ci" not in arm_summary(arm)["suites"][0]  # no bootstrap unless asked for
+    with pytest.raises(ValueError, match="too few"):
+        arm_summary(arm, n_boot=10)
+
+
 def test_bad_counts_are_refused_with_what_arrived():
     with pytest.raises(ValueError, match="successes <= rollouts"):
         Arm.from_counts([[[11]]], [[[10]]])

@@ -85,6 +85,7 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     for lab in ("raw", "tc", "random", "oracle"):
         arm = st["arms"][lab][SUITE]
         assert arm["rollouts"] == 1 and arm["mean"] == res["success"][lab][SUITE]["mean"]
+        assert arm["ci"][0] <= arm["mean"] <= arm["ci"][1]
     pairs = [(c["a"], c["b"]) for c in st["comparisons"]]
     assert pairs == [("tc", "raw"), ("raw", "random"), ("tc", "random")]
     for c in st["comparisons"]:
@@ -106,6 +107,7 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     times = {(t["stage"], t["label"]): t for t in res["stage_seconds"]}
     assert len(times) == 1 + 2 + 4 + 4 + 1 and all(t["seconds"] > 0 and t["machine"] for t in times.values())
     assert f"| wm | {SUITE}/tc/seed0 |" in md and "Wall time of every stage" in md
+    assert "Success rate (%) — 95 % CI" in md  # every arm's success with its interval
     # per task, every arm's success over the seeds, the same numbers as the suite's (one task here)
     assert list(res["per_task"][SUITE]) == [TASK]
     for lab in ("raw", "tc", "random", "oracle"):
