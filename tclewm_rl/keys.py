@@ -1,4 +1,4 @@
-"""TensorDict key names, defined once (see DESIGN.md, "Key vocabulary").
+"""TensorDict key names, defined once (see docs/design.md, "Key vocabulary").
 
 Every stage imports these constants instead of spelling keys inline, so a rename is one edit.
 """

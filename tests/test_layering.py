@@ -1,4 +1,4 @@
-"""Layers depend one way (DESIGN.md): evaluation and analysis read checkpoints through
+"""Layers depend one way (docs/design.md): evaluation and analysis read checkpoints through
 ``tclewm_rl.checkpoints`` and never import a trainer; old import paths still work."""
 
 from __future__ import annotations

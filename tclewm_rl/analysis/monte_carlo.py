@@ -347,7 +347,7 @@ class MonteCarloResult:
     seconds: dict[str, float]
 
     def to_json(self) -> dict:
-        """JSON-ready dict; keys ``argmin`` and ``fig_b`` are fixed by DESIGN.md."""
+        """JSON-ready dict; keys ``argmin`` and ``fig_b`` are fixed by docs/design.md."""
         cfg = {k: v for k, v in asdict(self.config).items() if k not in ("var_c_grid", "var_eps_grid")}
         return {
             "argmin": {"var_c": self.argmin_var_c, "var_eps": self.argmin_var_eps},

@@ -1,6 +1,6 @@
 """LIBERO-shaped manipulation benchmark on dm_control/MuJoCo, exposed as TorchRL envs.
 
-Public API (fixed names, DESIGN.md): :func:`list_suites`, :func:`list_tasks`, :func:`make_env`,
+Public API (fixed names, docs/design.md): :func:`list_suites`, :func:`list_tasks`, :func:`make_env`,
 :func:`make_expert`. Framework for writing tasks: :mod:`.tasks.base` (``TaskSpec``, layouts),
 :mod:`.objects`, :mod:`.predicates`, :mod:`.experts`; simulator: :mod:`.core`; evaluation init
 states: :mod:`.init_states`. See ``.helper_status/env_core.md`` for the guide.

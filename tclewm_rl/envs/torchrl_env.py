@@ -1,6 +1,6 @@
 """TorchRL ``EnvBase`` over :class:`~tclewm_rl.envs.core.TableTopSim`.
 
-Keys (``tclewm_rl.keys``; see DESIGN.md): ``("pixels", "agentview" | "wrist")`` uint8 ``[3, H, W]``,
+Keys (``tclewm_rl.keys``; see docs/design.md): ``("pixels", "agentview" | "wrist")`` uint8 ``[3, H, W]``,
 ``("proprio", "ee_pos" [3] | "ee_quat" [4] (w, x, y, z, w >= 0) | "gripper_qpos" [2] |
 "joint_pos" [6] | "joint_vel" [6])``, ``("privileged", "<object>_pose" [7] | "<fixture>_<joint>" [1])``,
 ``"task_id"`` int64 ``[]``, ``"step"`` int64 ``[]`` (control steps since reset), ``"success"`` and

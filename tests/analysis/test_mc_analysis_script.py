@@ -26,7 +26,7 @@ def test_quick_run_writes_json_and_figures(tmp_path):
     out = _run("--out", str(tmp_path / "mc"), "--quick", "--seed", "3", "--threads", "1")
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads((tmp_path / "mc" / "mc_analysis.json").read_text())
-    # Keys fixed by DESIGN.md.
+    # Keys fixed by docs/design.md.
     assert isinstance(res["argmin"]["var_c"], float) and isinstance(res["argmin"]["var_eps"], float)
     fb = res["fig_b"]
     assert len(fb["var_c"]) == len(fb["delta_ep_latent"]) == len(fb["delta_ep_residual"]) >= 2

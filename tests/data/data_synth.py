@@ -1,4 +1,4 @@
-"""Synthetic episodes in exactly DESIGN.md's key layout, for data tests that do not need the env."""
+"""Synthetic episodes in exactly docs/design.md's key layout, for data tests that do not need the env."""
 
 from __future__ import annotations
 
