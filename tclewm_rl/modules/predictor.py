@@ -11,6 +11,7 @@ LeWM projector MLP (with BatchNorm) close it. Output t is the prediction ẑ_{t+
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from tclewm_rl.modules.encoder import ProjectorMLP
@@ -59,6 +60,16 @@ class ARPredictor(nn.Module):
     the context never exceeds h and every output keeps the positional embeddings it was trained
     with. In training mode the projector's BatchNorm pools statistics over all leading dims and T
     (as in LeWM); in eval mode outputs are strictly causal.
+
+    Planning rolls the predictor out one frame at a time; :meth:`modulations` and
+    :meth:`predict_next` are its incremental path (eval mode only), equal to the last output of
+    :meth:`forward` on the same window to float rounding (tested). A true KV cache does not apply:
+    the context slides and the positional embedding is added to the input, so every earlier token's
+    keys and values change with its position in each new window. What each step does add is
+    computed once instead: the action embedding and the AdaLN modulations of the new action (about
+    a third of a naive step's FLOPs, reused by the h windows the action appears in), and only what
+    the last output needs from the last block (keys and values of the earlier tokens, the query,
+    MLP, final norm and projector of the last one).
 
     Args:
         latent_dim: D (model width; the action embedding must have the same width).
@@ -114,6 +125,80 @@ class ARPredictor(nn.Module):
             x = block(x, c)
         return self.norm(x)
 
+    def modulations(self, c: Tensor) -> Tensor:
+        """AdaLN modulations of action embeddings: c [*, T, D] → [*, T, depth, 6·D].
+
+        A token's modulation depends on its action only, not on its position or window, so planning
+        computes it once per action and keeps it in the context (:meth:`predict_next`).
+        """
+        return torch.stack([block.modulation(c) for block in self.blocks], dim=-2)
+
+    def predict_next(self, z: Tensor, mod: Tensor, num_valid: Tensor | None = None) -> Tensor:
+        """ẑ for the frame after a window: z [*, T, D], mod [*, T, depth, 6·D] → [*, D] (T <= h).
+
+        Equal to ``forward(z, c)[..., -1, :]`` with ``mod = modulations(c)`` (eval mode). With
+        ``num_valid`` [*] or [*, 1] (ints in 1..T) row b holds only its last ``num_valid[b]`` frames:
+        the slots before them are padding (any finite values) that no valid token attends to, and
+        the valid frames get positions 0..n-1, as in :meth:`forward` on the n frames alone. That
+        is how a batch whose rows have different context lengths (episode starts) is stepped.
+
+        Examples:
+            >>> pred = ARPredictor(latent_dim=16, num_frames=3, depth=2, heads=2, dim_head=8,
+            ...                    mlp_dim=32, proj_hidden=32).eval()
+            >>> z, c = torch.randn(5, 3, 16), torch.randn(5, 3, 16)
+            >>> torch.allclose(pred.predict_next(z, pred.modulations(c)), pred(z, c)[:, -1], atol=1e-5)
+            True
+        """
+        if self.training:
+            raise RuntimeError(
+                "ARPredictor.predict_next is the eval-mode (planning) path: in training mode the "
+                "projector's BatchNorm would pool statistics over the last tokens only; call .eval()"
+            )
+        *batch, T, D = z.shape
+        depth = len(self.blocks)
+        if D != self.latent_dim or not 1 <= T <= self.num_frames:
+            raise ValueError(
+                f"expected latents [*, T, {self.latent_dim}] with 1 <= T <= h={self.num_frames}, "
+                f"got {tuple(z.shape)}"
+            )
+        if tuple(mod.shape) != (*batch, T, depth, 6 * D):
+            raise ValueError(
+                f"expected modulations [*, T, depth, 6·D] = {(*batch, T, depth, 6 * D)} (from "
+                f"modulations(c)), got {tuple(mod.shape)}"
+            )
+        z = z.reshape(-1, T, D)  # [B', T, D]
+        mod = mod.reshape(-1, T, depth, 6 * D)
+        mask = mask_last = None  # None: every slot is a frame (causal attention, positions 0..T-1)
+        if num_valid is None:
+            x = z + self.pos_embed[:T].to(z.dtype)
+        else:
+            n = num_valid.reshape(-1, 1).to(device=z.device, dtype=torch.long)  # [B', 1]
+            if n.shape[0] != z.shape[0] or bool(((n < 1) | (n > T)).any()):
+                raise ValueError(
+                    f"num_valid must hold one int in 1..T={T} per row of the batch {tuple(batch)}, got "
+                    f"{num_valid.reshape(-1).tolist()[:8]}"
+                )
+            pos = torch.arange(T, device=z.device) - (T - n)  # [B', T]; < 0: padding
+            valid = pos >= 0
+            x = z + self.pos_embed[pos.clamp(min=0)].to(z.dtype)
+            causal = torch.ones(T, T, dtype=torch.bool, device=z.device).tril()
+            eye = torch.eye(T, dtype=torch.bool, device=z.device)
+            # a padding slot attends to itself only: its outputs stay finite (0 · NaN would leak)
+            mask = ((causal & valid[:, None, :]) | eye)[:, None]  # [B', 1, Tq, Tk]
+            mask_last = valid[:, None, None, :]  # [B', 1, 1, Tk]
+        for i, block in enumerate(self.blocks):
+            shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, i].chunk(6, dim=-1)
+            h = block.attn_norm(block.norm1(x) * (1 + scale1) + shift1)  # [B', T, D]
+            attn = block.attn
+            if i < depth - 1:
+                x = x + gate1 * _attend(attn, h, h, mask)
+                x = x + gate2 * block.mlp(block.norm2(x) * (1 + scale2) + shift2)
+            else:  # last block: keys/values of every token, the rest for the last one only
+                x = x[:, -1:] + gate1[:, -1:] * _attend(attn, h[:, -1:], h, mask_last)
+                x = x + gate2[:, -1:] * block.mlp(block.norm2(x) * (1 + scale2[:, -1:]) + shift2[:, -1:])
+        out = self.projector(self.norm(x))  # [B', 1, D]
+        return out.reshape(*batch, D)
+
     def forward(self, z: Tensor, c: Tensor) -> Tensor:
         *batch, T, D = z.shape
         if D != self.latent_dim or c.shape != z.shape:
@@ -130,6 +215,30 @@ class ARPredictor(nn.Module):
             xw = self._body(zw, cw)
             x = torch.cat([xw[..., 0, :, :], xw[..., 1:, -1, :]], dim=-2)  # [*, T, D]
         return self.projector(x)
+
+
+def _attend(attn: nn.Module, hq: Tensor, hkv: Tensor, mask: Tensor | None) -> Tensor:
+    """``attn``'s (causal) attention of the queries of ``hq`` [B', Tq, D] over ``hkv`` [B', T, D]
+    (the last Tq tokens of it), with a boolean ``mask`` [B', 1, Tq, T] or ``None`` (causal)."""
+    B, T, _ = hkv.shape
+    Tq = hq.shape[1]
+    inner = attn.heads * attn.dim_head
+    w, b = attn.qkv.weight, attn.qkv.bias  # rows: q, k, v (see Attention.forward)
+    if Tq == T:
+        qkv = F.linear(hkv, w, b).view(B, T, 3, attn.heads, attn.dim_head).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # [B', heads, T, dh]
+    else:
+        q = F.linear(hq, w[:inner], None if b is None else b[:inner])
+        q = q.view(B, Tq, attn.heads, attn.dim_head).transpose(1, 2)  # [B', heads, Tq, dh]
+        kv = F.linear(hkv, w[inner:], None if b is None else b[inner:])
+        k, v = kv.view(B, T, 2, attn.heads, attn.dim_head).permute(2, 0, 3, 1, 4).unbind(0)
+    if mask is None:
+        # Tq == T: causal; Tq == 1: the last query sees every key
+        out = F.scaled_dot_product_attention(q, k, v, is_causal=Tq == T and T > 1)
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    out = out.transpose(1, 2).reshape(B, Tq, inner)
+    return attn.proj_drop(attn.proj(out))
 
 
 class ActionConditionedPredictor(nn.Module):
@@ -156,6 +265,36 @@ class ActionConditionedPredictor(nn.Module):
         super().__init__()
         self.action_embedder = action_embedder
         self.predictor = predictor
+
+    # The planning interface (tclewm_rl.planning.LatentPlanningEnv steps any module that has it).
+    @property
+    def history(self) -> int:
+        """h, the context frames of a window."""
+        return self.predictor.num_frames
+
+    @property
+    def latent_dim(self) -> int:
+        return self.predictor.latent_dim
+
+    @property
+    def action_dim(self) -> int:
+        """A = k·7, values of one stacked action block."""
+        return self.action_embedder.action_dim
+
+    @property
+    def modulation_shape(self) -> tuple[int, int]:
+        """Shape of one action's cached modulation: (depth, 6·D)."""
+        return (len(self.predictor.blocks), 6 * self.predictor.latent_dim)
+
+    def action_modulations(self, action: Tensor) -> Tensor:
+        """Raw stacked actions [*, T, k·7] → AdaLN modulations [*, T, depth, 6·D] (planning)."""
+        return self.predictor.modulations(self.action_embedder(action))
+
+    def predict_next(self, latent: Tensor, modulation: Tensor, num_valid: Tensor | None = None) -> Tensor:
+        """ẑ after a window of latents [*, T, D] with its actions' modulations: see
+        :meth:`ARPredictor.predict_next`. Equal to ``self(latent, action)[..., -1, :]`` in eval
+        mode with ``modulation = action_modulations(action)``."""
+        return self.predictor.predict_next(latent, modulation, num_valid)
 
     def forward(self, latent: Tensor, action: Tensor, *, targets_only: bool = False) -> Tensor:
         if targets_only:
