@@ -1,0 +1,92 @@
+"""CEM on TorchRL's CEMPlanner: it finds a known optimum, keeps LeWM's additions, and does the
+same work as the bare batched loop."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tclewm_rl.planning import LatentCEMPlanner, LatentPlanningEnv, bare_cem_plan, make_start
+
+GOAL = torch.tensor([1.0, -0.5, 4.0, -4.0])  # dims 2 and 3 lie beyond reach (0.5 · 5 blocks = 2.5)
+BEST_FINAL = torch.tensor([1.0, -0.5, 2.5, -2.5])  # the optimum's final latent: cost 2 · 1.5² = 4.5
+
+
+def _toy_start(env, batch=()):
+    z0 = torch.zeros(*batch, 1, 4)
+    return env.reset(make_start(z0, torch.zeros(*batch, 0, 4), GOAL.expand(*batch, 4), history=env.history))
+
+
+def _final(toy, plan):
+    return plan.sum(-2) * toy.gain  # z0 = 0
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_finds_the_known_optimum_of_a_quadratic_toy(toy, batch):
+    torch.manual_seed(0)
+    env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
+    planner = LatentCEMPlanner(env, 5, optim_steps=30, num_candidates=300, top_k=30)
+    out = planner(_toy_start(env, batch))
+    plan = out["plan"]
+    assert plan.shape == (*batch, 5, 4)
+    torch.testing.assert_close(_final(toy, plan), BEST_FINAL.expand(*batch, 4), atol=0.03, rtol=0)
+    # unreachable dims: the unique optimum is every action at its bound
+    assert bool((plan[..., 2] > 0.97).all()) and bool((plan[..., 3] < -0.97).all())
+    assert torch.equal(out["action"], plan[..., 0, :])
+    assert torch.equal(out["next", "_plan_mean"], plan)
+
+
+def test_a_planner_that_ignores_the_reward_does_not_find_it(toy):
+    """The test above can fail: one CEM iteration (a random pick) lands far from the optimum."""
+    torch.manual_seed(0)
+    env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
+    plan = LatentCEMPlanner(env, 5, optim_steps=1, num_candidates=300, top_k=30)(_toy_start(env))["plan"]
+    assert (_final(toy, plan) - BEST_FINAL).abs().max() > 0.5
+
+
+def test_warm_start_shifts_the_previous_plan_and_resets_on_is_init(toy):
+    env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
+    planner = LatentCEMPlanner(env, 5, optim_steps=2, num_candidates=10, top_k=3, execute_blocks=2)
+    prev = torch.arange(40.0).reshape(2, 5, 4)
+    td = TensorDict({"_plan_mean": prev, "is_init": torch.tensor([[False], [True]])}, [2])
+    mean = planner.initial_mean(td)[:, 0]
+    assert torch.equal(mean[0, :3], prev[0, 2:]) and torch.equal(mean[0, 3:], torch.zeros(2, 4))
+    assert torch.equal(mean[1], torch.zeros(5, 4))
+    off = LatentCEMPlanner(env, 5, optim_steps=2, num_candidates=10, top_k=3, warm_start=False)
+    assert torch.equal(off.initial_mean(td), torch.zeros(2, 1, 5, 4))
+
+
+def test_warm_start_from_a_good_plan_beats_a_cold_start(toy):
+    """One iteration from the shifted previous plan (kept as candidate 0) ends nearer the optimum
+    than one from zeros."""
+    env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
+    planner = LatentCEMPlanner(env, 5, optim_steps=1, num_candidates=50, top_k=5, execute_blocks=1)
+    start = _toy_start(env)
+    prev = torch.tensor([0.5, -0.25, 1.0, -1.0]).expand(5, 4)  # after the shift: 4 of these, then 0
+    cost = lambda plan: float((_final(toy, plan) - GOAL).square().sum())  # noqa: E731
+    torch.manual_seed(1)
+    warm = planner(start.clone().update({"_plan_mean": prev.clone()}))["plan"]
+    torch.manual_seed(1)
+    cold = planner(start.clone())["plan"]
+    assert cost(warm) < cost(cold) - 5  # the shifted plan alone costs 8, zeros 33.25
+
+
+def test_torchrl_planner_and_bare_loop_give_the_same_plan(small_predictor):
+    env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5)
+    start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
+    planner = LatentCEMPlanner(env, 5, optim_steps=4, num_candidates=40, top_k=6)
+    torch.manual_seed(5)
+    a = planner(start.clone())["plan"]
+    torch.manual_seed(5)
+    b = bare_cem_plan(env, start, optim_steps=4, num_candidates=40, top_k=6)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    assert bool((a.abs() <= 2).all())
+
+
+def test_bad_settings_are_refused(toy):
+    env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
+    with pytest.raises(ValueError, match="horizon=3"):
+        LatentCEMPlanner(env, 3)
+    with pytest.raises(ValueError, match="top_k"):
+        LatentCEMPlanner(env, 5, num_candidates=10, top_k=20)
+    with pytest.raises(ValueError, match="execute_blocks"):
+        LatentCEMPlanner(env, 5, execute_blocks=6)

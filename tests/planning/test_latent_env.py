@@ -1,0 +1,117 @@
+"""The predictor as a TorchRL env over latents: specs, the reward, the state it carries."""
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from tclewm_rl.checkpoints import build_world_model
+from tclewm_rl.modules import EncoderConfig, PredictorConfig, WorldModelConfig
+from tclewm_rl.planning import (
+    CTX_LATENT,
+    CTX_VALID,
+    LatentPlanningEnv,
+    make_latent_env,
+    make_start,
+    normalized_action_bounds,
+)
+
+
+def _env(net, horizon=5):
+    return LatentPlanningEnv(net, -2 * torch.ones(28), 2 * torch.ones(28), horizon=horizon)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("batch", [(), (4,)])
+def test_check_env_specs_passes(small_predictor, n, batch):
+    env = _env(small_predictor)
+    start = make_start(torch.randn(*batch, n, 16), torch.randn(*batch, n - 1, 28), torch.randn(*batch, 16),
+                       history=3)  # fmt: skip
+    check_env_specs(env, tensordict=env.reset(start))
+    assert not env.batch_locked
+
+
+def test_reward_is_the_goal_distance_at_the_last_planning_step_only(small_predictor):
+    net = small_predictor
+    env = _env(net, horizon=4)
+    z0, goal = torch.randn(2, 3, 16), torch.randn(2, 16)
+    past = torch.randn(2, 2, 28)
+    plan = torch.randn(2, 4, 28).clamp(-2, 2)
+    td = env.reset(make_start(z0, past, goal, history=3))
+    steps = []
+    for t in range(4):
+        td["action"] = plan[:, t]
+        td = env.step(td)
+        steps.append(td["next"])
+        td = td["next"].exclude("reward", "done", "terminated", "truncated")
+    # the naive reference: the full forward on the last h frames of the growing sequence
+    zs, acts = z0, torch.cat([past, plan], 1)
+    for t in range(4):
+        nxt = net(zs[:, -3:], acts[:, t : t + 3])[:, -1]
+        zs = torch.cat([zs, nxt[:, None]], 1)
+    rewards = torch.stack([s["reward"] for s in steps], 1).squeeze(-1)
+    assert torch.equal(rewards[:, :3], torch.zeros(2, 3))
+    torch.testing.assert_close(rewards[:, 3], -(zs[:, -1] - goal).square().sum(-1), rtol=1e-4, atol=1e-4)
+    assert [bool(s["truncated"].all()) for s in steps] == [False, False, False, True]
+    assert not any(bool(s["terminated"].any()) for s in steps)
+    torch.testing.assert_close(steps[-1][CTX_LATENT], zs[:, -3:], rtol=1e-4, atol=1e-5)
+
+
+def test_episode_start_context_grows_then_slides(small_predictor):
+    net = small_predictor
+    env = _env(net, horizon=5)
+    z0, goal = torch.randn(16), torch.randn(16)
+    td = env.reset(make_start(z0[None], torch.zeros(0, 28), goal, history=3))
+    plan = torch.randn(5, 28).clamp(-2, 2)
+    rollout = env.rollout(5, policy=_Replay(plan), tensordict=td, auto_reset=False)
+    assert rollout[CTX_VALID].squeeze(-1).tolist() == [1, 2, 3, 3, 3]
+    zs = z0[None, None]
+    for t in range(5):
+        nxt = net(zs[:, -3:], plan[None, max(0, t - 2) : t + 1])[:, -1]
+        zs = torch.cat([zs, nxt[:, None]], 1)
+    torch.testing.assert_close(rollout["next", CTX_LATENT][-1], zs[0, -3:], rtol=1e-4, atol=1e-5)
+
+
+class _Replay:
+    def __init__(self, plan):
+        self.plan, self.t = plan, 0
+
+    def __call__(self, td):
+        td["action"] = self.plan[self.t]
+        self.t += 1
+        return td
+
+
+def test_predictor_stays_in_eval_mode(small_predictor):
+    env = _env(small_predictor)
+    env.train()
+    assert not small_predictor.training
+
+
+def test_reset_without_a_start_says_how_to_build_one(small_predictor):
+    env = _env(small_predictor)
+    with pytest.raises(KeyError, match="make_start"):
+        env.reset()
+
+
+def test_bad_inputs_are_refused(small_predictor):
+    with pytest.raises(TypeError, match="planning interface"):
+        LatentPlanningEnv(torch.nn.Linear(2, 2), -torch.ones(28), torch.ones(28), horizon=5)
+    with pytest.raises(ValueError, match="low < high"):
+        LatentPlanningEnv(small_predictor, torch.ones(28), torch.ones(28), horizon=5)
+    with pytest.raises(ValueError, match="horizon"):
+        LatentPlanningEnv(small_predictor, -torch.ones(28), torch.ones(28), horizon=0)
+    with pytest.raises(ValueError, match="n - 1 actions"):
+        make_start(torch.randn(3, 16), torch.zeros(3, 28), torch.randn(16), history=3)
+
+
+def test_make_latent_env_bounds_are_the_raw_box_in_zscored_units():
+    cfg = WorldModelConfig(
+        EncoderConfig(image_size=16, patch_size=8, width=24, depth=1, heads=2, latent_dim=16, proj_hidden=32),
+        PredictorConfig(depth=1, heads=2, dim_head=8, mlp_dim=32, proj_hidden=32),
+    )
+    mean, std = torch.linspace(-0.2, 0.2, 7), torch.linspace(0.1, 0.7, 7)
+    env = make_latent_env(build_world_model(cfg, mean, std), horizon=5)
+    lo, hi = env.action_spec.space.low, env.action_spec.space.high
+    torch.testing.assert_close(lo[:7], (-1 - mean) / std)
+    torch.testing.assert_close(hi[21:], (1 - mean) / std)
+    torch.testing.assert_close(normalized_action_bounds(mean, std, 4)[0], lo)
