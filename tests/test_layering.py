@@ -1,11 +1,18 @@
 """Layers depend one way (docs/design.md): evaluation and analysis read checkpoints through
-``tclewm_rl.checkpoints`` and never import a trainer; old import paths still work."""
+``tclewm_rl.checkpoints`` and never import a trainer; the experiments sit above trainers and analysis
+and nothing below imports them; old import paths still work."""
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "tclewm_rl"
+# the deprecated aliases of the moved comparison and pilot (issue 22), kept for one release
+EXPERIMENT_ALIASES = {"trainers/compare.py", "trainers/pilot.py", "trainers/__init__.py"}
 
 
 def _modules_after_import(*modules: str) -> list[str]:
@@ -48,3 +55,70 @@ def test_old_public_names_are_the_moved_ones():
     assert common.save_checkpoint is checkpoints.save_checkpoint
     assert common.config_field is config.config_field and common.resolve_device is config.resolve_device
     assert token_cache.file_digest is checkpoints.file_digest
+
+
+def test_experiments_sit_above_trainers_and_analysis_and_nothing_below_imports_them():
+    below = [
+        "tclewm_rl.trainers", "tclewm_rl.trainers.bc", "tclewm_rl.trainers.world_model", "tclewm_rl.analysis",
+        "tclewm_rl.analysis.report", "tclewm_rl.analysis.stats", "tclewm_rl.collectors",
+        "tclewm_rl.collectors.evaluate", "tclewm_rl.data", "tclewm_rl.envs", "tclewm_rl.modules",
+        "tclewm_rl.losses", "tclewm_rl.checkpoints", "tclewm_rl.cli",
+    ]  # fmt: skip
+    loaded = _modules_after_import(*below)
+    assert [m for m in loaded if m.startswith("tclewm_rl.experiments")] == []
+    # and no module below names them in an import, even one inside a function (the aliases aside)
+    offenders = []
+    for f in sorted(PACKAGE.rglob("*.py")):
+        rel = f.relative_to(PACKAGE).as_posix()
+        if rel.startswith("experiments/") or rel in EXPERIMENT_ALIASES:
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{rel}: {n}" for n in names if n.startswith("tclewm_rl.experiments")]
+    assert offenders == []
+    # the experiments do use the layers below them
+    loaded = _modules_after_import("tclewm_rl.experiments")
+    assert "tclewm_rl.experiments.comparison" in loaded and "tclewm_rl.experiments.pilot" in loaded
+
+
+def test_the_moved_comparison_and_pilot_keep_their_old_import_paths_for_one_release():
+    import warnings
+
+    from tclewm_rl import experiments
+    from tclewm_rl.experiments import comparison, pilot, scheduler, stage_cache, stages
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import tclewm_rl.trainers as trainers
+        import tclewm_rl.trainers.compare as old_compare
+        import tclewm_rl.trainers.pilot as old_pilot
+
+        assert old_compare.CompareConfig is comparison.CompareConfig is experiments.CompareConfig
+        assert old_compare.run_comparison is comparison.run_comparison
+        assert old_compare.StageCache is stage_cache.StageCache
+        assert old_compare.stage_key is stage_cache.stage_key
+        # the old private names the pilot and the tests used, under their new public names
+        assert old_compare._wm_config is stages.wm_config
+        assert old_compare._StageLock is stage_cache.StageLock
+        assert old_compare._run_jobs is scheduler.run_jobs
+        assert old_compare.plan_markdown is scheduler.plan_markdown
+        assert old_pilot.PilotConfig is pilot.PilotConfig and old_pilot.run_pilot is pilot.run_pilot
+        assert trainers.CompareConfig is comparison.CompareConfig
+    # importing an old path warns (in a fresh interpreter, where it is imported for the first time)
+    for old in ("tclewm_rl.trainers.compare", "tclewm_rl.trainers.pilot"):
+        res = subprocess.run(
+            [sys.executable, "-W", "error::DeprecationWarning", "-c", f"import {old}"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert res.returncode != 0 and "moved to tclewm_rl.experiments" in res.stderr, res.stderr[-2000:]
+
+
+def test_planning_sits_above_modules_and_collectors_and_below_experiments():
+    loaded = _modules_after_import("tclewm_rl.planning", "tclewm_rl.planning.protocol")
+    assert "tclewm_rl.planning.latent_env" in loaded
+    assert [m for m in loaded if m.startswith(("tclewm_rl.trainers", "tclewm_rl.experiments"))] == []
+    below = _modules_after_import(
+        "tclewm_rl.modules", "tclewm_rl.losses", "tclewm_rl.collectors.evaluate", "tclewm_rl.checkpoints"
+    )
+    assert [m for m in below if m.startswith("tclewm_rl.planning")] == []

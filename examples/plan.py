@@ -1,0 +1,72 @@
+"""Plan with a world model: latent CEM-MPC and its baselines under the goal protocol.
+
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --ks 20 40 --pairs-per-task 20
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --tasks pick_place_bowl \
+        --pairs-per-task 2 --iterations 5 --candidates 64 --top-k 8 --out runs/plan_quick
+
+Start/goal pairs come from replaying each task's scripted expert from the fixed evaluation init
+states (never training demonstrations): the start at a seeded step t0 of the replay, the goal k
+control steps later. Success is checked every step on the privileged scene (EE and every object
+within 3 cm, fixture joints within 10 % of their range, the gripper as at the goal); pairs already
+solved at the start are counted and left out. Baselines on the same pairs: noop, random, and the
+expert's own actions replayed open loop (which must reach >= 95 %). Writes results.json,
+results.md and videos (the goal's views beside the rollout). Every option is a field of
+``tclewm_rl.planning.protocol.PlanConfig``; docs/planning.md fixes the protocol.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
+
+
+def parse(argv: list[str] | None = None):
+    """The validated config of this command line; runs nothing."""
+    from tclewm_rl.planning.protocol import PlanConfig
+
+    parser = config_parser(PlanConfig, description=__doc__)
+    args = parser.parse_args(argv)
+    if not args.wm_checkpoint or not args.suite:
+        parser.error("--wm-checkpoint and --suite are required")
+    return config_from_args(PlanConfig(wm_checkpoint=args.wm_checkpoint, suite=args.suite), args)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from tclewm_rl.checkpoints import resolve_checkpoint
+    from tclewm_rl.planning.protocol import evaluate_goals
+
+    cfg = parse(argv)
+    setup_logging()
+    resolve_checkpoint(
+        cfg.wm_checkpoint, hint="train one with examples/train_wm.py or pass the right --wm-checkpoint"
+    )
+    # Plan: pairs per task and k, MPC and baselines on each, results in --out.
+    results = evaluate_goals(cfg)
+    out = Path(cfg.out)
+    sys.stdout.write((out / "results.md").read_text())
+    parts = []
+    for k, block in results["by_k"].items():
+        s = block["summary"]
+        parts.append(f"k={k}: " + ", ".join(f"{m} {100 * v['success']:.0f} %" for m, v in s.items()))
+    finish(
+        done=f"planned with {cfg.wm_checkpoint} on {cfg.suite} under the goal protocol",
+        outputs={"results": f"{out / 'results.md'}, {out / 'results.json'}", "videos": str(out / "videos")},
+        meaning="; ".join(parts) + " of the pairs not already solved at the start (one world model: no "
+        "training-seed spread).",
+        next_steps=[(command("plan.py", "--wm-checkpoint", cfg.wm_checkpoint, "--suite", cfg.suite,
+                             "--ks", 20, 40, "--pairs-per-task", 20, "--out", f"{out}_k20_k40"),
+                     "both offsets, more pairs")],
+    )  # fmt: skip
+    return results
+
+
+if __name__ == "__main__":
+    run(main)

@@ -1,0 +1,193 @@
+"""Latent MPC as a per-step TorchRL actor: encode, keep the history, plan, execute R blocks.
+
+:class:`MPCActor` reads an env's two camera views and a goal latent and writes a raw 7-D action
+every control step. Every k steps (one action block; k = the world model's frame skip) it encodes
+the current views into a latent and appends it, with the block just executed, to the history of
+the last h latents and h − 1 blocks (the predictor's context). Every R blocks it plans: the
+history and the goal go through the latent env's reset into
+:class:`~tclewm_rl.planning.LatentCEMPlanner` (warm-started from the last plan), and the first R
+blocks of the plan (un-z-scored into raw actions, clipped to [-1, 1]) are queued.
+
+Everything that outlives a step travels in the tensordict (STYLE 17) under private keys that the
+actor writes as ``("next", key)``, so TorchRL's ``step_mdp`` (``env.rollout``, the collectors)
+carries them to the next step: the history (``_mpc_latents``, ``_mpc_blocks``, ``_mpc_valid``),
+the action queue (``_mpc_queue``, ``_mpc_pos``) and the planner's warm start (``_plan_mean``).
+Where ``is_init`` is set (TorchRL's ``InitTracker``) or the keys are absent, the row starts afresh.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from tclewm_rl import keys
+from tclewm_rl.planning.cem import PREV_PLAN, LatentCEMPlanner
+from tclewm_rl.planning.latent_env import CTX_ACTION, CTX_LATENT, CTX_VALID, GOAL_LATENT
+
+__all__ = ["MPCActor", "make_mpc_actor"]
+
+LATENTS, BLOCKS, VALID = "_mpc_latents", "_mpc_blocks", "_mpc_valid"
+QUEUE, POS = "_mpc_queue", "_mpc_pos"
+
+
+class MPCActor(TensorDictModuleBase):
+    """Receding-horizon latent MPC over a world model (see the module docstring).
+
+    Args:
+        encoder: ``MultiViewEncoder`` of the world model (eval mode), called on the views.
+        action_norm: the world model's ``StackedActionStandardizer`` (z-scores raw blocks).
+        planner: a :class:`LatentCEMPlanner` over the model's latent env; its ``execute_blocks`` is R.
+        cameras: the views, in the encoder's order.
+
+    Keyword Args:
+        goal_key: where the goal latent [D] is read (the caller encodes the goal image once).
+
+    Reads ``("pixels", view)`` per camera, ``goal_key`` and ``is_init``; writes ``"action"`` [7]
+    and its state under ``("next", ...)``. Batch ``[]`` or ``[B]`` (one plan per row).
+    """
+
+    def __init__(self, encoder, action_norm, planner: LatentCEMPlanner, *, cameras=keys.CAMERAS,
+                 goal_key=GOAL_LATENT) -> None:  # fmt: skip
+        super().__init__()
+        self.encoder = encoder.eval()
+        self.action_norm = action_norm
+        self.planner = planner
+        self.cameras = tuple(cameras)
+        self.goal_key = goal_key
+        env = planner.env
+        self.history, self.latent_dim, self.block_dim = env.history, env.latent_dim, env.action_dim
+        self.frame_skip = self.block_dim // keys.ACTION_DIM
+        self.execute_blocks = planner.execute_blocks
+        self.in_keys = [*((keys.PIXELS, c) for c in self.cameras), goal_key, keys.IS_INIT]
+        self.out_keys = [keys.ACTION] + [("next", k) for k in (LATENTS, BLOCKS, VALID, QUEUE, POS, PREV_PLAN)]
+        self.num_plans = 0  # planning calls so far (diagnostics)
+
+    def _fresh(self, batch, device) -> TensorDict:
+        h, D, A, Q = self.history, self.latent_dim, self.block_dim, self.execute_blocks * self.frame_skip
+        return TensorDict(
+            {
+                LATENTS: torch.zeros(*batch, h, D, device=device),
+                BLOCKS: torch.zeros(*batch, max(h - 1, 0), A, device=device),
+                VALID: torch.zeros(*batch, 1, dtype=torch.int64, device=device),
+                QUEUE: torch.zeros(*batch, Q, keys.ACTION_DIM, device=device),
+                POS: torch.full((*batch, 1), Q, dtype=torch.int64, device=device),  # empty: plan now
+                PREV_PLAN: torch.zeros(*batch, self.planner.planning_horizon, A, device=device),
+            },
+            batch_size=batch,
+            device=device,
+        )
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims == 0:
+            out = self.forward(tensordict.unsqueeze(0))
+            tensordict.update(out.squeeze(0).select(keys.ACTION, "next"))
+            return tensordict
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"MPCActor takes batch [] or [B], got {tuple(tensordict.batch_size)}")
+        B, device = tensordict.batch_size, tensordict.device
+        goal = tensordict.get(self.goal_key, None)
+        if goal is None:
+            raise KeyError(
+                f"MPCActor needs the goal latent under {self.goal_key!r} (encode the goal image once)"
+            )
+        state = self._fresh(B, device)
+        carried = tensordict.select(*state.keys(), strict=False)
+        if set(carried.keys()) == set(state.keys()):  # a running episode: keep its state, unless is_init
+            init = tensordict.get(keys.IS_INIT, None)
+            keep = torch.ones(B, dtype=torch.bool, device=device) if init is None else ~init.reshape(B).bool()
+            for key in state.keys():
+                c = carried.get(key)
+                state.set(key, torch.where(keep.view(-1, *[1] * (c.dim() - 1)), c, state.get(key)))
+        pos, queue = state.get(POS).squeeze(-1), state.get(QUEUE)  # [B], [B, Q, 7]
+        Q, k = queue.shape[-2], self.frame_skip
+        # a block boundary: the first step of an episode, or k steps since the last one
+        boundary = (state.get(VALID).squeeze(-1) == 0) | (pos % k == 0)
+        if bool(boundary.any()):
+            self._append_frame(tensordict, state, boundary, queue, pos)
+        need = pos >= Q
+        if bool(need.any()):
+            self._plan(state, goal, need)
+            pos = state.get(POS).squeeze(-1)
+            queue = state.get(QUEUE)
+        action = queue[torch.arange(B[0]), pos]  # [B, 7]
+        state.set(POS, (pos + 1).unsqueeze(-1))
+        tensordict.set(keys.ACTION, action)
+        for key in state.keys():
+            tensordict.set(("next", key), state.get(key))
+        return tensordict
+
+    def _append_frame(self, td, state, rows, queue, pos) -> None:
+        """Encode the current views of ``rows`` and push the latent (and the block that led to it)."""
+        views = [td.get((keys.PIXELS, c))[rows] for c in self.cameras]
+        z = self.encoder(*views, return_tokens=False)  # [n, D]
+        lat, blk, n = state.get(LATENTS).clone(), state.get(BLOCKS).clone(), state.get(VALID).clone()
+        k = self.frame_skip
+        for j, r in enumerate(rows.nonzero().flatten().tolist()):
+            if int(n[r]) > 0 and self.history > 1:  # the block just executed: the k actions before pos
+                p = int(pos[r])
+                raw = queue[r, p - k : p].reshape(1, 1, -1)  # [1, 1, k·7]
+                blk[r] = torch.cat([blk[r, 1:], self.action_norm(raw)[0]], 0)
+            lat[r] = torch.cat([lat[r, 1:], z[j : j + 1]], 0)
+            n[r] = min(int(n[r]) + 1, self.history)
+        state.set(LATENTS, lat)
+        state.set(BLOCKS, blk)
+        state.set(VALID, n)
+
+    def _plan(self, state, goal, rows) -> None:
+        """Plan for ``rows`` from their history and queue the first R blocks as raw actions."""
+        idx = rows.nonzero().flatten()
+        start = TensorDict(
+            {
+                CTX_LATENT: state.get(LATENTS)[idx],
+                CTX_ACTION: state.get(BLOCKS)[idx],
+                CTX_VALID: state.get(VALID)[idx],
+                GOAL_LATENT: goal[idx].float(),
+            },
+            batch_size=[len(idx)],
+            device=goal.device,
+        )
+        td = self.planner.env.reset(start)
+        # the warm start: the last plan (zeros in a new episode, i.e. a cold start)
+        td.set(PREV_PLAN, state.get(PREV_PLAN)[idx])
+        out = self.planner(td)
+        plan = out.get(self.planner.plan_key)  # [n, H, A] z-scored
+        R, k = self.execute_blocks, self.frame_skip
+        raw = self._unnormalize(plan[:, :R])  # [n, R, k, 7]
+        queue, prev, pos = state.get(QUEUE).clone(), state.get(PREV_PLAN).clone(), state.get(POS).clone()
+        queue[idx] = raw.reshape(len(idx), R * k, keys.ACTION_DIM).clamp(-1.0, 1.0)
+        prev[idx] = plan
+        pos[idx] = 0
+        state.set(QUEUE, queue)
+        state.set(PREV_PLAN, prev)
+        state.set(POS, pos)
+        self.num_plans += len(idx)
+
+    def _unnormalize(self, blocks: torch.Tensor) -> torch.Tensor:
+        """z-scored blocks [*, k·7] → raw actions [*, k, 7]."""
+        shaped = blocks.unflatten(-1, (self.frame_skip, keys.ACTION_DIM))
+        return shaped * self.action_norm.std + self.action_norm.mean
+
+
+def make_mpc_actor(
+    world_model,
+    *,
+    horizon: int = 5,
+    execute_blocks: int | None = None,
+    optim_steps: int = 30,
+    num_candidates: int = 300,
+    top_k: int = 30,
+    cameras=keys.CAMERAS,
+    device="cpu",
+) -> MPCActor:
+    """The MPC actor of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`)."""
+    from tclewm_rl.planning.latent_env import make_latent_env
+
+    env = make_latent_env(world_model, horizon=horizon, device=device)
+    planner = LatentCEMPlanner(
+        env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks
+    )
+    return MPCActor(
+        world_model["encoder"].module, world_model["action_norm"].module, planner, cameras=cameras
+    )

@@ -1,0 +1,238 @@
+"""Goal-reaching evaluation of latent MPC and its baselines under the goal protocol
+(:mod:`tclewm_rl.planning.goals`); what ``examples/plan.py`` runs.
+
+Outputs (``out/``): ``results.json`` (config, machine, protocol, the counts of pairs, too-short
+replays and pairs solved at the start, per offset k and method the success over the remaining
+pairs with a Wilson 95 % interval, per-pair records, wall times), ``results.md`` (the same as a
+table) and ``videos/*.mp4`` (the MPC rollouts of the first pairs: both views, with the goal's
+views beside them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tclewm_rl import keys
+from tclewm_rl.config import config_field as _f
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PlanConfig", "evaluate_goals", "wilson_interval"]
+
+METHODS = ("mpc", "noop", "random", "replay")
+
+
+@dataclass
+class PlanConfig:
+    """Goal-protocol evaluation (every field is a ``--flag`` of ``examples/plan.py``)."""
+
+    wm_checkpoint: str = _f("", "world-model checkpoint (file or run dir) to plan with")
+    suite: str = _f("", "suite whose tasks give the pairs")
+    tasks: list[str] | None = _f(None, "task names (default: every task of the suite)")
+    ks: list[int] = _f((20,), "goal offsets k in control steps (the protocol uses 20 and 40)")
+    pairs_per_task: int = _f(10, "pairs per task and k: fixed evaluation init states 0..N-1 (at most 50)")
+    methods: list[str] = _f(METHODS, f"what runs on the pairs: any of {list(METHODS)}")
+    horizon: int = _f(
+        0, "planning horizon in action blocks (0: k / frame skip, i.e. 5 for k=20, 10 for k=40)"
+    )
+    execute_blocks: int = _f(0, "blocks executed per plan before replanning (0: the whole plan, as LeWM)")
+    iterations: int = _f(30, "CEM iterations")
+    candidates: int = _f(300, "CEM candidates")
+    top_k: int = _f(30, "CEM elites")
+    seed: int = _f(
+        0, "seed of the pairs' replays and t0 draws, the planner's and the random baseline's noise"
+    )
+    videos: int = _f(2, "MPC rollout videos per task and k")
+    video_scale: int = _f(3, "upscaling of the video frames")
+    threads: int = _f(0, "torch threads (0: the library's thread policy)")
+    out: str = _f("runs/plan", "output directory: results.json, results.md, videos/")
+    overwrite: bool = _f(False, "replace existing results in --out")
+
+    def __post_init__(self):
+        if not self.wm_checkpoint:
+            raise ValueError("wm_checkpoint is required: a world model from examples/train_wm.py")
+        if not self.suite:
+            raise ValueError("suite is required (e.g. --suite spatial)")
+        self.ks = [int(k) for k in self.ks]
+        self.methods = list(self.methods)
+        self.tasks = None if self.tasks is None else list(self.tasks)
+        if not self.ks or any(k < 1 for k in self.ks):
+            raise ValueError(f"ks={self.ks} must be positive control-step offsets")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"methods={self.methods}: choose among {list(METHODS)}")
+        if not 1 <= self.pairs_per_task <= 50:
+            raise ValueError(f"pairs_per_task={self.pairs_per_task} must be in 1..50 (the fixed init states)")
+        for name in ("iterations", "candidates", "top_k", "video_scale"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("horizon", "execute_blocks", "videos", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (NaNs for n = 0).
+
+    Examples:
+        >>> lo, hi = wilson_interval(8, 10)
+        >>> round(lo, 3), round(hi, 3)
+        (0.49, 0.943)
+    """
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def _summary(records: list[dict], methods: list[str]) -> dict[str, dict]:
+    out = {}
+    for m in methods:
+        rs = [r for r in records if r["method"] == m and not r["solved_at_start"]]
+        s = sum(r["success"] for r in rs)
+        lo, hi = wilson_interval(s, len(rs))
+        out[m] = {"pairs": len(rs), "successes": s, "success": s / len(rs) if rs else math.nan,
+                  "ci95": [lo, hi]}  # fmt: skip
+    return out
+
+
+def _markdown(results: dict) -> str:
+    lines = [f"# Goal protocol: {results['config']['suite']} ({results['config']['wm_checkpoint']})", ""]
+    for k, block in results["by_k"].items():
+        c = block["counts"]
+        lines += [
+            f"## k = {k} (budget {2 * int(k)} steps, horizon {block['horizon']} blocks)",
+            "",
+            f"{c['pairs']} pairs from {c['replays']} expert replays "
+            f"({c['too_short']} replays shorter than k); "
+            f"{c['solved_at_start']} pairs already solved at the start, left out.",
+            "",
+            "| method | success | 95 % CI (Wilson) | pairs |",
+            "| --- | --- | --- | --- |",
+        ]
+        for m, s in block["summary"].items():
+            lo, hi = s["ci95"]
+            lines.append(
+                f"| {m} | {100 * s['success']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] | {s['pairs']} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
+    """Run the goal protocol for ``cfg``; writes ``results.json``, ``results.md``, videos."""
+    from tclewm_rl.checkpoints import load_world_model
+    from tclewm_rl.collectors.evaluate import write_video
+    from tclewm_rl.config import machine_info
+    from tclewm_rl.envs import list_tasks
+    from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
+    from tclewm_rl.planning.mpc import make_mpc_actor
+    from tclewm_rl.threads import configure_threads
+
+    configure_threads(cfg.threads)
+    out = Path(cfg.out)
+    if (out / "results.json").exists() and not cfg.overwrite:
+        raise FileExistsError(
+            f"{out} already holds results (results.json); pass --overwrite or another --out"
+        )
+    suite_tasks = list_tasks(cfg.suite)
+    tasks = cfg.tasks or suite_tasks
+    unknown = [t for t in tasks if t not in suite_tasks]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
+    wm, meta = load_world_model(cfg.wm_checkpoint)
+    enc_cfg = meta["model_config"]["encoder"]
+    image_size, cameras = int(enc_cfg["image_size"]), tuple(enc_cfg["views"])
+    frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    results: dict[str, Any] = {"config": cfg.to_dict(), "machine": machine_info("cpu"), "by_k": {}}
+    videos: list[str] = []
+    for k in cfg.ks:
+        H = cfg.horizon or max(1, math.ceil(k / frame_skip))
+        actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
+                               optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
+                               cameras=cameras) if "mpc" in cfg.methods else None  # fmt: skip
+        records: list[dict] = []
+        counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0}
+        t_k = time.perf_counter()
+        for task in tasks:
+            env = make_goal_env(cfg.suite, task, image_size=image_size, cameras=cameras)
+            try:
+                pairs, c = build_goal_pairs(cfg.suite, task, k=k, init_states=range(cfg.pairs_per_task),
+                                            seed=cfg.seed, cameras=cameras, env=env)  # fmt: skip
+                counts["replays"] += c["replays"]
+                counts["too_short"] += c["too_short"]
+                counts["pairs"] += len(pairs)
+                for j, pair in enumerate(pairs):
+                    goal_latent = None
+                    if actor is not None:
+                        with torch.no_grad():
+                            goal_latent = actor.encoder(*(pair.goal_pixels[v][None] for v in cameras),
+                                                        return_tokens=False)[0]  # fmt: skip
+                    solved0 = None
+                    for m in cfg.methods:
+                        noise = cfg.seed * 1_000_003 + pair.init_state
+                        if m == "mpc":
+                            torch.manual_seed(noise)  # the planner draws from torch's global stream
+                            policy = actor
+                        else:
+                            policy = make_baseline(m, pair, seed=noise)
+                        want_video = m == "mpc" and j < cfg.videos
+                        t0 = time.perf_counter()
+                        res = run_pair(env, pair, policy, goal_latent=goal_latent, keep_frames=want_video)
+                        rec = {**pair.record(), "method": m, "success": res["success"], "steps": res["steps"],
+                               "solved_at_start": res["solved_at_start"],
+                               "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
+                        records.append(rec)
+                        solved0 = res["solved_at_start"]
+                        if want_video:
+                            videos.append(_video(out, write_video, pair, res, cameras, cfg.video_scale))
+                    counts["solved_at_start"] += int(bool(solved0))
+            finally:
+                env.close()
+            log.info(
+                "k=%d %s: %d pairs", k, task, sum(r["task"] == task for r in records) // len(cfg.methods)
+            )
+        results["by_k"][str(k)] = {
+            "horizon": H,
+            "execute_blocks": cfg.execute_blocks or H,
+            "counts": counts,
+            "summary": _summary(records, cfg.methods),
+            "records": records,
+            "wall_s": round(time.perf_counter() - t_k, 2),
+            "planning_calls": actor.num_plans if actor is not None else 0,
+        }
+    results["videos"] = videos
+    results["wall_s"] = round(time.perf_counter() - t_start, 2)
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    (out / "results.md").write_text(_markdown(results))
+    return results
+
+
+def _video(out: Path, write_video, pair, res, cameras, scale) -> str:
+    frames = res["frames"]
+    T = frames[cameras[0]].shape[0]
+    views = [frames[c] for c in cameras] + [pair.goal_pixels[c][None].expand(T, -1, -1, -1) for c in cameras]
+    flags = torch.zeros(T, dtype=torch.bool)
+    if res["success"]:
+        flags[-1] = True
+    outcome = "success" if res["success"] else "fail"
+    name = f"{pair.task}_k{pair.k}_init{pair.init_state:02d}_{outcome}.mp4"
+    write_video(out / "videos" / name, views, flags, scale=scale, label=f"{pair.task} | goal right")
+    return str(Path("videos") / name)

@@ -1,0 +1,133 @@
+"""The goal protocol end to end: pairs from expert replays, the success test, the baselines, the
+MPC actor through the env, and examples/plan.py on a tiny trained world model."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tclewm_rl.planning.goals import (
+    build_goal_pairs,
+    make_baseline,
+    make_goal_env,
+    run_pair,
+    scene_matches,
+    scene_of,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+TASK = ("smoke", "pick_place_bowl")
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    env = make_goal_env(*TASK, cameras=("agentview", "wrist"))
+    try:
+        ps, counts = build_goal_pairs(*TASK, k=12, init_states=range(3), seed=0, env=env)
+        yield env, ps, counts
+    finally:
+        env.close()
+
+
+def test_pairs_are_deterministic_and_drawn_along_the_replay(pairs):
+    env, ps, counts = pairs
+    assert counts == {"replays": 3, "too_short": 0} and len(ps) == 3
+    again, _ = build_goal_pairs(*TASK, k=12, init_states=range(3), seed=0, env=env)
+    for a, b in zip(ps, again):
+        assert (a.t0, a.init_state) == (b.t0, b.init_state)
+        assert torch.equal(a.actions, b.actions)
+        assert torch.equal(a.goal_pixels["agentview"], b.goal_pixels["agentview"])
+    for p in ps:
+        assert 0 <= p.t0 <= p.replay_length - p.k and p.actions.shape == (p.t0 + p.k, 7)
+    other, _ = build_goal_pairs(*TASK, k=12, init_states=range(3), seed=1, env=env)
+    assert [p.t0 for p in other] != [p.t0 for p in ps] or not torch.equal(other[0].actions, ps[0].actions)
+
+
+def test_expert_replay_reaches_the_goal_and_noop_does_not(pairs):
+    env, ps, _ = pairs
+    for p in ps:
+        replay = run_pair(env, p, make_baseline("replay", p))
+        assert replay["success"], p.record()
+        assert replay["steps"] <= p.k or replay["solved_at_start"]
+    moved = [p for p in ps if not run_pair(env, p, make_baseline("noop", p))["solved_at_start"]]
+    assert moved, "every pair was solved at the start: the offsets are too short to test anything"
+    assert not any(run_pair(env, p, make_baseline("noop", p))["success"] for p in moved)
+
+
+def test_success_test_sees_object_gripper_and_ee_changes(pairs):
+    env, ps, _ = pairs
+    p = ps[0]
+    env.reset(init_state_index=p.init_state)
+    scene = scene_of(env)
+    assert scene_matches(scene, scene)
+    far = {**scene, "ee_pos": scene["ee_pos"] + np.array([0.0, 0.0, 0.031])}
+    assert not scene_matches(far, scene)
+    name = next(iter(scene["objects"]))
+    for dx, ok in ((0.029, True), (0.031, False)):
+        moved = {**scene, "objects": {**scene["objects"], name: scene["objects"][name] + [dx, 0.0, 0.0]}}
+        assert scene_matches(moved, scene) is ok
+    assert not scene_matches({**scene, "gripper_closed": not scene["gripper_closed"]}, scene)
+
+
+@pytest.fixture(scope="module")
+def tiny_wm(tmp_path_factory, make_square_dataset):
+    from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+
+    root = tmp_path_factory.mktemp("plan_wm")
+    data = make_square_dataset(root / "data", episodes=6, length=30)
+    train_world_model(
+        TrainWMConfig.from_preset(
+            "cpu", data=str(data), out=str(root / "wm"), steps=2, batch_size=4, num_directions=32,
+            progress=False, collect_if_missing=False, precision="fp32", val_every=0, logger="none",
+        )
+    )  # fmt: skip
+    return root / "wm"
+
+
+def test_mpc_actor_plans_every_R_blocks_and_carries_its_state_in_the_tensordict(pairs, tiny_wm):
+    from tclewm_rl.checkpoints import load_world_model
+    from tclewm_rl.planning.mpc import make_mpc_actor
+
+    env, ps, _ = pairs
+    wm, _ = load_world_model(tiny_wm)
+    actor = make_mpc_actor(wm, horizon=3, execute_blocks=2, optim_steps=2, num_candidates=16, top_k=4)
+    p = next(p for p in ps if not run_pair(env, p, make_baseline("noop", p), budget=1)["solved_at_start"])
+    with torch.no_grad():
+        goal = wm["encoder"].module(
+            *(p.goal_pixels[v][None] for v in ("agentview", "wrist")), return_tokens=False
+        )[0]
+    torch.manual_seed(0)
+    res = run_pair(env, p, actor, budget=17, goal_latent=goal, keep_frames=True)
+    if not res["success"]:  # an untrained model rarely reaches the goal; if it does, it stops early
+        assert actor.num_plans == 3  # steps 0, 8, 16: every R = 2 blocks of k = 4 steps
+    assert actor.num_plans == 1 + (res["steps"] - 1) // 8
+    assert res["frames"]["agentview"].shape[0] == res["steps"] + 1
+    # the same pair again from a fresh actor (is_init resets the carried state): the same actions
+    torch.manual_seed(0)
+    again = make_mpc_actor(wm, horizon=3, execute_blocks=2, optim_steps=2, num_candidates=16, top_k=4)
+    res2 = run_pair(env, p, again, budget=17, goal_latent=goal, keep_frames=True)
+    assert torch.equal(res["frames"]["agentview"], res2["frames"]["agentview"])
+
+
+def test_plan_example_end_to_end(tiny_wm, tmp_path):
+    out = tmp_path / "plan"
+    cmd = [sys.executable, str(ROOT / "examples" / "plan.py"), "--wm-checkpoint", str(tiny_wm),
+           "--suite", "smoke", "--tasks", "pick_place_bowl", "--ks", "8", "--pairs-per-task", "2",
+           "--iterations", "2",
+           "--candidates", "16", "--top-k", "4", "--videos", "1", "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    block = results["by_k"]["8"]
+    assert block["horizon"] == 2 and block["counts"]["pairs"] == 2
+    assert set(block["summary"]) == {"mpc", "noop", "random", "replay"}
+    assert block["summary"]["replay"]["success"] == 1.0 or block["summary"]["replay"]["pairs"] == 0
+    assert (out / "results.md").read_text().startswith("# Goal protocol")
+    assert results["videos"] and (out / results["videos"][0]).stat().st_size > 0
+    bad = subprocess.run(cmd[:2] + ["--wm-checkpoint", str(tmp_path / "nothing"), "--suite", "smoke"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode == 1 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
