@@ -14,12 +14,15 @@ checkpoints side by side, a Delta column for two), ``OUT/report.json`` (all numb
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tclewm_rl.analysis.report import ReportConfig, analyze_checkpoints
-from tclewm_rl.cli import run, setup_logging
+from tclewm_rl.cli import command, finish, run, setup_logging
 from tclewm_rl.config import config_from_args, config_parser
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse(argv: list[str] | None = None) -> dict:
+    """The validated options of this command line (checkpoints, labels, data, out, config); runs nothing."""
     parser = config_parser(ReportConfig, description=__doc__)
     parser.add_argument(
         "--checkpoint",
@@ -34,11 +37,47 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", required=True, help="output directory for report.md, report.json, PNGs")
     args = vars(parser.parse_args(argv))
     checkpoints, labels, data, out = (args.pop(k) for k in ("checkpoint", "label", "data", "out"))
+    if labels is not None and len(labels) != len(checkpoints):
+        parser.error(f"{len(labels)} --label for {len(checkpoints)} --checkpoint: give one per checkpoint")
     # Protocol: the paper's defaults, then what was given on the command line.
     cfg = config_from_args(ReportConfig(), args)
+    return dict(checkpoints=checkpoints, labels=labels, data=data, out=out, config=cfg)
+
+
+def ending(opts: dict, rep: dict) -> dict:
+    """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
+    out = Path(opts["out"])
+    key = "variance/consecutive/residual_share"
+    shares = {lab: s.get(key) for lab, s in rep.get("scalars", {}).items()}
+    listed = ", ".join(f"{lab} {v:.1%}" for lab, v in shares.items() if v is not None)
+    meaning = (
+        f"residual share of the variance over windows of consecutive frames: {listed} (the part of the "
+        "latent that changes within a window, r = z − z̄; the paper's claim is that Raw LeWM suppresses it)."
+        if listed
+        else ""
+    )
+    nxt = [
+        (
+            command("train_bc.py", "--wm-checkpoint", ckpt, "--data", opts["data"], "--out", out / f"bc_{i}"),
+            "does it matter in closed loop? BC on this encoder",
+        )
+        for i, ckpt in enumerate(opts["checkpoints"][:2])
+    ]
+    return dict(
+        done=f"analysed {len(opts['checkpoints'])} encoder(s) in {rep['seconds']['total']:.1f} s",
+        outputs={"report": f"{out / 'report.md'}, {out / 'report.json'}", "figures": f"{out}/*.png"},
+        meaning=meaning,
+        next_steps=nxt,
+    )
+
+
+def main(argv: list[str] | None = None) -> dict:
+    opts = parse(argv)
     setup_logging()
-    rep = analyze_checkpoints(checkpoints, data, out, labels=labels, config=cfg)
-    print(f"wrote {out}/report.md and {out}/report.json ({rep['seconds']['total']:.1f} s)")
+    rep = analyze_checkpoints(
+        opts["checkpoints"], opts["data"], opts["out"], labels=opts["labels"], config=opts["config"]
+    )
+    finish(**ending(opts, rep))
     return rep
 
 

@@ -21,10 +21,11 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 
-from tclewm_rl.cli import run  # noqa: E402
+from tclewm_rl.cli import command, finish, run  # noqa: E402
 
 
-def main(argv=None) -> None:
+def parse(argv=None):
+    """The validated ``CollectConfig`` of this command line (and the torch thread count); runs nothing."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -45,12 +46,9 @@ def main(argv=None) -> None:
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import torch  # after argparse: --help stays instant
-
-    from tclewm_rl.collectors import CollectConfig, collect_demonstrations
-
-    torch.set_num_threads(args.threads)
+    if args.threads < 1:
+        parser.error(f"--threads {args.threads} must be >= 1")
+    from tclewm_rl.collectors import CollectConfig  # after argparse: --help stays instant
 
     cfg = CollectConfig(
         suite=args.suite,
@@ -68,14 +66,33 @@ def main(argv=None) -> None:
         env_kwargs={"max_steps": args.max_episode_steps} if args.max_episode_steps else {},
         progress=not args.no_progress,
     )
+    return cfg, args.threads
+
+
+def main(argv=None) -> None:
+    cfg, threads = parse(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import torch
+
+    from tclewm_rl.collectors import collect_demonstrations
+
+    torch.set_num_threads(threads)
     logging.getLogger("collect_demos").info("config: %s", json.dumps(cfg.__dict__))
     ds = collect_demonstrations(cfg)
     record = ds.manifest["collection"]
     successes = record["attempts"] - record["failures"]
-    print(
-        f"{ds}\n  expert success {record['expert_success_rate']:.3f} ({successes}/{record['attempts']}), "
-        f"failed episodes dropped: {record['failures']}\n"
-        f"  train/val episodes: {len(ds.split('train'))}/{len(ds.split('val'))}"
+    wm_out = f"runs/wm_{os.path.basename(os.path.normpath(cfg.out))}"
+    preset = ["--preset", "paper"] if cfg.image_size == 224 else []  # the cpu preset's encoder is 64 px
+    finish(
+        f"collected {ds.manifest['episodes']['count']} demonstrations of suite {cfg.suite!r}",
+        {"dataset": f"{cfg.out} (manifest.json, storage/)"},
+        f"the scripted experts succeeded in {successes} of {record['attempts']} attempts "
+        f"({record['expert_success_rate']:.1%}); the {record['failures']} failed episodes were dropped; "
+        f"train/val episodes {len(ds.split('train'))}/{len(ds.split('val'))}.",
+        [
+            (command("train_wm.py", *preset, "--data", cfg.out, "--out", wm_out), "a world model on it"),
+            (command("export_mcap.py", cfg.out, "--out", f"{cfg.out}.mcap"), "to look at it in Foxglove"),
+        ],
     )
 
 

@@ -13,12 +13,13 @@ from __future__ import annotations
 import argparse
 import logging
 
-from tclewm_rl.cli import run
+from tclewm_rl.cli import command, finish, run
 
 CODECS = ("h264", "av1", "hevc", "lossless")  # tclewm_rl.data.lerobot.VIDEO_CODECS (not imported: --help)
 
 
-def main(argv=None) -> None:
+def parse(argv=None):
+    """The options and the validated ``LeRobotExportConfig`` of this command line; runs nothing."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -39,8 +40,7 @@ def main(argv=None) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing LeRobot dataset")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from tclewm_rl.data.lerobot import LeRobotExportConfig, export_lerobot  # after argparse
+    from tclewm_rl.data.lerobot import LeRobotExportConfig  # after argparse: --help stays instant
 
     cfg = LeRobotExportConfig(
         repo_id=args.repo_id,
@@ -51,10 +51,24 @@ def main(argv=None) -> None:
         task_text=args.task_text,
         privileged=not args.no_privileged,
     )
+    return args, cfg
+
+
+def main(argv=None) -> None:
+    args, cfg = parse(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from tclewm_rl.data.lerobot import export_lerobot
+
     out = export_lerobot(
         args.dataset, args.out, config=cfg, overwrite=args.overwrite, progress=not args.no_progress
     )
-    print(f"wrote LeRobot v3.0 dataset {out}")
+    back = f"{str(args.out).rstrip('/')}_back"
+    finish(
+        f"exported {args.dataset} as a LeRobot v3.0 dataset ({args.video_codec} video)",
+        {"dataset": f"{out} (meta/, data/, videos/)"},
+        "frames come back bit-exact only with --video-codec lossless; h264, av1 and hevc are lossy.",
+        [(command("import_demos.py", "--lerobot", args.out, "--out", back), "read it back")],
+    )
 
 
 if __name__ == "__main__":

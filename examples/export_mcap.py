@@ -13,10 +13,11 @@ from __future__ import annotations
 import argparse
 import logging
 
-from tclewm_rl.cli import run
+from tclewm_rl.cli import command, finish, run
 
 
-def main(argv=None) -> None:
+def parse(argv=None) -> argparse.Namespace:
+    """The validated options of this command line; runs nothing."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -28,6 +29,13 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, nargs="*", default=None, help="episode ids (default: all)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     args = parser.parse_args(argv)
+    if not 0 <= args.jpeg_quality <= 100:
+        parser.error(f"--jpeg-quality {args.jpeg_quality} must be in 0..100 (OpenCV's JPEG quality)")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import export_mcap, mcap_summary  # after argparse: --help stays instant
 
@@ -44,6 +52,14 @@ def main(argv=None) -> None:
     print(f"wrote {len(files)} file(s), e.g. {files[0]}:")
     for topic, (schema, count) in sorted(summary.items()):
         print(f"  {topic:28s} {schema:26s} {count} messages")
+    back = f"{args.out.rstrip('/').removesuffix('.mcap')}_from_mcap"
+    finish(
+        f"exported {len(files)} MCAP file(s) from {args.dataset}",
+        {"mcap": args.out if not args.per_episode else f"{args.out}/ ({len(files)} files)"},
+        f"{len(summary)} topics, {'JPEG' if args.jpeg else 'PNG (lossless: round-trips exactly)'} images; "
+        "open it in Foxglove (File > Open local file).",
+        [(command("import_demos.py", "--mcap", args.out, "--out", back), "and back into a dataset")],
+    )
 
 
 if __name__ == "__main__":

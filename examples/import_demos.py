@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 
-from tclewm_rl.cli import run
+from tclewm_rl.cli import command, finish, run
 
 
-def main(argv=None) -> None:
+def parse(argv=None) -> argparse.Namespace:
+    """The validated options of this command line (``camera_map`` as a dict); runs nothing."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -60,20 +62,26 @@ def main(argv=None) -> None:
         parser.error("--camera-map applies to --lerobot only")
     if args.task_order != "auto" and not args.hdf5:
         parser.error("--task-order applies to --hdf5 only")
+    bad = [m for m in args.camera_map if m.count("=") != 1 or not all(m.split("="))]
+    if bad:
+        parser.error(f"--camera-map entries {bad} must read THEIRS=OURS, e.g. front=agentview")
+    args.camera_map = dict(m.split("=") for m in args.camera_map)
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import import_hdf5, import_mcap  # after argparse: --help stays instant
 
     if args.lerobot:
         from tclewm_rl.data.lerobot import import_lerobot
 
-        bad = [m for m in args.camera_map if m.count("=") != 1 or not all(m.split("="))]
-        if bad:
-            parser.error(f"--camera-map entries {bad} must read THEIRS=OURS, e.g. front=agentview")
         ds = import_lerobot(
             args.lerobot,
             args.out,
             image_size=args.image_size,
-            camera_map=dict(m.split("=") for m in args.camera_map),
+            camera_map=args.camera_map,
             image_flip=args.image_flip,
             suite=args.suite,
             overwrite=args.overwrite,
@@ -96,7 +104,15 @@ def main(argv=None) -> None:
         paths = args.mcap[0] if len(args.mcap) == 1 else args.mcap
         ds = import_mcap(paths, args.out, overwrite=args.overwrite, val_fraction=args.val_fraction)
     n_train, n_val = len(ds.split("train")), len(ds.split("val"))
-    print(f"{ds}: tasks {ds.manifest['tasks']}, train/val episodes {n_train}/{n_val}")
+    size = (ds.manifest.get("env_config") or {}).get("image_size")
+    preset = ["--preset", "paper"] if size == 224 else []  # the cpu preset's encoder is 64 px
+    wm_out = f"runs/wm_{os.path.basename(os.path.normpath(args.out))}"
+    finish(
+        f"imported {ds.manifest['episodes']['count']} episodes of {len(ds.manifest['tasks'])} task(s)",
+        {"dataset": f"{args.out} (manifest.json, storage/)"},
+        f"tasks {ds.manifest['tasks']}; train/val episodes {n_train}/{n_val}.",
+        [(command("train_wm.py", *preset, "--data", args.out, "--out", wm_out), "a world model on it")],
+    )
 
 
 if __name__ == "__main__":

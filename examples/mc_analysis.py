@@ -19,10 +19,11 @@ from pathlib import Path
 import torch
 
 from tclewm_rl.analysis import MonteCarloConfig, plot_mc_delta_ep, plot_mc_heatmap, run_monte_carlo
-from tclewm_rl.cli import run
+from tclewm_rl.cli import command, finish, run
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def parse(argv=None) -> tuple[argparse.Namespace, MonteCarloConfig]:
+    """The options and the validated protocol of this command line; runs nothing."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--quick", action="store_true", help="tiny M, R and a coarse grid (for tests)")
@@ -37,16 +38,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "on every cell (slow); both give the same numbers up to float32 round-off",
     )
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    return p.parse_args(argv)
-
-
-def main(argv=None) -> dict:
-    args = parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("tclewm_rl").setLevel(logging.INFO)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-
+    args = p.parse_args(argv)
     # Protocol: the paper's defaults; --quick only shrinks M, R and the grid.
     kw = {}
     if args.quick:
@@ -55,7 +47,16 @@ def main(argv=None) -> dict:
         kw["n_layouts"] = args.layouts
     if args.batches is not None:
         kw["n_batches"] = args.batches
-    cfg = MonteCarloConfig(seed=args.seed, **kw)
+    return args, MonteCarloConfig(seed=args.seed, **kw)
+
+
+def main(argv=None) -> dict:
+    args, cfg = parse(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("tclewm_rl").setLevel(logging.INFO)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
     logging.info("config: %s", cfg)
 
     # Run
@@ -72,11 +73,15 @@ def main(argv=None) -> dict:
     report["torch_threads"] = torch.get_num_threads()
     report["figures"] = {"heatmap": heat.name, "delta_ep": delta.name}
     (args.out / "mc_analysis.json").write_text(json.dumps(report, indent=1))
-    print(
-        f"minimum L_Raw = {result.min_loss:.4f} at var(c) = {result.argmin_var_c:.2f}, "
-        f"var(eps) = {result.argmin_var_eps:.2f}; M={cfg.n_layouts} R={cfg.n_batches} "
-        f"grid {len(result.var_c)}x{len(result.var_eps)}, {wall:.1f} s ({args.method}); "
-        f"wrote {args.out / 'mc_analysis.json'}"
+    finish(
+        f"Monte Carlo analysis, M={cfg.n_layouts} R={cfg.n_batches}, grid {len(result.var_c)}x"
+        f"{len(result.var_eps)}, {wall:.1f} s ({args.method})",
+        {"results": args.out / "mc_analysis.json", "figures": f"{heat}, {delta}"},
+        f"minimum L_Raw = {result.min_loss:.4f} at var(c) = {result.argmin_var_c:.2f}, var(eps) = "
+        f"{result.argmin_var_eps:.2f} (the paper: about 0.6 and 0.2): Raw LeWM's objective is lowest where "
+        "the residual variance is small next to the persistent one, while SIGReg on the centred residual "
+        "cannot see var(c) at all.",
+        [(command("train_wm.py", "--method", "raw", "--out", "runs/wm_raw"), "a Raw LeWM encoder")],
     )
     return report
 

@@ -16,8 +16,9 @@ import imageio.v2 as imageio
 import numpy as np
 import torch
 
-from tclewm_rl.cli import run
+from tclewm_rl.cli import command, finish, run
 from tclewm_rl.envs import list_suites, list_tasks, make_env, make_expert
+from tclewm_rl.envs.core import SUPPORTED_IMAGE_SIZES
 from tclewm_rl.envs.init_states import init_state_path
 
 logger = logging.getLogger("render_contact_sheet")
@@ -62,7 +63,8 @@ def expert_video(suite: str, task: str, size: int, path: Path, seed: int = 0) ->
     return bool(td["next", "success"].any())
 
 
-def main(argv=None) -> None:
+def parse(argv=None) -> argparse.Namespace:
+    """The validated options of this command line; runs nothing."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("outputs/contact_sheet"), help="output directory")
     parser.add_argument("--suites", nargs="+", default=None, help="suites (default: all benchmark suites)")
@@ -71,13 +73,23 @@ def main(argv=None) -> None:
     parser.add_argument("--max-tasks", type=int, default=None, help="at most this many tasks per suite")
     parser.add_argument("--videos", action="store_true", help="also write one expert rollout MP4 per suite")
     args = parser.parse_args(argv)
+    if args.size not in SUPPORTED_IMAGE_SIZES:
+        parser.error(f"--size {args.size} is not a camera size; choose one of {SUPPORTED_IMAGE_SIZES}")
+    if args.cols < 1:
+        parser.error(f"--cols {args.cols} must be >= 1")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     suites = args.suites or list_suites()
     args.out.mkdir(parents=True, exist_ok=True)
     sheet = contact_sheet(suites, args.size, args.cols, args.max_tasks)
     imageio.imwrite(args.out / "contact_sheet.png", sheet)
-    print(f"wrote {args.out / 'contact_sheet.png'} ({sheet.shape[1]}x{sheet.shape[0]})")
+    outputs = {"contact sheet": f"{args.out / 'contact_sheet.png'} ({sheet.shape[1]}x{sheet.shape[0]})"}
+    videos = []
     if args.videos:
         for suite in suites:
             tasks = list_tasks(suite)
@@ -85,7 +97,16 @@ def main(argv=None) -> None:
                 continue
             path = args.out / f"{suite}_expert.mp4"
             ok = expert_video(suite, tasks[0], args.size, path)
-            print(f"wrote {path} ({suite}/{tasks[0]}, success={ok})")
+            videos.append(f"{path.name} ({tasks[0]}, {'success' if ok else 'failed'})")
+    if videos:
+        outputs["videos"] = f"{args.out}/: " + ", ".join(videos)
+    suite = "goal" if "goal" in suites else suites[0]
+    finish(
+        f"rendered the initial frames of {len(suites)} suite(s), agentview | wrist at {args.size} px",
+        outputs,
+        "each tile is a task's first evaluation init state from both cameras.",
+        [(command("collect_demos.py", "--suite", suite, "--out", f"data/{suite}"), "its demonstrations")],
+    )
 
 
 if __name__ == "__main__":

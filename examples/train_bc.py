@@ -2,41 +2,105 @@
 
     python examples/train_bc.py --wm-checkpoint runs/wm                # cpu preset, the WM's dataset
     python examples/train_bc.py --wm-checkpoint runs/wm --encoder random --out runs/bc_random  # lower bound
+    python examples/train_bc.py --encoder random --random-architecture cpu --data data/spatial \\
+        --out runs/bc_random   # lower bound without a world model: the cpu preset's encoder, at random
     python examples/train_bc.py --encoder oracle --data data/spatial --out runs/bc_oracle      # upper bound
     python examples/train_bc.py --preset paper --wm-checkpoint runs/wm --data data/goal  # 2e-4, B 256, 40k
 
 The visual tokens (per view CLS + 4x4 pooled patches = 34) are computed once per (dataset,
 encoder checkpoint) into --cache-dir. The run ends with a short closed-loop evaluation
 (--eval-rollouts per task, 0 disables) when the env of the dataset's suite exists; evaluate
-properly with examples/evaluate.py. Every option is a field of
+properly with examples/evaluate.py, the command the run prints last. Every option is a field of
 ``tclewm_rl.trainers.bc.TrainBCConfig``; --preset sets steps, batch size and learning rate,
 which options given here then override.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.cli import run, setup_logging  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.config import config_parser  # noqa: E402
 from tclewm_rl.trainers.bc import TrainBCConfig, train_bc  # noqa: E402
+
+ENCODERS = {"wm": "trained world model's", "random": "random frozen", "oracle": "oracle-state (no pixels)"}
+
+
+def parse(argv: list[str] | None = None) -> TrainBCConfig:
+    """The validated config of this command line; runs nothing."""
+    args = config_parser(TrainBCConfig, description=__doc__).parse_args(argv)
+    # Create config: preset defaults first, then everything given on the command line, validated
+    # once on the result (validating the preset alone refused --encoder random --random-architecture).
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    return TrainBCConfig.from_preset(given.pop("preset", "cpu"), **given)
+
+
+def _suite(dataset: str) -> str | None:
+    try:  # plain JSON; None when the manifest cannot be read
+        return str(json.loads((Path(dataset) / "manifest.json").read_text())["suite"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
+    """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
+    out = Path(cfg.out)
+    outputs = {"checkpoint": summary["checkpoint"]}
+    outputs["logs"] = (f"{out / 'logs'} ({cfg.logger}), " if cfg.logger != "none" else "") + str(
+        out / "summary.json"
+    )
+    if summary["steps"] < cfg.steps:  # --stop-after: a session, not the run
+        resume = [*argv, *([] if "--resume" in argv else ["--resume"])]
+        return dict(
+            done=f"stopped BC at step {summary['steps']} of {cfg.steps}",
+            outputs=outputs,
+            next_steps=[(command("train_bc.py", *resume), "continue it")],
+        )
+    ev = summary.get("eval")
+    if ev:
+        outputs["evaluation"] = ev["results"]
+    mse = (summary.get("final_val") or {}).get("action_mse")
+    parts = []
+    if ev:
+        parts.append(
+            f"the short closed-loop check succeeded in {ev['success_rate']:.1%} of {ev['rollouts']} rollouts "
+            "(too few to compare policies: run the evaluation below)"
+        )
+    if mse is not None:
+        parts.append(f"validation action error {mse:.3f} (MSE of sampled chunks in normalised units)")
+    meaning = ("; ".join(parts) + ".") if parts else ""
+    suite = _suite(summary["dataset"])
+    nxt = []
+    if suite:
+        nxt.append(
+            (
+                command("evaluate.py", "--policy", out, "--suite", suite, "--out", out / "eval_full"),
+                "the evaluation protocol: 50 rollouts per task x 3 eval seeds",
+            )
+        )
+    return dict(
+        done=f"trained a BC policy on the {ENCODERS[cfg.encoder]} encoder, {summary['steps']} steps "
+        f"({summary['precision']} on {summary['device']})",
+        outputs=outputs,
+        meaning=meaning,
+        next_steps=nxt,
+    )
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = config_parser(TrainBCConfig, description=__doc__)
-    args = parser.parse_args(argv)
-    # Create config: preset defaults first, then what was given on the command line.
-    base = TrainBCConfig.from_preset(
-        args.preset or "cpu", wm_checkpoint=args.wm_checkpoint or "", encoder=args.encoder or "wm",
-        data=args.data or "",
-    )  # fmt: skip
-    cfg = config_from_args(base, args)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse(argv)
     setup_logging()
     # Train (tokens cached on the first run), then a short closed-loop evaluation.
-    return train_bc(cfg)
+    summary = train_bc(cfg)
+    finish(**ending(cfg, summary, argv))
+    return summary
 
 
 if __name__ == "__main__":

@@ -7,23 +7,89 @@
 
 Every option is a field of ``tclewm_rl.trainers.TrainWMConfig``; ``--preset`` chooses the model
 size and the step count, batch size and learning rate that options given here then override.
+The run ends by saying where the checkpoint and logs are, how the latent's variance splits between
+its persistent and residual parts, and what to run next with this checkpoint.
 """
 
 from __future__ import annotations
 
-from tclewm_rl.cli import run, setup_logging
-from tclewm_rl.config import config_from_args, config_parser
+import json
+import os
+import sys
+from pathlib import Path
+
+from tclewm_rl.cli import command, finish, run, setup_logging
+from tclewm_rl.config import config_parser
 from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+
+METHODS = {"tc": "TC-LeWM", "raw": "Raw LeWM"}
+
+
+def parse(argv: list[str] | None = None) -> TrainWMConfig:
+    """The validated config of this command line; runs nothing."""
+    args = config_parser(TrainWMConfig, description=__doc__).parse_args(argv)
+    # Create config: preset defaults first, then what was given on the command line (validated once).
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    return TrainWMConfig.from_preset(given.pop("preset", "cpu"), **given)
+
+
+def variance_sentence(metrics: dict, window: int) -> str:
+    """The variance allocation in one plain sentence (empty when the run logged none)."""
+    p, r = metrics.get("var_persistent"), metrics.get("var_residual")
+    if p is None or r is None or not p + r > 0:
+        return ""
+    share = 100 * r / (p + r)
+    return (
+        f"variance allocation: {share:.1f} % of the latent's variance is residual (it changes within a "
+        f"{window}-frame window: r = z − z̄), {100 - share:.1f} % persistent (the window mean z̄); TC-LeWM "
+        "puts SIGReg on the residual, Raw LeWM on the whole latent."
+    )
+
+
+def _suite(data: str, default: str) -> str:
+    try:  # the dataset's own suite (plain JSON; the default when the manifest cannot be read)
+        return str(json.loads((Path(data) / "manifest.json").read_text())["suite"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return default
+
+
+def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
+    """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
+    out = Path(cfg.out)
+    logs = f"{out / 'logs'} ({cfg.logger}), {out / 'summary.json'}" if cfg.logger != "none" else ""
+    outputs = {"checkpoint": summary["checkpoint"], "logs": logs or str(out / "summary.json")}
+    metrics = summary.get("final_val") or summary.get("final_train") or {}
+    done = (
+        f"trained a {METHODS[cfg.method]} world model, {summary['steps']} steps in "
+        f"{summary['train_wall_s_this_session']:.0f} s ({summary['precision']} on {summary['device']})"
+    )
+    if summary["steps"] < cfg.steps:  # --stop-after: a session, not the run
+        done = f"stopped a {METHODS[cfg.method]} world model at step {summary['steps']} of {cfg.steps}"
+        resume = [*argv, *([] if "--resume" in argv else ["--resume"])]
+        return dict(done=done, outputs=outputs, next_steps=[(command("train_wm.py", *resume), "continue it")])
+    bc_out = out.parent / ("bc" if out.name == "wm" else f"bc_{out.name}")
+    nxt = [
+        (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder"),
+        (
+            command("analyze.py", "--checkpoint", out, "--data", cfg.data, "--out", out / "analysis"),
+            "its representation report",
+        ),
+    ]
+    if (Path(__file__).parent / "plan.py").is_file():
+        suite = _suite(cfg.data, cfg.suite)
+        nxt.append((command("plan.py", "--wm-checkpoint", out, "--suite", suite), "plan with it"))
+    return dict(done=done, outputs=outputs, meaning=variance_sentence(metrics, cfg.window), next_steps=nxt)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = config_parser(TrainWMConfig, description=__doc__)
-    args = parser.parse_args(argv)
-    # Create config: preset defaults first, then what was given on the command line.
-    cfg = config_from_args(TrainWMConfig.from_preset(args.preset or "cpu"), args)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse(argv)
     setup_logging()
     # Train (collects the default dataset first when --data does not exist).
-    return train_world_model(cfg)
+    summary = train_world_model(cfg)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 speaks
+        finish(**ending(cfg, summary, argv))
+    return summary
 
 
 if __name__ == "__main__":

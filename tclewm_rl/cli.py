@@ -11,19 +11,23 @@ exception is a bug and keeps its traceback. User errors are:
 
 A plain ``KeyError`` or ``TypeError`` is *not* a user error: inside the package it means a bug.
 
+Every example that writes results ends through :func:`finish`: what ran, where its outputs are, what
+the numbers mean in one plain sentence, and the next command with this run's paths filled in.
+
 Kept free of torch and every other heavy import, so that ``--help`` stays instant.
 """
 
 from __future__ import annotations
 
 import logging
+import shlex
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from tclewm_rl.errors import TclewmError
 
-__all__ = ["USER_ERRORS", "run", "setup_logging"]
+__all__ = ["USER_ERRORS", "command", "finish", "run", "setup_logging"]
 
 USER_ERRORS: tuple[type[BaseException], ...] = (TclewmError, ValueError, FileNotFoundError, FileExistsError)
 
@@ -56,3 +60,54 @@ def setup_logging(level: int = logging.INFO) -> None:
         datefmt="%H:%M:%S",
         stream=sys.stderr,
     )
+
+
+def command(script: str, *args: Any) -> str:
+    """A shell command line for ``examples/<script>``, each argument quoted where the shell needs it.
+
+    Examples:
+        >>> command("train_bc.py", "--wm-checkpoint", "runs/my wm", "--out", "runs/bc")
+        "python examples/train_bc.py --wm-checkpoint 'runs/my wm' --out runs/bc"
+    """
+    return " ".join(["python", f"examples/{script}", *(shlex.quote(str(a)) for a in args)])
+
+
+def finish(
+    done: str,
+    outputs: Mapping[str, Any],
+    meaning: str = "",
+    next_steps: Sequence[tuple[str, str]] = (),
+    *,
+    stream=None,
+) -> str:
+    """Print the last lines of an example run (to stdout, after every log line) and return them.
+
+    Args:
+        done: what ran, one line (``"trained a TC-LeWM world model, 1500 steps"``).
+        outputs: label -> path (or short text) of what it wrote: checkpoint, logs, results.
+        meaning: what the headline numbers mean, one plain sentence (empty: none).
+        next_steps: ``(command, why)`` pairs, the commands to run next with this run's paths filled
+            in (build them with :func:`command`).
+
+    Examples:
+        >>> import io
+        >>> text = finish("collected 2 demonstrations", {"dataset": "data/x"},
+        ...               next_steps=[(command("train_wm.py", "--data", "data/x"), "a world model on it")],
+        ...               stream=io.StringIO())
+        >>> print(text)
+        done: collected 2 demonstrations
+          dataset      data/x
+        next: python examples/train_wm.py --data data/x   # a world model on it
+    """
+    width = max([len(k) for k in outputs] + [10]) + 2
+    lines = [f"done: {done}"]
+    lines += [f"  {label:<{width}} {value}" for label, value in outputs.items()]
+    if meaning:
+        lines.append(f"  {meaning}")
+    for i, (cmd, why) in enumerate(next_steps):
+        lines.append(("next: " if i == 0 else "      ") + cmd + (f"   # {why}" if why else ""))
+    text = "\n".join(lines)
+    out = sys.stdout if stream is None else stream
+    out.write(text + "\n")
+    out.flush()
+    return text

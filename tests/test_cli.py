@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -78,6 +79,5 @@ def test_every_example_ends_through_the_shared_front_door():
     assert scripts
     for f in scripts:
         text = f.read_text()
-        assert (
-            "from tclewm_rl.cli import run" in text and 'if __name__ == "__main__":\n    run(main)' in text
-        ), f
+        imports_run = re.search(r"^from tclewm_rl\.cli import [^\n]*\brun\b", text, re.M)
+        assert imports_run and 'if __name__ == "__main__":\n    run(main)' in text, f
