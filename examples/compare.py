@@ -19,7 +19,7 @@ finished one), so re-running the same command resumes a killed run and skips fin
 and changing an option recomputes only the stages it affects. Writes --out/results.md and
 --out/results.json (success per arm with its rollouts, the random-encoder and oracle-state rows,
 Δ with a stratified-bootstrap 95 % CI and Fisher's exact p). Every option is a field of
-``tclewm_rl.trainers.compare.CompareConfig``.
+``tclewm_rl.experiments.comparison.CompareConfig``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 from tclewm_rl.cli import run, setup_logging  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.trainers.compare import CompareConfig, run_comparison  # noqa: E402
+from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -11,7 +11,7 @@ encoder and on a random frozen encoder, >= 200 closed-loop rollouts each, Fisher
 a bootstrap CI of Δ(trained − random), and the proxies (BC validation action error, object-pose
 decodability). Writes --out/pilot.md, pilot.json and budget.json. Stages are cached like
 compare.py's, so re-running resumes. Every option is a field of
-``tclewm_rl.trainers.pilot.PilotConfig``.
+``tclewm_rl.experiments.pilot.PilotConfig``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from tclewm_rl.cli import run, setup_logging  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.trainers.pilot import PilotConfig, run_pilot  # noqa: E402
+from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:

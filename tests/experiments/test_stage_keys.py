@@ -23,7 +23,8 @@ import dataclasses
 
 import pytest
 
-import tclewm_rl.trainers.compare as compare
+from tclewm_rl.experiments import arms, report, stage_cache
+from tclewm_rl.experiments import comparison as compare
 
 BASE = dict(suite=["spatial"], seeds=2, device="cpu", progress=False)
 
@@ -133,14 +134,14 @@ def _report_key(cfg, events) -> str:
             upstream[f"{parts[0]}/analyze/{parts[1].removeprefix('seed')}"] = e["key"]
         else:
             upstream[f"{parts[0]}/{e['stage']}/{parts[1]}/{parts[2].removeprefix('seed')}"] = e["key"]
-    arms = [*compare.make_variants(cfg), *compare.make_baselines(cfg)]
+    rows = [*arms.make_variants(cfg), *arms.make_baselines(cfg)]
     conf = {
-        "format": compare.RESULTS_FORMAT,
-        "variants": [dataclasses.asdict(v) for v in arms],
+        "format": report.RESULTS_FORMAT,
+        "variants": [dataclasses.asdict(v) for v in rows],
         "seeds": cfg.seeds,
         "n_boot": cfg.n_boot,
     }
-    return compare.stage_key("report", conf, upstream)
+    return stage_cache.stage_key("report", conf, upstream)
 
 
 CASES = {

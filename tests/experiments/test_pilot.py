@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from tclewm_rl.trainers.compare import CompareConfig, _wm_config, make_variants, run_comparison
-from tclewm_rl.trainers.pilot import PilotConfig, run_pilot
+from tclewm_rl.experiments.comparison import CompareConfig, make_variants, run_comparison
+from tclewm_rl.experiments.pilot import PilotConfig, run_pilot
+from tclewm_rl.experiments.stages import wm_config
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = dict(
@@ -55,7 +56,7 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     cfg = CompareConfig(suite=["spatial"], preset="decisive", budget=str(out / "budget.json"))
     assert cfg.resolved("demos_per_task") == budget["demos_per_task"] == 2
     assert cfg.resolved("bc_steps") == 2 and cfg.resolved("rollouts_per_task") == 20
-    wm = _wm_config(cfg, make_variants(cfg)[1], seed=0)
+    wm = wm_config(cfg, make_variants(cfg)[1], seed=0)
     assert wm.steps == budget["wm_steps"] and wm.preset == "cpu"
     # ... and trains in the precision the pilot trained in (--precision overrides it)
     assert budget["precision"] == chosen["precision"] and budget["precision"]["wm"] in ("fp32", "bf16")
@@ -64,7 +65,7 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
     over = CompareConfig(
         suite=["spatial"], preset="decisive", budget=str(out / "budget.json"), precision=other
     )
-    assert _wm_config(over, make_variants(over)[1], seed=0).precision == other
+    assert wm_config(over, make_variants(over)[1], seed=0).precision == other
     # the decisive comparison in the same --out reuses the pilot's demonstrations, trains its own seeds
     dec_cfg = dict(
         suite=["smoke"], tasks=TINY["tasks"], preset="decisive", out=str(out),
@@ -133,15 +134,15 @@ def test_random_arm_alone_then_both_arms_reuse_it(tmp_path):
 
 
 def test_decisive_preset_needs_the_pilot_budget(tmp_path, monkeypatch):
-    import tclewm_rl.trainers.compare as compare
+    import tclewm_rl.experiments.comparison as comparison
 
-    monkeypatch.setattr(compare, "DECISIVE_BUDGET", tmp_path / "not-shipped.json")
+    monkeypatch.setattr(comparison, "DECISIVE_BUDGET", tmp_path / "not-shipped.json")
     with pytest.raises(ValueError, match="pilot_budget.py"):
         CompareConfig(suite=["spatial"], preset="decisive")
     shipped = tmp_path / "shipped.json"
     shipped.write_text(json.dumps({"format": "tclewm-rl/pilot-budget/1", "demos_per_task": 5, "wm_steps": 6,
                                    "bc_steps": 7, "precision": {"wm": "fp32", "bc": "fp32"}}))  # fmt: skip
-    monkeypatch.setattr(compare, "DECISIVE_BUDGET", shipped)
+    monkeypatch.setattr(comparison, "DECISIVE_BUDGET", shipped)
     cfg = CompareConfig(suite=["spatial"], preset="decisive")  # the shipped budget is the default
     assert cfg.budget == str(shipped) and cfg.resolved("demos_per_task") == 5
     assert cfg.resolved("precision") == "fp32" and cfg.resolved("bc_steps") == 7

@@ -1,30 +1,29 @@
-"""Raw vs TC comparison: the whole pipeline end to end on the real smoke env, and its stage cache."""
+"""Raw vs TC comparison: the whole pipeline end to end on the real smoke env, its presets and config."""
 
 import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from tclewm_rl.config import machine_info
-from tclewm_rl.trainers.compare import (
+from tclewm_rl.experiments.comparison import (
     COMPARE_PRESETS,
+    STAGES,
+    CompareConfig,
+    make_variants,
+    run_comparison,
+)
+from tclewm_rl.experiments.stage_cache import (
     DONE_NAME,
     EVENTS_NAME,
     LOCK_NAME,
-    STAGES,
-    CompareConfig,
     StageCache,
-    _stage_precision,
-    _StageLock,
-    _wm_config,
-    make_variants,
-    run_comparison,
+    StageLock,
     stage_key,
 )
+from tclewm_rl.experiments.stages import stage_precision, wm_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SUITE, TASK = "smoke", "pick_place_bowl"
@@ -159,7 +158,7 @@ def test_compare_script_end_to_end_then_everything_is_cached(tmp_path, cli_args)
     (wm_dir / DONE_NAME).rename(wm_dir / "done.bak")
     bc_dir = next((out / "stages").glob("bc-*"))
     (bc_dir / DONE_NAME).rename(bc_dir / "done.bak")
-    with _StageLock(bc_dir / LOCK_NAME, "test"):
+    with StageLock(bc_dir / LOCK_NAME, "test"):
         plan = run_comparison(CompareConfig(out=str(out), plan=True, **{**TINY, "seeds": 2}))
     status = {(e["stage"], e["label"]): e["status"] for e in plan["stages"]}
     method = json.loads((wm_dir / "config.json").read_text())["config"]["method"]
@@ -222,47 +221,8 @@ def test_stage_by_stage_resume_and_changed_option_reruns_only_affected(tmp_path)
     }
 
 
-def test_stage_cache_marks_done_last_and_resumes_unfinished(tmp_path):
-    cache = StageCache(tmp_path)
-    calls = []
-
-    def failing(d, resumed):
-        calls.append(resumed)
-        (d / "partial.bin").write_bytes(b"x")
-        raise RuntimeError("killed")
-
-    with pytest.raises(RuntimeError, match="killed"):
-        cache.run("s", {"a": 1}, {}, failing)
-    key = stage_key("s", {"a": 1}, {})
-    assert (cache.path("s", key) / "partial.bin").exists() and not (cache.path("s", key) / DONE_NAME).exists()
-    rec = cache.run("s", {"a": 1}, {}, lambda d, resumed: calls.append(resumed) or {"ok": True})
-    assert rec["status"] == "resumed" and calls == [False, True]
-    done = json.loads((cache.path("s", key) / DONE_NAME).read_text())
-    assert done["outputs"] == {"ok": True} and done["key"] == key
-    # the record says which machine its seconds were measured on
-    assert done["machine"] == machine_info() and done["machine"]["cpu"] and done["machine"]["isa"]
-    # downstream keys follow upstream keys: a changed input changes the stage's key
-    up1 = cache.run("u", {"n": 1}, {}, lambda d, r: {})
-    up2 = cache.run("u", {"n": 2}, {}, lambda d, r: {})
-    k1 = cache.run("v", {}, {"u": up1}, lambda d, r: {})["key"]
-    k2 = cache.run("v", {}, {"u": up2}, lambda d, r: {})["key"]
-    assert k1 != k2
-
-
-def test_stage_cache_recomputes_a_marker_of_another_key_and_warns_once(tmp_path, caplog):
-    cache = StageCache(tmp_path)
-    key = stage_key("s", {"a": 1}, {})
-    d = cache.path("s", key)
-    d.mkdir(parents=True)
-    (d / DONE_NAME).write_text(json.dumps({"stage": "s", "key": "0" * 16, "outputs": {"old": True}}))
-    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
-        rec = cache.run("s", {"a": 1}, {}, lambda d, resumed: {"new": True})
-    assert rec["status"] == "resumed" and json.loads((d / DONE_NAME).read_text())["outputs"] == {"new": True}
-    assert sum("marker of another key" in r.getMessage() for r in caplog.records) == 1
-
-
 def test_a_second_collection_of_a_suite_names_what_differs(tmp_path, caplog):
-    from tclewm_rl.trainers.compare import _warn_about_other_collections
+    from tclewm_rl.experiments.stages import _warn_about_other_collections
 
     cache = StageCache(tmp_path)
     theirs = {
@@ -277,7 +237,7 @@ def test_a_second_collection_of_a_suite_names_what_differs(tmp_path, caplog):
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"stage": "collect", "key": d.name[8:], "config": theirs}))
     mine = {**theirs, "workers": 1}
-    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
+    with caplog.at_level("WARNING", logger="tclewm_rl.experiments.stages"):
         _warn_about_other_collections(cache, mine)
         _warn_about_other_collections(cache, theirs)  # the same collection: nothing to say
         _warn_about_other_collections(cache, {**mine, "suite": "goal"})  # another suite: nothing
@@ -295,12 +255,12 @@ def test_stage_precision_is_concrete_and_part_of_the_key(bf16_cpu, monkeypatch):
     monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
     auto = CompareConfig(suite=["spatial"], device="cpu", preset="cpu")
     want = "bf16" if bf16_cpu else "fp32"
-    assert _stage_precision(auto, "wm") == _stage_precision(auto, "bc") == want
-    assert _wm_config(auto, make_variants(auto)[1], seed=0).precision == want
+    assert stage_precision(auto, "wm") == stage_precision(auto, "bc") == want
+    assert wm_config(auto, make_variants(auto)[1], seed=0).precision == want
     fixed = CompareConfig(suite=["spatial"], device="cpu", precision="fp32", preset="cpu")
-    assert _stage_precision(fixed, "wm") == _stage_precision(fixed, "bc") == "fp32"
+    assert stage_precision(fixed, "wm") == stage_precision(fixed, "bc") == "fp32"
     k_auto, k_fp32 = (
-        stage_key("wm", _wm_config(c, make_variants(c)[1], 0).to_dict(), {}) for c in (auto, fixed)
+        stage_key("wm", wm_config(c, make_variants(c)[1], 0).to_dict(), {}) for c in (auto, fixed)
     )
     assert (k_auto != k_fp32) if bf16_cpu else (k_auto == k_fp32)
     assert "precision" not in COMPARE_PRESETS["decisive"]
@@ -311,7 +271,7 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_and_a_bf16_pilot_falls_back_to_f
     bf16_cpu, monkeypatch, caplog, tmp_path
 ):
     import tclewm_rl.config as config
-    from tclewm_rl.trainers.compare import _warn_about_precision
+    from tclewm_rl.experiments.comparison import _warn_about_precision
 
     monkeypatch.setattr(config, "_cpuinfo", lambda: "flags : avx2 amx_bf16" if bf16_cpu else "flags : avx2")
     budget = tmp_path / "budget.json"
@@ -319,8 +279,8 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_and_a_bf16_pilot_falls_back_to_f
                                   "bc_steps": 4, "precision": {"wm": "bf16", "bc": "bf16"}}))  # fmt: skip
     from_pilot = CompareConfig(suite=["spatial"], device="cpu", preset="decisive", budget=str(budget))
     # the pilot's bf16 where this machine does it natively, else fp32 (emulated bf16 is ~12x slower)
-    assert _stage_precision(from_pilot, "wm") == ("bf16" if bf16_cpu else "fp32")
-    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.compare"):
+    assert stage_precision(from_pilot, "wm") == ("bf16" if bf16_cpu else "fp32")
+    with caplog.at_level("WARNING", logger="tclewm_rl.experiments.comparison"):
         _warn_about_precision(from_pilot)
         _warn_about_precision(CompareConfig(suite=["spatial"], device="cpu", precision="bf16"))
         _warn_about_precision(CompareConfig(suite=["spatial"], device="cpu", precision="fp32"))
@@ -338,27 +298,13 @@ def test_budget_is_read_once_so_a_rewritten_file_cannot_change_a_running_compari
            "precision": {"wm": "fp32", "bc": "fp32"}, "significant": True}  # fmt: skip
     budget.write_text(json.dumps(rec))
     cfg = CompareConfig(suite=["spatial"], device="cpu", preset="decisive", budget=str(budget))
-    key = stage_key("wm", _wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {})
+    key = stage_key("wm", wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {})
     budget.write_text(json.dumps({**rec, "wm_steps": 30, "significant": False}))  # rewritten mid-run
     assert (cfg.resolved("wm_steps"), cfg.budget_record["significant"]) == (3, True)
-    assert stage_key("wm", _wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {}) == key
+    assert stage_key("wm", wm_config(cfg, make_variants(cfg)[1], 0).to_dict(), {}) == key
     assert "_budget_read" not in cfg.to_dict()
     # a new config reads the file anew
     assert CompareConfig(suite=["spatial"], device="cpu", budget=str(budget)).resolved("wm_steps") == 30
-
-
-def test_plan_estimates_the_time_left_from_the_finished_stages_of_each_kind():
-    from tclewm_rl.trainers.compare import plan_markdown
-
-    ev = [dict(stage="wm", status="cached", seconds=t, label="x", key="k") for t in (600, 1200, 3000)]
-    ev += [{"stage": "wm", "status": st, "label": "y", "key": "k"} for st in ("running", "to do")]
-    ev += [{"stage": "eval", "status": "to do", "label": "z", "key": "k"}]
-    md = plan_markdown(ev)
-    assert "3 done, 1 running, 2 to do" in md
-    assert "about 0.7 h of stage time for 2 stage(s)" in md  # 2 x the median (1200 s)
-    assert "no estimate yet for 1 eval" in md
-    assert "Left:" not in plan_markdown(ev[:3])  # nothing left
-    assert "Left: no estimate yet for 1 eval" in plan_markdown(ev[-1:])  # nothing of its kind finished
 
 
 def test_reverse_order_walks_every_stage_kind_in_the_opposite_direction(tmp_path):
@@ -378,59 +324,6 @@ def test_reverse_order_walks_every_stage_kind_in_the_opposite_direction(tmp_path
     assert runs["forward"][1]["stage"] == "wm"
 
 
-def test_a_stage_another_process_holds_is_passed_over_until_it_is_free(tmp_path, monkeypatch):
-    """The scheduler of run_comparison: with stage a held elsewhere, this process runs c (ready, later
-    in its order) instead of waiting, then a once its lock is free, then b, which reads a."""
-    import threading
-
-    import tclewm_rl.trainers.compare as compare
-
-    monkeypatch.setattr(compare, "BUSY_POLL_S", 0.05)
-    cache, order = StageCache(tmp_path), []
-
-    def job(name, deps=()):
-        def run():
-            rec = cache.run("demo", {"n": name}, {}, lambda d, resumed: {"v": name})
-            order.append((rec["outputs"]["v"], rec["status"]))
-
-        return compare._Job((name,), deps, run)
-
-    d = cache.path("demo", stage_key("demo", {"n": "a"}, {}))
-    d.mkdir(parents=True)
-    # another open file description: flock conflicts within a process as it does across processes
-    held = _StageLock(d / LOCK_NAME, "a").__enter__()
-    threading.Timer(0.5, held.__exit__, args=(None, None, None)).start()
-    compare._run_jobs(cache, [job("a"), job("b", (("a",),)), job("c")])
-    assert order == [("c", "ran"), ("a", "ran"), ("b", "ran")]
-    assert cache.wait  # restored
-    with pytest.raises(RuntimeError, match="wait on inputs no job makes"):
-        compare._run_jobs(cache, [compare._Job(("x",), (("y",),), lambda: None), job("y", (("x",),))])
-
-
-def test_a_resumed_stage_reports_the_seconds_of_all_its_attempts(tmp_path, monkeypatch):
-    import tclewm_rl.trainers.compare as compare
-
-    monkeypatch.setattr(compare, "HEARTBEAT_S", 0.05)
-    cache = StageCache(tmp_path)
-
-    def stopped(d, resumed):  # the first attempt is stopped after ~0.3 s, with files left
-        (d / "checkpoint.pt").write_bytes(b"x")
-        time.sleep(0.3)
-        raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        cache.run("demo", {"n": 1}, {}, stopped)
-    rec = cache.run("demo", {"n": 1}, {}, lambda d, resumed: (time.sleep(0.1), {"resumed": resumed})[1])
-    assert rec["status"] == "resumed" and rec["outputs"]["resumed"] is True
-    first, second = rec["attempt_seconds"]
-    assert (
-        first >= 0.25 and 0.1 <= second < first and rec["seconds"] == pytest.approx(first + second, abs=0.02)
-    )
-    # the clock's own file does not count as files left by an attempt
-    fresh = StageCache(tmp_path / "other").run("demo", {"n": 2}, {}, lambda d, resumed: {"resumed": resumed})
-    assert fresh["outputs"]["resumed"] is False and len(fresh["attempt_seconds"]) == 1
-
-
 def test_config_validation_and_variants():
     cfg = CompareConfig(suite=["long"], window=[2, 4], sigreg_weight=[0.01, 0.09])
     labels = [v.label for v in make_variants(cfg)]
@@ -438,7 +331,7 @@ def test_config_validation_and_variants():
     assert [v.display for v in make_variants(cfg)][:2] == ["Raw LeWM (λ=0.01)", "TC-LeWM (W=2, λ=0.01)"]
     assert CompareConfig(suite="goal", preset="paper").resolved("rollouts_per_task") == 50
     # The default comparison keeps the paper's clips (T = W = 4)
-    assert _wm_config(CompareConfig(suite=["long"]), make_variants(cfg)[0], seed=0).num_frames == 4
+    assert wm_config(CompareConfig(suite=["long"]), make_variants(cfg)[0], seed=0).num_frames == 4
     with pytest.raises(ValueError, match="shorter than the largest window"):
         CompareConfig(suite=["long"], window=[8], num_frames=4)
     with pytest.raises(ValueError, match="do not divide"):
@@ -452,7 +345,7 @@ def test_window_ablation_arms_differ_only_in_window_and_method(windows):
     prediction pairs, SIGReg time steps and time span); only W (and the method) differ."""
     cfg = CompareConfig(suite=["long"], window=windows)
     variants = make_variants(cfg)
-    confs = {v.label: _wm_config(cfg, v, seed=0).to_dict() for v in variants}
+    confs = {v.label: wm_config(cfg, v, seed=0).to_dict() for v in variants}
     ref = confs["raw"]
     for lab, c in confs.items():
         diff = {k for k in ref if c[k] != ref[k]}

@@ -1,0 +1,462 @@
+"""Raw LeWM vs TC-LeWM end to end, as a resumable pipeline of content-addressed stages.
+
+``run_comparison(cfg)`` is the whole recipe (``examples/compare.py`` is a thin CLI over it). Per
+suite:
+
+1. ``collect``: expert demonstrations (:func:`~tclewm_rl.collectors.collect_demonstrations`);
+2. ``wm``: one world model per (variant, training seed) on that same dataset; the variants differ
+   only in the SIGReg target (``raw``: z, ``tc``: r = z − z̄_W) and in the ablated knob
+   (``window`` for TC, ``sigreg_weight`` for both), everything else (data, clip length T, steps,
+   batch, λ, architecture, seed) is shared: a window ablation trains every arm, Raw included, on
+   clips of T = max(4, max W) frames (``num_frames``), so that only W changes;
+3. ``bc``: the flow-matching BC head on each frozen encoder, and per training seed the baselines
+   (``baselines``): BC on an untrained frozen encoder of the same architecture (``random``,
+   seeded with the training seed) and on proprio + privileged state (``oracle``);
+4. ``eval``: closed-loop evaluation of each policy from the fixed init states;
+5. ``analyze``: the representation report with every variant of one training seed side by side
+   (its object-pose section also probes that seed's random encoder);
+
+and finally ``report``: ``out/results.md`` and ``out/results.json`` (success as mean ± std over
+training seeds per suite and on average, with the rollouts per arm; Δ(TC − Raw) and Δ(trained −
+random) with a stratified-bootstrap 95 % CI and Fisher's exact p (:mod:`tclewm_rl.analysis.stats`,
+``results.json["statistics"]``); the representation summary, figure links, compute per stage).
+
+Presets: ``cpu`` and ``paper`` (:data:`~tclewm_rl.experiments.presets.COMPARE_PRESETS`), and
+``decisive``, whose demonstrations per task and WM / BC steps come from the ``budget.json`` of the
+pilot (:mod:`tclewm_rl.experiments.pilot`, ``--budget``) rather than from this file.
+
+Where the parts live: the stage cache and its locks in :mod:`~tclewm_rl.experiments.stage_cache`,
+the scheduler of the stages and the ``--plan`` table in :mod:`~tclewm_rl.experiments.scheduler`, the
+stages themselves in :mod:`~tclewm_rl.experiments.stages`, the rows (methods and baselines) in
+:mod:`~tclewm_rl.experiments.arms`, the presets and the pilot's budget file in
+:mod:`~tclewm_rl.experiments.presets`, the numbers and tables in
+:mod:`~tclewm_rl.experiments.results` and the report stage in :mod:`~tclewm_rl.experiments.report`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any, Literal
+
+from tclewm_rl.config import config_field as _f
+from tclewm_rl.experiments.arms import (
+    BASELINES,
+    PAPER_SIGREG_WEIGHT,
+    PAPER_WINDOW,
+    Baseline,
+    Variant,
+    make_baselines,
+    make_variants,
+)
+from tclewm_rl.experiments.presets import (
+    BUDGET_KEYS,
+    COMPARE_PRESETS,
+    DECISIVE_BUDGET,
+    MODEL_PRESETS,
+    budget_precision,
+    parse_budget_file,
+)
+from tclewm_rl.experiments.report import report_stage
+from tclewm_rl.experiments.scheduler import Job, plan_markdown, run_jobs
+from tclewm_rl.experiments.stage_cache import StageCache
+from tclewm_rl.experiments.stages import (
+    analyze_stage,
+    bc_stage,
+    collect_stage,
+    eval_stage,
+    native_bf16,
+    stage_precision,
+    wm_stage,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "COMPARE_PRESETS",
+    "STAGES",
+    "CompareConfig",
+    "StageCache",
+    "Baseline",
+    "Variant",
+    "make_baselines",
+    "make_variants",
+    "run_comparison",
+]
+
+STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
+
+
+@dataclass
+class CompareConfig:
+    """Configuration of :func:`run_comparison` (every field is a ``--flag`` of ``examples/compare.py``).
+
+    Options left at ``None`` take the preset's value (:data:`COMPARE_PRESETS`, and the WM / BC
+    trainers' own presets for steps and batch sizes).
+
+    Examples:
+        >>> cfg = CompareConfig(suite=["goal"], seeds=3, out="runs/cmp")
+        >>> cfg.resolved("demos_per_task"), cfg.resolved("rollouts_per_task"), cfg.resolved("wm_steps")
+        (50, 20, 5000)
+        >>> [v.label for v in make_variants(CompareConfig(suite=["goal"], window=[2, 4]))]
+        ['raw', 'tc_w2', 'tc_w4']
+        >>> CompareConfig(suite=["goal"], window=[1])
+        Traceback (most recent call last):
+        ...
+        ValueError: window=[1]: every TC window must be >= 2 (W = 1 makes the residual identically zero)
+    """
+
+    suite: list[str] = _f(None, "suites to compare (repeat --suite or give several)")
+    tasks: list[str] | None = _f(None, "restrict every suite to these tasks (default: all tasks)")
+    seeds: int = _f(3, "training seeds 0..N-1 of the world models and BC heads")
+    preset: Literal["cpu", "paper", "decisive"] = _f(
+        "decisive",
+        "decisive (default: cpu model sizes at the budget the pilot chose, --budget), cpu (a small "
+        "budget: 10 demos per task, 3,000 BC steps) or paper (the paper's protocol)",
+    )
+    budget: str | None = _f(
+        None,
+        "budget.json of examples/pilot_budget.py: demos per task, WM and BC steps, precision (preset "
+        "decisive; default: the budget the project's pilot chose, "
+        "tclewm_rl/experiments/decisive_budget.json)",
+    )
+    out: str = _f("runs/compare", "output directory: stages/, results.md, results.json")
+    window: list[int] = _f(None, "TC centering windows W (one TC run per W; default: 4)")
+    sigreg_weight: list[float] = _f(None, "SIGReg weights lambda (Raw and TC per lambda; default: 0.09)")
+    num_frames: int | None = _f(
+        None, "T, frames per world-model training clip of every arm (default: max(4, largest --window))"
+    )
+    demos_per_task: int | None = _f(None, "expert demonstrations per task (cpu 10, paper 50)")
+    collect_workers: int = _f(1, "env workers of the demonstration collection")
+    data_seed: int = _f(0, "seed of the demonstration collection (shared by every run)")
+    wm_steps: int | None = _f(None, "world-model optimizer steps (default: the WM preset's)")
+    wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
+    num_directions: int | None = _f(None, "SIGReg random directions J (default: the WM preset's)")
+    bc_steps: int | None = _f(None, "BC optimizer steps (cpu 3000; paper: the BC preset's 40000)")
+    bc_batch_size: int | None = _f(None, "BC batch size (default: the BC preset's)")
+    rollouts_per_task: int | None = _f(None, "evaluation init states per task (cpu 10, paper 50)")
+    eval_seeds: int | None = _f(None, "evaluation repetitions with fresh policy noise (cpu 1, paper 3)")
+    eval_max_steps: int = _f(0, "evaluation episode horizon (0: each task's own)")
+    eval_workers: int = _f(1, "env workers per task of the evaluation")
+    videos: int = _f(1, "rollout videos per task and policy")
+    baselines: list[str] = _f(
+        None,
+        "BC baselines evaluated beside the methods, one per training seed: random (untrained frozen "
+        "encoder of the same architecture), oracle (proprio + privileged state); none for neither "
+        "(default: random oracle)",
+    )
+    n_boot: int = _f(10_000, "bootstrap resamples of the confidence intervals in the results")
+    analysis_max_frames: int | None = _f(None, "frames analysed per report (default: the whole dataset)")
+    attention_episodes: int = _f(3, "episodes shown in the attention-rollout figures")
+    stage: Literal["collect", "wm", "bc", "eval", "analyze", "report", "all"] = _f(
+        "all", "run the stages up to and including this one"
+    )
+    precision: Literal["auto", "fp32", "bf16"] | None = _f(
+        None,
+        "training precision of the WM and BC stages (cpu/paper: auto = bf16 where this machine does it "
+        "natively; decisive: the precision the pilot trained in, from --budget). The concrete precision "
+        "is part of each stage's key",
+    )
+    device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
+    plan: bool = _f(
+        False,
+        "list every stage this command would run, with its key and status (done, running in another "
+        "process, partial, to do), and exit without running or writing anything",
+    )
+    order: Literal["forward", "reverse"] = _f(
+        "forward",
+        "order of the independent stages. A second process with --order reverse on the same --out "
+        "shares the work: each stage is locked while it runs, and the other process finds it done",
+    )
+    threads: int = _f(0, "torch intra-op threads (0: torch's default)")
+    progress: bool = _f(True, "show progress bars")
+
+    def __post_init__(self):
+        self.suite = [self.suite] if isinstance(self.suite, str) else list(self.suite or [])
+        if not self.suite:
+            raise ValueError("suite=[] selects nothing; pass at least one --suite (e.g. --suite goal)")
+        if len(set(self.suite)) != len(self.suite):
+            raise ValueError(f"suite={self.suite} lists a suite twice")
+        if self.tasks is not None:
+            self.tasks = list(self.tasks)
+            if not self.tasks:
+                raise ValueError("tasks=[] selects nothing; omit --tasks to use every task")
+        self.window = list(self.window or [PAPER_WINDOW])
+        self.baselines = list(BASELINES if self.baselines is None else self.baselines)
+        if self.baselines == ["none"]:
+            self.baselines = []
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad or len(set(self.baselines)) != len(self.baselines):
+            raise ValueError(
+                f"baselines={self.baselines}: choose distinct entries of {list(BASELINES)}, or 'none'"
+            )
+        if self.n_boot < 100:
+            raise ValueError(f"n_boot={self.n_boot} is too few for a 95 % percentile interval; use >= 100")
+        self.sigreg_weight = [float(x) for x in (self.sigreg_weight or [PAPER_SIGREG_WEIGHT])]
+        if any(w < 2 for w in self.window):
+            raise ValueError(
+                f"window={self.window}: every TC window must be >= 2 "
+                "(W = 1 makes the residual identically zero)"
+            )
+        if len(set(self.window)) != len(self.window) or len(set(self.sigreg_weight)) != len(
+            self.sigreg_weight
+        ):
+            raise ValueError(f"window={self.window} / sigreg_weight={self.sigreg_weight} repeat a value")
+        if any(not x >= 0 for x in self.sigreg_weight):
+            raise ValueError(f"sigreg_weight={self.sigreg_weight} must all be >= 0")
+        if self.preset not in COMPARE_PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {sorted(COMPARE_PRESETS)}")
+        if self.preset == "decisive" and not self.budget:
+            if not DECISIVE_BUDGET.is_file():
+                raise ValueError(
+                    "preset='decisive' takes its demonstrations per task and WM / BC steps from the pilot: "
+                    "pass --budget DIR/budget.json as written by examples/pilot_budget.py (see README)"
+                )
+            self.budget = str(DECISIVE_BUDGET)  # the budget the project's pilot chose (README)
+        if self.budget:
+            self._budget_snapshot()  # fail early on a missing or malformed file
+        if self.stage not in (*STAGES, "all"):
+            raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
+        for name in ("seeds", "collect_workers", "eval_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in (
+            "demos_per_task",
+            "wm_steps",
+            "wm_batch_size",
+            "num_directions",
+            "bc_steps",
+            "bc_batch_size",
+            "rollouts_per_task",
+            "eval_seeds",
+        ):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"{name}={v} must be >= 1 (or unset for the preset's value)")
+        for name in ("eval_max_steps", "videos", "attention_episodes", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        t = self.clip_frames
+        if self.num_frames is not None and self.num_frames < max(self.window):
+            raise ValueError(
+                f"num_frames={self.num_frames} is shorter than the largest window {max(self.window)}: every "
+                "arm trains on the same clips, so T must be >= every W; raise --num-frames or omit it"
+            )
+        bad = [w for w in self.window if t % w]
+        if bad:
+            raise ValueError(
+                f"window={self.window}: W = {bad} do not divide the clip length T = {t} (TC centres on "
+                "non-overlapping blocks of W frames within the clip); pass --num-frames a common multiple "
+                f"of the windows (e.g. {math.lcm(*self.window)}) or windows that divide T"
+            )
+
+    @property
+    def clip_frames(self) -> int:
+        """T, the clip length of every arm's world-model training: ``num_frames`` or max(4, max W).
+
+        One T for all arms (Raw included) keeps the prediction pairs, SIGReg time steps and time
+        span equal across a window ablation, so that only W differs (issue 11).
+        """
+        return self.num_frames if self.num_frames is not None else max(PAPER_WINDOW, *self.window)
+
+    def resolved(self, name: str):
+        """The value of ``name``; when unset, the pilot's budget file's (``--budget``), else the preset's
+        (None: the WM / BC trainers' own preset decides)."""
+        v = getattr(self, name)
+        if v is not None:
+            return v
+        if self.budget and name in BUDGET_KEYS:
+            return self._budget_snapshot()[0][name]
+        if self.budget and name == "precision":
+            p = self._budget_snapshot()[1]
+            if p == "bf16" and not native_bf16(self.device):
+                return "fp32"  # emulated bf16 would be ~12x slower; run_comparison warns
+            if p is not None:
+                return p
+        return COMPARE_PRESETS[self.preset].get(name)
+
+    def _budget_snapshot(self) -> tuple[dict[str, int], str | None, dict]:
+        """(budget, precision, the whole record) of ``self.budget``, read once per path: every stage key
+        and report line of a run comes from the same reading, even if the file is rewritten meanwhile."""
+        snap = self.__dict__.get("_budget_read")  # not a dataclass field: to_dict() and keys ignore it
+        if snap is None or snap[0] != self.budget:
+            snap = (self.budget, *parse_budget_file(self.budget))  # one reading of the file
+            self.__dict__["_budget_read"] = snap
+        return snap[1], snap[2], snap[3]
+
+    @property
+    def budget_record(self) -> dict | None:
+        """The pilot's budget file as read when this config was made (None without ``--budget``)."""
+        return self._budget_snapshot()[2] if self.budget else None
+
+    @property
+    def model_preset(self) -> str:
+        """The model-size / trainer preset (cpu or paper) of the WM and BC stages."""
+        return MODEL_PRESETS[self.preset]
+
+    @property
+    def last_stage(self) -> int:
+        return len(STAGES) - 1 if self.stage == "all" else STAGES.index(self.stage)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _baseline_bc(cache, cfg, s, data, suite, lab, seed) -> None:
+    s["bc"][(lab, seed)] = bc_stage(cache, cfg, data, None, seed, f"{suite}/{lab}/seed{seed}", encoder=lab)
+
+
+def _method_wm(cache, cfg, s, data, v, seed) -> None:
+    s["wm"][(v.label, seed)] = wm_stage(cache, cfg, data, v, seed)
+
+
+def _method_bc(cache, cfg, s, data, suite, lab, seed) -> None:
+    wm = s["wm"][(lab, seed)]
+    s["bc"][(lab, seed)] = bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
+
+
+def _eval_job(cache, cfg, s, suite, tasks, lab, seed) -> None:
+    bc = s["bc"][(lab, seed)]
+    s["eval"][(lab, seed)] = eval_stage(cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}")
+
+
+def _analyze_job(cache, cfg, s, data, variants, suite, seed) -> None:
+    wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
+    s["analyze"][seed] = analyze_stage(
+        cache, cfg, data, wms, f"{suite}/seed{seed}", random_seed=seed if "random" in cfg.baselines else None
+    )
+
+
+def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -> dict:
+    """The per-suite records in the order ``--order forward`` makes them (tables and reports follow
+    insertion order), whatever order the stages ran in."""
+    wm_keys = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
+    bc_keys = wm_keys + [(b.label, seed) for seed in range(cfg.seeds) for b in baselines]
+    out = {}
+    for suite in cfg.suite:
+        if suite not in per_suite:
+            continue
+        s = per_suite[suite]
+        out[suite] = {
+            "collect": s["collect"],
+            "wm": {k: s["wm"][k] for k in wm_keys if k in s["wm"]},
+            "bc": {k: s["bc"][k] for k in bc_keys if k in s["bc"]},
+            "eval": {k: s["eval"][k] for k in bc_keys if k in s["eval"]},
+            "analyze": {k: s["analyze"][k] for k in range(cfg.seeds) if k in s["analyze"]},
+        }
+    return out
+
+
+def _warn_about_precision(cfg: CompareConfig) -> None:
+    """Say when the comparison's precision is not the pilot's, or when bf16 would be emulated."""
+    pilot = budget_precision(cfg.budget) if cfg.budget else None
+    if cfg.precision is None and pilot == "bf16" and not native_bf16(cfg.device):
+        log.warning(
+            "the pilot in %s trained in bf16, but this machine has no native bf16 (AMX / AVX512-BF16 or "
+            "a bf16 GPU), so this comparison trains in fp32 and differs in precision from the pilot that "
+            "chose its budget; --precision bf16 forces emulated bf16 (about 12x slower)",
+            cfg.budget,
+        )
+    elif stage_precision(cfg, "wm") == "bf16" and not native_bf16(cfg.device):
+        log.warning(
+            "training in bf16, but this machine has no native bf16 (AMX / AVX512-BF16 on a CPU), so "
+            "bf16 is emulated and about 12x slower than fp32; --precision fp32 trains in fp32"
+        )
+
+
+def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
+    """Run (or resume) the comparison up to ``cfg.stage``; returns ``{"stages": [...], "results": ...}``.
+
+    ``stages`` lists every stage instance this call touched with its status (``ran`` / ``resumed``
+    / ``cached``); ``results`` is the ``results.json`` content once the report stage has run.
+    """
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
+    variants = make_variants(cfg)
+    baselines = make_baselines(cfg)
+    if cfg.budget and not cfg.budget_record.get("significant"):
+        log.warning(
+            "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
+        )
+    _warn_about_precision(cfg)
+    last = min(cfg.last_stage, STAGES.index("analyze")) if cfg.plan else cfg.last_stage
+    log.info(
+        "comparison: %s; variants %s; seeds %d; stages up to %s",
+        cfg.suite,
+        [v.label for v in variants],
+        cfg.seeds,
+        STAGES[last],
+    )
+    t0 = time.perf_counter()
+    per_suite: dict[str, dict] = {}
+    rev = cfg.order == "reverse"
+    for suite in cfg.suite[::-1] if rev else cfg.suite:
+        s = per_suite[suite] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
+        s["collect"] = data = collect_stage(cache, cfg, suite)
+        tasks = data["config"]["tasks"]
+
+        def ordered(items):
+            """Forward's order, or its reverse: every kind of stage is walked over one canonical list,
+            so the two processes meet once per kind instead of queueing behind each other."""
+            items = list(items)
+            return items[::-1] if rev else items
+
+        method_jobs = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
+        by_label = {v.label: v for v in variants}
+        base_jobs = [(b.label, sd) for sd in range(cfg.seeds) for b in baselines]
+        jobs: list[Job] = []  # in this process's order of preference
+        bc_jobs = [
+            Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, suite, lab, sd))
+            for lab, sd in ordered(base_jobs)
+        ] if last >= STAGES.index("bc") else []  # fmt: skip
+        jobs += bc_jobs if rev else []  # first: the other process starts with the world models
+        if last >= STAGES.index("wm"):
+            jobs += [
+                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, s, data, by_label[lab], sd))
+                for lab, sd in ordered(method_jobs)
+            ]
+        if last >= STAGES.index("bc"):
+            jobs += [
+                Job(
+                    ("bc", lab, sd),
+                    (("wm", lab, sd),),
+                    partial(_method_bc, cache, cfg, s, data, suite, lab, sd),
+                )
+                for lab, sd in ordered(method_jobs)
+            ]
+            jobs += [] if rev else bc_jobs
+        if last >= STAGES.index("eval"):
+            jobs += [
+                Job(
+                    ("eval", lab, sd),
+                    (("bc", lab, sd),),
+                    partial(_eval_job, cache, cfg, s, suite, tasks, lab, sd),
+                )
+                for lab, sd in ordered([*method_jobs, *base_jobs])
+            ]
+        if last >= STAGES.index("analyze"):
+            jobs += [
+                Job(("analyze", sd), tuple(("wm", v.label, sd) for v in variants),
+                     partial(_analyze_job, cache, cfg, s, data, variants, suite, sd))
+                for sd in ordered(range(cfg.seeds))
+            ]  # fmt: skip
+        run_jobs(cache, jobs)
+    per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
+    if cfg.plan:
+        return {"stages": cache.events, "results": None, "plan": plan_markdown(cache.events)}
+    results = None
+    if last >= STAGES.index("report"):
+        report_stage(cache, cfg, [*variants, *baselines], per_suite)
+        results = json.loads((Path(cfg.out) / "results.json").read_text())
+    counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
+    log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)
+    return {"stages": cache.events, "results": results, "wall_s": round(time.perf_counter() - t0, 2)}

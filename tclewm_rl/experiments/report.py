@@ -1,0 +1,126 @@
+"""The report stage of a comparison: ``out/results.json``, ``out/results.md`` and ``out/results.png``.
+
+Its key holds the results format and the keys of every upstream stage, so it reruns whenever any
+stage does; the numbers and tables come from :mod:`tclewm_rl.experiments.results`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from tclewm_rl.experiments.presets import BUDGET_KEYS, COMPARE_PRESETS
+from tclewm_rl.experiments.results import RESULTS_FIGURE, aggregate, machines_md, markdown, stage_times_md
+from tclewm_rl.experiments.stage_cache import StageCache, stage_machines, write_json_atomic
+from tclewm_rl.experiments.stages import stage_precision
+
+if TYPE_CHECKING:
+    from tclewm_rl.experiments.comparison import CompareConfig
+
+__all__ = ["RESULTS_FORMAT", "report_stage", "results_figure"]
+
+# 3: per-stage wall times, concrete precision; 4: per-task success; 5: every arm's success with a CI
+RESULTS_FORMAT = "tclewm-rl/compare/5"
+
+
+def results_figure(results: dict, root: Path) -> Path:
+    """``root/results.png``: success per arm and every difference with its intervals."""
+    from tclewm_rl.analysis.plots import plot_comparison
+
+    return plot_comparison(results, root / RESULTS_FIGURE)
+
+
+def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dict) -> dict:
+    upstream = {}
+    for suite, s in per_suite.items():
+        upstream[f"{suite}/collect"] = s["collect"]
+        for stage in ("wm", "bc", "eval"):
+            for (lab, seed), r in s[stage].items():
+                upstream[f"{suite}/{stage}/{lab}/{seed}"] = r
+        for seed, r in s["analyze"].items():
+            upstream[f"{suite}/analyze/{seed}"] = r
+    conf = {
+        "format": RESULTS_FORMAT,
+        "variants": [dataclasses.asdict(v) for v in variants],
+        "seeds": cfg.seeds,
+        "n_boot": cfg.n_boot,
+    }
+    root = Path(cfg.out)
+
+    def work(d: Path, resumed: bool) -> dict:
+        agg = aggregate(cfg, variants, per_suite)
+        timings: dict[str, dict] = {}
+        for r in upstream.values():
+            t = timings.setdefault(r["stage"], {"runs": 0, "seconds": 0.0})
+            t["runs"] += 1
+            t["seconds"] += float(r.get("seconds") or 0.0)
+        machines = stage_machines(upstream.values())
+        from tclewm_rl.config import describe_machine
+
+        stage_times = [
+            {
+                "stage": r["stage"],
+                "label": r.get("label") or name,
+                "seconds": r.get("seconds"),
+                "finished": r.get("finished"),
+                "machine": describe_machine(r["machine"]) if r.get("machine") else None,
+            }
+            for name, r in upstream.items()
+        ]
+        results = {
+            "format": RESULTS_FORMAT,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "config": cfg.to_dict(),
+            "resolved": {
+                **{k: cfg.resolved(k) for k in (*COMPARE_PRESETS[cfg.preset], *BUDGET_KEYS)},
+                "precision": {"wm": stage_precision(cfg, "wm"), "bc": stage_precision(cfg, "bc")},
+            },
+            # the pilot's record of how the budget was chosen (None without --budget)
+            "budget": cfg.budget_record,
+            "variants": [
+                {**dataclasses.asdict(v), "method": v.method, "display": v.display} for v in variants
+            ],
+            "suites": list(per_suite),
+            **agg,
+            "runs": {
+                suite: {
+                    stage: {
+                        f"{lab}/seed{seed}": os.path.relpath(r["dir"], root)
+                        for (lab, seed), r in s[stage].items()
+                    }
+                    for stage in ("wm", "bc", "eval")
+                }
+                | {
+                    "collect": os.path.relpath(s["collect"]["dir"], root),
+                    "analyze": {
+                        f"seed{seed}": os.path.relpath(r["dir"], root) for seed, r in s["analyze"].items()
+                    },
+                }
+                for suite, s in per_suite.items()
+            },
+            "compute_seconds": timings,
+            "stage_seconds": stage_times,  # the wall time of every stage, as recorded when it ran
+            "machines": machines,
+        }
+        write_json_atomic(root / "results.json", results)
+        results_figure(results, root)
+        md = markdown(cfg, variants, agg, per_suite, timings) + stage_times_md(stage_times)
+        md += machines_md(machines)
+        tmp = root / "results.md.tmp"
+        tmp.write_text(md)
+        os.replace(tmp, root / "results.md")
+        return {"results_json": str(root / "results.json"), "results_md": str(root / "results.md")}
+
+    rec = cache.run("report", conf, upstream, work, label="report")
+    if rec["status"] == "cached" and not (
+        (root / "results.json").exists() and (root / "results.md").exists()
+    ):
+        work(Path(rec["dir"]), False)  # the marker survived but the tables were deleted: rewrite them
+    elif rec["status"] == "cached" and not (root / RESULTS_FIGURE).exists():
+        # results of an older version, or a deleted figure: draw it from the results file
+        results_figure(json.loads((root / "results.json").read_text()), root)
+    return rec

@@ -1,0 +1,106 @@
+"""The scheduler of a recipe's stages, and the table of a ``--plan``.
+
+A recipe (:func:`tclewm_rl.experiments.comparison.run_comparison`) lists its stages as :class:`Job`
+records with the ids of the stages they read, in this process's order of preference; :func:`run_jobs` runs
+each once its inputs are done, passing over a stage another process holds (``StageBusy``) for the
+next one that is ready. :func:`plan_markdown` renders the stages a ``--plan`` lists.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from tclewm_rl.experiments.stage_cache import StageBusy, StageCache
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BUSY_POLL_S", "Job", "plan_markdown", "run_jobs"]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One stage of the recipe: its id, the ids it reads, and how to run it (which files its record)."""
+
+    id: tuple
+    deps: tuple
+    run: Callable[[], None]
+
+
+BUSY_POLL_S = 20.0  # how often a process with nothing else to do looks again at the stages others hold
+
+
+def run_jobs(cache: StageCache, jobs: Sequence[Job]) -> None:
+    """Run ``jobs`` in their order, each once its inputs are done. A stage another process holds is
+    passed over for the next one that is ready (another kind of stage included, e.g. an evaluation
+    while the other process trains the last BC), and taken up again when it is done there: the
+    processes sharing a comparison wait only when nothing else is left to do."""
+    pending, done = list(jobs), set()
+    known = {j.id for j in jobs}
+    busy_logged: set = set()
+    previous, cache.wait = cache.wait, False
+    try:
+        while pending:
+            ready = [j for j in pending if all(d in done or d not in known for d in j.deps)]
+            if not ready:
+                raise RuntimeError(f"stages {[j.id for j in pending]} wait on inputs no job makes")
+            for j in ready:
+                try:
+                    j.run()
+                except StageBusy as e:
+                    if j.id not in busy_logged:
+                        log.info("stage %s is running in another process; going on with the next one", e)
+                        busy_logged.add(j.id)
+                    continue
+                pending.remove(j)
+                done.add(j.id)
+                break  # from the top: an earlier job of this order may have become ready
+            else:
+                time.sleep(BUSY_POLL_S)  # everything ready is held elsewhere: look again
+    finally:
+        cache.wait = previous
+
+
+def plan_markdown(events: list[dict]) -> str:
+    """The table of ``run_comparison(plan=True)``'s stages: status, stage, run, key, minutes if done."""
+    lines = ["| status | stage | run | key | min |", "| --- | --- | --- | --- | --- |"]
+    for e in events:
+        status = "done" if e["status"] == "cached" else e["status"]
+        minutes = f"{e['seconds'] / 60:.1f}" if e["status"] == "cached" and e.get("seconds") else ""
+        lines.append(f"| {status} | {e['stage']} | {e['label'] or '-'} | {e['key']} | {minutes} |")
+    counts = collections.Counter("done" if e["status"] == "cached" else e["status"] for e in events)
+    lines += ["", ", ".join(f"{n} {st}" for st, n in counts.items())]
+    left = _time_left(events)
+    if left is not None:
+        lines += ["", left]
+    return "\n".join(lines) + "\n"
+
+
+def _time_left(events: list[dict]) -> str | None:
+    """A rough estimate of the stage time the unfinished stages need: per stage kind, the median
+    seconds of its finished stages (as recorded where they ran) times the number left."""
+    done: dict[str, list[float]] = collections.defaultdict(list)
+    for e in events:
+        if e["status"] == "cached" and e.get("seconds"):
+            done[e["stage"]].append(float(e["seconds"]))
+    left = [e["stage"] for e in events if e["status"] != "cached"]
+    if not left:
+        return None
+    known = [k for k in left if k in done]
+    unknown = collections.Counter(k for k in left if k not in done)
+    parts = []
+    if known:
+        sec = sum(statistics.median(done[k]) for k in known)
+        parts.append(
+            f"about {sec / 3600:.1f} h of stage time for {len(known)} stage(s) (each kind's median over its "
+            "finished stages; running and partial stages counted whole; divide by the processes that "
+            "share it)"
+        )
+    if unknown:
+        kinds = ", ".join(f"{n} {k}" for k, n in unknown.items())
+        parts.append(f"no estimate yet for {kinds} (none of their kind finished)")
+    return "Left: " + "; ".join(parts) + "."

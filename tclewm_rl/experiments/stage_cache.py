@@ -1,0 +1,325 @@
+"""The content-addressed stage cache of the experiments: one directory per stage instance, its lock.
+
+Every stage instance lives in ``out/stages/<stage>-<key>/`` where ``key`` is the first 16 hex digits
+of the SHA-256 of ``{stage, version, config, inputs}``: its own result-affecting settings (never
+paths, progress bars, threads or devices) and the keys of the stages it reads. ``done.json`` is
+written atomically (temporary file + ``os.replace``) as the very last act of a stage, with the
+config, the input keys, the outputs and the compute seconds; a directory without it is an
+unfinished stage, which is resumed through the stage's own mechanism (the collector's manifest, the
+trainers' ``resume=True`` checkpoints). A changed option changes only the keys of the stages that
+read it (and of everything downstream), so only those rerun. Each run appends what it did (``ran``
+/ ``resumed`` / ``cached``) to ``out/stages.jsonl``.
+
+One process runs a stage at a time: an exclusive ``flock`` on ``<stage dir>/.lock``
+(:class:`StageLock`) is held while it runs; another process waits for it, or with
+``StageCache(wait=False)`` gets :class:`StageBusy` and goes on with another stage
+(:mod:`tclewm_rl.experiments.scheduler`).
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from tclewm_rl.config import machine_info
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "DONE_NAME",
+    "EVENTS_NAME",
+    "LOCK_NAME",
+    "STAGE_VERSION",
+    "StageBusy",
+    "StageCache",
+    "StageLock",
+    "stage_key",
+    "stage_machines",
+    "write_json_atomic",
+]
+
+STAGE_VERSION = 1  # bump when a stage's computation changes meaning (invalidates every cached stage)
+LOCK_NAME = ".lock"
+DONE_NAME = "done.json"
+EVENTS_NAME = "stages.jsonl"
+ATTEMPTS_NAME = ".attempts.json"  # seconds of every attempt at a stage, kept up while it runs
+HEARTBEAT_S = 30.0
+
+
+def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str]) -> str:
+    """First 16 hex digits of the SHA-256 of the stage's canonical JSON description.
+
+    Examples:
+        >>> a = stage_key("wm", {"steps": 10}, {"data": "0123"})
+        >>> a == stage_key("wm", {"steps": 10}, {"data": "0123"})
+        True
+        >>> a == stage_key("wm", {"steps": 11}, {"data": "0123"})
+        False
+    """
+    blob = json.dumps(
+        {"stage": stage, "version": STAGE_VERSION, "config": config, "inputs": dict(inputs)},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, default=str, allow_nan=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class StageBusy(RuntimeError):
+    """A stage another process is running, raised instead of waiting (``StageCache(wait=False)``)."""
+
+
+class StageLock:
+    """An exclusive ``fcntl.flock`` on a file, held while a stage runs (a no-op where flock is missing)."""
+
+    def __init__(self, path: Path, what: str, *, wait: bool = True):
+        self.path, self.what, self.fd, self.wait = path, what, None, wait
+
+    def __enter__(self):
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no cross-process exclusion
+            return self
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if not self.wait:
+                os.close(self.fd)
+                self.fd = None
+                raise StageBusy(self.what) from None
+            log.info("stage %s is running in another process; waiting for it", self.what)
+            fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # releases the lock
+            self.fd = None
+
+    @staticmethod
+    def held_elsewhere(path: Path) -> bool:
+        """Whether another open file description (another process) holds the lock at ``path``."""
+        try:
+            import fcntl
+        except ImportError:
+            return False
+        if not path.exists():
+            return False
+        fd = os.open(path, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # releases the lock if it was taken
+        return False
+
+
+def _attempt_left_files(d: Path) -> bool:
+    """Whether an unfinished attempt left files in stage directory ``d`` (beyond its config and lock)."""
+    return any(
+        p.name not in ("config.json", LOCK_NAME) and not p.name.startswith(ATTEMPTS_NAME) for p in d.iterdir()
+    )
+
+
+class _AttemptClock:
+    """The seconds of this attempt at a stage, written to ``d/.attempts.json`` every ``HEARTBEAT_S``
+    (and at the end) beside those of earlier attempts, so that a stage resumed after a stop reports
+    the time of all its attempts (a stopped one to within a heartbeat), not only of the last."""
+
+    def __init__(self, d: Path):
+        import threading
+
+        self.path = d / ATTEMPTS_NAME
+        try:
+            self.earlier = {k: float(v) for k, v in json.loads(self.path.read_text()).items()}
+        except (FileNotFoundError, ValueError, AttributeError):
+            self.earlier = {}
+        self.name = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) + f"/{os.getpid()}/{len(self.earlier)}"
+        self.t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="stage-attempt-clock", daemon=True)
+        self._thread.start()
+
+    def seconds(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def _write(self) -> dict[str, float]:
+        attempts = {**self.earlier, self.name: round(self.seconds(), 2)}
+        write_json_atomic(self.path, attempts)
+        return attempts
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            self._write()
+
+    def stop(self) -> dict[str, float]:
+        """Stop the clock; every attempt's seconds, this one's last."""
+        self._stop.set()
+        self._thread.join()
+        return self._write()
+
+
+def _unfinished_status(d: Path) -> str:
+    """``"running"`` (another process holds the stage's lock), ``"partial"`` (an attempt left files)
+    or ``"to do"``, for a stage directory without its ``done.json``."""
+    if not d.is_dir():
+        return "to do"
+    if StageLock.held_elsewhere(d / LOCK_NAME):
+        return "running"
+    return "partial" if _attempt_left_files(d) else "to do"
+
+
+class StageCache:
+    """Content-addressed stage directories ``root/stages/<stage>-<key>/`` with a ``done.json`` marker.
+
+    Examples:
+        >>> import tempfile
+        >>> cache = StageCache(tempfile.mkdtemp())
+        >>> rec = cache.run("demo", {"n": 2}, {}, lambda d, resumed: {"value": 2 * 21})
+        >>> rec["status"], rec["outputs"]["value"]
+        ('ran', 42)
+        >>> cache.run("demo", {"n": 2}, {}, lambda d, resumed: 1 / 0)["status"]  # not recomputed
+        'cached'
+    """
+
+    def __init__(
+        self, root: str | os.PathLike, *, device: str = "cpu", plan: bool = False, wait: bool = True
+    ):
+        self.root = Path(root)
+        self.device = device
+        self.plan = plan  # only list the stages: an unfinished one is not run (see ``run``)
+        self.wait = wait  # False: a stage another process runs raises StageBusy instead of waiting
+        self.stages = self.root / "stages"
+        self.events: list[dict] = []
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.stages / f"{stage}-{key}"
+
+    def run(
+        self,
+        stage: str,
+        config: Mapping[str, Any],
+        inputs: Mapping[str, Mapping[str, Any] | str],
+        work: Callable[[Path, bool], dict],
+        *,
+        label: str = "",
+    ) -> dict[str, Any]:
+        """Return the stage's record, computing it with ``work(dir, resumed)`` unless ``done.json`` exists.
+
+        ``inputs`` maps names to upstream records (or their keys); ``work`` returns the outputs
+        (JSON-serialisable; paths relative to the stage directory). ``resumed`` is True when an
+        unfinished attempt left files in the directory.
+        """
+        in_keys = {k: (v if isinstance(v, str) else v["key"]) for k, v in inputs.items()}
+        key = stage_key(stage, config, in_keys)
+        d = self.path(stage, key)
+        done = d / DONE_NAME
+        rec = self._cached(done, key, d, label, warn=False)  # warned (once) under the lock below
+        if rec is not None:
+            return rec
+        if self.plan:  # a placeholder record: its outputs (paths) are unknown until the stage runs
+            outputs: dict = collections.defaultdict(str)
+            rec = {"stage": stage, "key": key, "config": dict(config), "inputs": in_keys, "outputs": outputs}
+            return self._event({**rec, "dir": str(d), "status": _unfinished_status(d)}, label)
+        d.mkdir(parents=True, exist_ok=True)
+        # One process per stage: a second process on the same --out (e.g. compare.py --order
+        # reverse) waits here, then finds the stage done, or with wait=False raises StageBusy and
+        # goes on with another stage (run_jobs). The OS drops the lock when a process dies.
+        with StageLock(d / LOCK_NAME, f"{stage}-{key} ({label or '-'})", wait=self.wait):
+            rec = self._cached(done, key, d, label)
+            if rec is not None:
+                return rec
+            return self._run_locked(stage, key, config, in_keys, work, d, done, label)
+
+    def _cached(self, done: Path, key: str, d: Path, label: str, *, warn: bool = True) -> dict | None:
+        if not done.exists():
+            return None
+        rec = json.loads(done.read_text())
+        if rec.get("key") == key:
+            return self._event({**rec, "dir": str(d), "status": "cached"}, label)
+        if warn:
+            log.warning("%s holds a marker of another key (%s); recomputing", done, rec.get("key"))
+        return None
+
+    def _run_locked(self, stage, key, config, in_keys, work, d: Path, done: Path, label: str) -> dict:
+        resumed = _attempt_left_files(d)
+        write_json_atomic(
+            d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
+        )
+        log.info("stage %s-%s (%s): %s", stage, key, label or "-", "resuming" if resumed else "running")
+        clock = _AttemptClock(d)
+        try:
+            outputs = work(d, resumed)
+        finally:
+            attempts = clock.stop()
+        rec = {
+            "stage": stage,
+            "key": key,
+            "label": label,
+            "config": dict(config),
+            "inputs": in_keys,
+            "outputs": outputs,
+            # every attempt's wall time (a stopped one's to within HEARTBEAT_S), and their sum
+            "seconds": round(sum(attempts.values()), 2),
+            "attempt_seconds": list(attempts.values()),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "machine": machine_info(self.device),  # what "seconds" was measured on
+        }
+        write_json_atomic(done, rec)  # last act of the stage: its presence means "finished"
+        return self._event({**rec, "dir": str(d), "status": "resumed" if resumed else "ran"}, label)
+
+    def _event(self, rec: dict, label: str) -> dict:
+        ev = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "stage": rec["stage"],
+            "key": rec["key"],
+            "label": label,
+            "status": rec["status"],
+            "seconds": rec.get("seconds"),
+        }
+        self.events.append(ev)
+        if self.plan:  # a plan writes nothing
+            return rec
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / EVENTS_NAME, "a") as f:
+            f.write(json.dumps(ev) + "\n")
+        if rec["status"] == "cached":
+            log.info("stage %s-%s (%s): cached", rec["stage"], rec["key"], label or "-")
+        return rec
+
+
+def stage_machines(records) -> dict[str, int]:
+    """How many of the stage ``records`` ran on each machine (``describe_machine`` lines; stages
+    recorded before machines were stored count as ``"unrecorded"``)."""
+    from tclewm_rl.config import describe_machine
+
+    out: dict[str, int] = {}
+    for r in records:
+        m = r.get("machine")
+        name = describe_machine(m) if m else "unrecorded"
+        out[name] = out.get(name, 0) + 1
+    return out
