@@ -388,7 +388,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
             "budget %s: the pilot found no budget where a trained encoder beats a random one", cfg.budget
         )
     _warn_about_precision(cfg)
-    last = min(cfg.last_stage, STAGES.index("analyze")) if cfg.plan else cfg.last_stage
+    last = cfg.last_stage
     log.info(
         "comparison: %s; variants %s; seeds %d; stages up to %s",
         cfg.suite,
@@ -451,11 +451,12 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
             ]  # fmt: skip
         run_jobs(cache, jobs)
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
+    if last >= STAGES.index("report"):
+        report_stage(cache, cfg, [*variants, *baselines], per_suite)
     if cfg.plan:
         return {"stages": cache.events, "results": None, "plan": plan_markdown(cache.events)}
     results = None
     if last >= STAGES.index("report"):
-        report_stage(cache, cfg, [*variants, *baselines], per_suite)
         results = json.loads((Path(cfg.out) / "results.json").read_text())
     counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
     log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)

@@ -116,6 +116,8 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
         return {"results_json": str(root / "results.json"), "results_md": str(root / "results.md")}
 
     rec = cache.run("report", conf, upstream, work, label="report")
+    if cache.plan:  # listed with its key and status; a plan writes nothing
+        return rec
     if rec["status"] == "cached" and not (
         (root / "results.json").exists() and (root / "results.md").exists()
     ):

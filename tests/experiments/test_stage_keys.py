@@ -19,11 +19,8 @@ The report's key includes ``RESULTS_FORMAT``, so a new results format changes th
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
-from tclewm_rl.experiments import arms, report, stage_cache
 from tclewm_rl.experiments import comparison as compare
 
 BASE = dict(suite=["spatial"], seeds=2, device="cpu", progress=False)
@@ -112,36 +109,13 @@ GOLDEN: dict[str, dict[tuple[str, str], str]] = {
 
 
 def _plan_keys(tmp_path, **over) -> dict[tuple[str, str], str]:
-    """Every stage key of the comparison ``over`` describes, the report's included, without running it."""
+    """Every stage key of the comparison ``over`` describes, the report's included, without running it
+    (on 25482cc the plan stopped before the report; its key was derived from the plan's upstream keys as
+    the report stage derives it, and equals the one the plan lists now)."""
     cfg = compare.CompareConfig(out=str(tmp_path / "cmp"), plan=True, **{**BASE, **over})
     res = compare.run_comparison(cfg)
     assert not (tmp_path / "cmp").exists()  # the plan wrote nothing
-    keys = {(e["stage"], e["label"]): e["key"] for e in res["stages"]}
-    if ("report", "report") not in keys:
-        keys[("report", "report")] = _report_key(cfg, res["stages"])
-    return keys
-
-
-def _report_key(cfg, events) -> str:
-    """The report stage's key from the upstream keys of the plan, as ``_report_stage`` derives it (the
-    plan of 25482cc stops before the report)."""
-    upstream = {}
-    for e in events:
-        parts = e["label"].split("/")
-        if e["stage"] == "collect":
-            upstream[f"{parts[0]}/collect"] = e["key"]
-        elif e["stage"] == "analyze":
-            upstream[f"{parts[0]}/analyze/{parts[1].removeprefix('seed')}"] = e["key"]
-        else:
-            upstream[f"{parts[0]}/{e['stage']}/{parts[1]}/{parts[2].removeprefix('seed')}"] = e["key"]
-    rows = [*arms.make_variants(cfg), *arms.make_baselines(cfg)]
-    conf = {
-        "format": report.RESULTS_FORMAT,
-        "variants": [dataclasses.asdict(v) for v in rows],
-        "seeds": cfg.seeds,
-        "n_boot": cfg.n_boot,
-    }
-    return stage_cache.stage_key("report", conf, upstream)
+    return {(e["stage"], e["label"]): e["key"] for e in res["stages"]}
 
 
 CASES = {
