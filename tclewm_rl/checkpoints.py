@@ -28,8 +28,6 @@ import contextlib
 import dataclasses
 import hashlib
 import os
-import pickle
-import re
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,7 +38,8 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from tclewm_rl import keys
-from tclewm_rl.errors import CheckpointError, UnsafeCheckpointError
+from tclewm_rl.errors import CheckpointError, UnreadableFileError, UnsafeCheckpointError, UnsafeFileError
+from tclewm_rl.safe_io import load_torch
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -164,7 +163,8 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
 def load_checkpoint(
     path: str | os.PathLike, *, map_location="cpu", expect_format: str | None = None
 ) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` with ``torch.load(weights_only=True)``.
+    """Load a checkpoint written by :func:`save_checkpoint` with ``torch.load(weights_only=True)``
+    (through :func:`tclewm_rl.safe_io.load_torch`, the package's one safe reader).
 
     Args:
         path: the checkpoint file.
@@ -182,18 +182,16 @@ def load_checkpoint(
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist; check the path or train one first")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as e:
-        if not re.search(r"GLOBAL|add_safe_globals|Can only (build|create)", str(e)):
-            # not a pickle of objects at all (random bytes, another file type)
-            raise CheckpointError(
-                f"checkpoint {str(path)!r} could not be read (it is not a torch file); it may be truncated "
-                "or not a tclewm-rl checkpoint"
-            ) from None
+        state = load_torch(path, map_location=map_location)
+    except UnreadableFileError:  # not a pickle of objects at all (random bytes, another file type)
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} could not be read (it is not a torch file); it may be truncated "
+            "or not a tclewm-rl checkpoint"
+        ) from None
+    except UnsafeFileError as e:
         # weights_only refuses any global it does not know (a class, a function such as exec or
         # os.system) before calling it: the file's code never runs.
-        found = re.search(r"GLOBAL (\S+)", str(e))
-        what = f" (it asks for {found.group(1)})" if found else ""
+        what = f" (it asks for {e.wanted})" if getattr(e, "wanted", None) else ""
         raise UnsafeCheckpointError(
             f"{str(path)!r} is not a safe tclewm-rl checkpoint: loading it needs Python objects other than "
             f"tensors and plain values{what}, which could run code, so it was not loaded. tclewm-rl "

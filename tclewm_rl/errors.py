@@ -14,7 +14,14 @@ Kept free of torch and every other heavy import: the scripts import it before ar
 
 from __future__ import annotations
 
-__all__ = ["TclewmError", "UnknownNameError", "CheckpointError", "UnsafeCheckpointError"]
+__all__ = [
+    "TclewmError",
+    "UnknownNameError",
+    "CheckpointError",
+    "UnreadableFileError",
+    "UnsafeFileError",
+    "UnsafeCheckpointError",
+]
 
 
 class TclewmError(Exception):
@@ -37,5 +44,16 @@ class CheckpointError(TclewmError, ValueError):
     """A checkpoint file cannot be read, or is not the kind of checkpoint that was asked for."""
 
 
-class UnsafeCheckpointError(CheckpointError):
+class UnreadableFileError(TclewmError, ValueError):
+    """A file that is not what it claims to be (not a torch file, invalid JSON metadata, an unknown
+    dtype): damaged or of another kind, but not dangerous."""
+
+
+class UnsafeFileError(TclewmError, ValueError):
+    """A file that is refused unread because reading it could run code (a pickle, an object array, a
+    non-tensor entry), or a record that points outside the folder it must stay in. The message names
+    the file and says why (:mod:`tclewm_rl.safe_io` reads every such file)."""
+
+
+class UnsafeCheckpointError(CheckpointError, UnsafeFileError):
     """A checkpoint that needs more than tensors and plain Python values to load (it could run code)."""

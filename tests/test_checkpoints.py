@@ -191,11 +191,15 @@ def test_save_refuses_values_that_would_not_load_safely(tmp_path):
         load_checkpoint(path, expect_format="y/1")
 
 
-def test_only_the_checkpoints_module_calls_torch_load_and_only_with_weights_only():
-    calls = {}
+def test_only_the_safe_reader_calls_torch_load_and_only_with_weights_only():
+    # checkpoints.load_checkpoint reads through tclewm_rl.safe_io.load_torch (tests/test_safe_io.py
+    # checks every other deserialising call too)
+    import ast
+
+    calls = []
     for f in sorted((ROOT / "tclewm_rl").rglob("*.py")):
-        for line in f.read_text().splitlines():
-            if "torch.load(" in line and not line.lstrip().startswith((">>>", "#")):
-                calls.setdefault(f.relative_to(ROOT).as_posix(), []).append(line.strip())
-    assert list(calls) == ["tclewm_rl/checkpoints.py"], calls
-    assert all("weights_only=True" in c for c in calls["tclewm_rl/checkpoints.py"]), calls
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Call) and ast.unparse(node.func) == "torch.load":
+                kw = {k.arg: ast.unparse(k.value) for k in node.keywords}
+                calls.append((f.relative_to(ROOT).as_posix(), kw.get("weights_only")))
+    assert calls == [("tclewm_rl/safe_io.py", "True")], calls

@@ -29,6 +29,7 @@ import numpy as np
 
 from tclewm_rl.envs import registry
 from tclewm_rl.envs.core import SimState, TableTopSim
+from tclewm_rl.safe_io import load_npz
 
 logger = logging.getLogger(__name__)
 
@@ -86,10 +87,16 @@ def load_init_states(suite: str, task: str, *, root: Path | None = None) -> list
             f"no evaluation init states for {suite}/{task} at {path}; generate them with "
             f"`python -m tclewm_rl.envs.init_states --suite {suite} --task {task}`"
         )
-    with np.load(path) as f:
-        version = int(f["version"])
-        objects = [str(o) for o in f["objects"]]
-        arrays = (f["qpos"], f["mocap_pos"], f["mocap_quat"])
+    f = load_npz(path)  # allow_pickle=False: an object array is refused, never unpickled
+    missing = sorted({"version", "objects", "qpos", "mocap_pos", "mocap_quat"} - set(f))
+    if missing:
+        raise ValueError(
+            f"init states {path} lack the arrays {missing}; regenerate them with "
+            f"`python -m tclewm_rl.envs.init_states --suite {suite} --task {task} --force`"
+        )
+    version = int(f["version"])
+    objects = [str(o) for o in f["objects"]]
+    arrays = (f["qpos"], f["mocap_pos"], f["mocap_quat"])
     spec = registry.get_task(suite, task)
     if version != INIT_STATES_VERSION or objects != [o.name for o in spec.objects]:
         raise ValueError(
