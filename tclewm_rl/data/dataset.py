@@ -38,7 +38,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from tclewm_rl import keys as K
-from tclewm_rl.errors import TclewmError
+from tclewm_rl.errors import TclewmError, UnreadableFileError, UnsafeFileError
+from tclewm_rl.safe_io import load_memmap, torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +60,11 @@ _VERSIONED_PACKAGES = ("tclewm-rl", "torch", "torchrl", "tensordict", "numpy", "
 
 class DatasetError(TclewmError, RuntimeError):
     """A dataset on disk is missing, inconsistent with its manifest, or cannot be written."""
+
+
+class UnsafeDatasetError(DatasetError, UnsafeFileError):
+    """A dataset whose storage holds something other than tensors (e.g. a pickled ``NonTensorData``
+    entry, which would run code when loaded): refused before anything of it is unpickled."""
 
 
 def key_to_str(key) -> str:
@@ -687,6 +693,32 @@ def _schema_mismatch(what: str, expected: Mapping | None, got: Mapping) -> str:
     return f"{what} does not match the dataset's key schema: " + "; ".join(parts)
 
 
+def _check_schema(schema, mpath: Path) -> None:
+    """A manifest's key schema names keys (file names in the storage) and torch dtypes only."""
+    if schema is None:
+        return
+    if not isinstance(schema, dict):
+        raise DatasetError(
+            f"manifest {mpath}: schema is a {type(schema).__name__}, not a dict; it is corrupt"
+        )
+    for name, spec in schema.items():
+        parts = name.split("/")
+        if any(p in ("", ".", "..") or "\\" in p for p in parts):
+            raise DatasetError(
+                f"manifest {mpath}: schema key {name!r} is not a key name; the manifest is corrupt"
+            )
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
+            raise DatasetError(
+                f"manifest {mpath}: schema entry {name!r} is {spec!r}, expected "
+                "{'shape': [ints], 'dtype': str}; the manifest is corrupt"
+            )
+        try:
+            torch_dtype(spec.get("dtype"), f"manifest {mpath}, schema entry {name!r}")
+        except UnreadableFileError as err:
+            raise DatasetError(str(err)) from None
+
+
 def read_manifest(path: str | os.PathLike) -> dict:
     """Read and sanity-check ``path/manifest.json``.
 
@@ -716,6 +748,7 @@ def read_manifest(path: str | os.PathLike) -> dict:
     for field in ("capacity", "num_frames", "episodes", "schema", "split", "stats"):
         if field not in manifest:
             raise DatasetError(f"manifest {mpath} lacks the field {field!r}; the dataset is corrupt")
+    _check_schema(manifest["schema"], mpath)
     eps = manifest["episodes"]
     if eps["count"] != len(eps["lengths"]) or sum(eps["lengths"]) != manifest["num_frames"]:
         raise DatasetError(
@@ -749,7 +782,7 @@ def _load_storage(path: Path, manifest: dict) -> TensorDictBase:
         fname = storage_dir / (name + ".memmap")
         if not fname.exists():
             raise DatasetError(f"dataset {path}: storage file {fname} for key {name!r} is missing")
-        itemsize = torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
+        itemsize = torch.empty((), dtype=torch_dtype(spec["dtype"])).element_size()
         needed = capacity * math.prod(spec["shape"]) * itemsize
         size = fname.stat().st_size
         if size < needed:
@@ -759,7 +792,13 @@ def _load_storage(path: Path, manifest: dict) -> TensorDictBase:
                 "Re-collect with --overwrite or restore the file."
             )
     try:
-        td = TensorDict.load_memmap(storage_dir)
+        td = load_memmap(storage_dir)  # tensors only: a pickled entry is refused unread
+    except UnsafeFileError as err:
+        raise UnsafeDatasetError(
+            f"dataset {path} is refused: {err}. A tclewm-rl dataset's storage holds tensors only; this "
+            "one was made or edited by something else: re-create it (examples/collect_demos.py or "
+            "import_demos.py) rather than open a copy you cannot trust"
+        ) from None
     except Exception as err:  # tensordict raises several types for a damaged meta.json
         raise DatasetError(
             f"dataset {path}: cannot load the memory-mapped storage in {storage_dir}: {err}"

@@ -106,8 +106,8 @@ def _task_name(data_group, path: Path) -> tuple[str, str]:
     if "problem_info" in attrs:
         try:
             instruction = json.loads(attrs["problem_info"]).get("language_instruction", "")
-        except (json.JSONDecodeError, TypeError):
-            logger.warning("%s: data attribute problem_info is not JSON; ignoring it", path)
+        except (json.JSONDecodeError, TypeError, AttributeError):  # not JSON, or not a JSON object
+            logger.warning("%s: data attribute problem_info is not a JSON object; ignoring it", path)
     if "bddl_file_name" in attrs:
         bddl = attrs["bddl_file_name"]
         bddl = bddl.decode() if isinstance(bddl, bytes) else str(bddl)

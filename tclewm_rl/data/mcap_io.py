@@ -46,6 +46,8 @@ from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
 from tclewm_rl.data.dataset import DatasetError, DemoDataset, key_to_str, str_to_key
+from tclewm_rl.errors import UnreadableFileError
+from tclewm_rl.safe_io import torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -468,7 +470,12 @@ def read_mcap_episodes(paths: Sequence[str | os.PathLike]) -> tuple[dict[str, st
                     raise DatasetError(
                         f"{path}: message on unknown channel {record.channel_id}; the file is corrupt"
                     )
-                msg = json.loads(record.data)
+                try:
+                    msg = json.loads(record.data)
+                except ValueError as err:  # JSONDecodeError, UnicodeDecodeError
+                    raise DatasetError(
+                        f"{path}: a message on {topic} is not JSON ({err}); not a tclewm export, or corrupt"
+                    ) from None
                 if topic == "/episode/step":
                     at_time[record.log_time] = (msg["episode"], msg["step"])
                 pending.append((topic, record.log_time, msg))
@@ -522,7 +529,10 @@ def read_mcap_episodes(paths: Sequence[str | os.PathLike]) -> tuple[dict[str, st
             key = str_to_key(name)
             if key in (K.EPISODE, K.STEP):
                 continue
-            dtype = getattr(torch, spec["dtype"])
+            try:
+                dtype = torch_dtype(spec["dtype"], f"MCAP dataset record, schema entry {name!r}")
+            except UnreadableFileError as err:
+                raise DatasetError(str(err)) from None
             try:
                 values = [rows[t][key] for t in range(n)]
             except KeyError as err:
