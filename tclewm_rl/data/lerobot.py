@@ -48,6 +48,7 @@ import logging
 import math
 import os
 import shutil
+import string
 from collections.abc import Mapping, Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -63,10 +64,13 @@ from tclewm_rl.data.dataset import (
     MANIFEST_NAME,
     DatasetError,
     DemoDataset,
+    UnsafeDatasetError,
     _is_collected,
     key_to_str,
     task_names,
 )
+from tclewm_rl.errors import UnsafeFileError
+from tclewm_rl.safe_io import inside, read_parquet
 
 logger = logging.getLogger(__name__)
 
@@ -262,11 +266,28 @@ def _numeric_stats(x: np.ndarray) -> dict[str, list]:
     return {k: np.asarray(v).reshape(-1).tolist() for k, v in _stats(x.reshape(x.shape[0], -1), 0).items()}
 
 
+def _num_image_samples(n: int) -> int:
+    """How many of an episode's ``n`` frames LeRobot samples for image statistics
+    (``compute_stats.estimate_num_samples``): all up to 100, then ``n ** 0.75`` (177 at 1000 frames),
+    at most 10 000."""
+    return max(min(n, 100), min(int(n**0.75), 10_000))
+
+
 def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel statistics in [0, 1] of uint8 frames [N, 3, H, W], shape [3, 1, 1] (as LeRobot)."""
+    """Per-channel statistics in [0, 1] of uint8 frames [N, 3, H, W], shape [3, 1, 1] (as LeRobot's
+    ``compute_episode_stats``): over the frames LeRobot samples (:func:`_num_image_samples`, evenly
+    spaced) and all their pixels; ``count`` is the number of sampled *images*, as LeRobot's
+    ``get_feature_stats`` counts them, so that ``aggregate_stats`` weighs our episodes like its own.
+
+    Examples:
+        >>> frames = np.zeros((1000, 3, 8, 8), np.uint8)
+        >>> _image_stats(frames)["count"].tolist(), _image_stats(frames[:40])["count"].tolist()
+        ([177], [40])
+    """
     n = frames.shape[0]
-    idx = np.round(np.linspace(0, n - 1, min(n, 100))).astype(int)  # LeRobot samples <= 100 frames
+    idx = np.round(np.linspace(0, n - 1, _num_image_samples(n))).astype(int)
     s = _stats(frames[idx].transpose(1, 0, 2, 3).reshape(3, -1).T, 0)
+    s["count"] = np.array([len(idx)])  # images, not pixels (images x H x W)
     return {k: v if k == "count" else (v / 255.0).reshape(3, 1, 1) for k, v in s.items()}
 
 
@@ -818,13 +839,40 @@ def split_state_names(names: Any, dim: int) -> dict[tuple[str, str], list[int]]:
 
 
 def _read_table(path: Path):
-    _, pq = _pq()
     if not path.exists():
         raise DatasetError(f"{path} is missing; the LeRobot dataset is incomplete (re-download it)")
     try:
-        return pq.read_table(str(path))
+        return read_parquet(path)  # refuses a pyarrow with CVE-2023-47248 (it unpickles column types)
+    except ImportError:
+        raise
     except Exception as err:  # pyarrow raises ArrowInvalid, OSError, ... for a damaged file
         raise DatasetError(f"{path} is not a readable parquet file ({err})") from err
+
+
+def _dataset_file(root: Path, template: str, what: str, **fields) -> Path:
+    """``root / template.format(**fields)`` for a path template of ``meta/info.json`` (``data_path``,
+    ``video_path``): only the named fields (no attribute or index lookups), and a path that stays in
+    ``root``."""
+    if not isinstance(template, str):
+        raise DatasetError(f"{root / INFO_PATH}: {what} is {template!r}, not a path template")
+    try:
+        parsed = [(f, spec) for _, f, spec, _ in string.Formatter().parse(template) if f is not None]
+    except ValueError as err:
+        msg = f"{root / INFO_PATH}: {what} {template!r} is not a path template ({err})"
+        raise DatasetError(msg) from None
+    unknown = [f for f, spec in parsed if f not in fields or "{" in (spec or "")]
+    if unknown:
+        raise DatasetError(
+            f"{root / INFO_PATH}: {what} {template!r} uses {unknown}; a LeRobot path template uses only "
+            f"{sorted(fields)}"
+        )
+    try:
+        return inside(
+            root, template.format(**fields), what=f"{root / INFO_PATH}: {what}",
+            hint="a LeRobot dataset's files lie inside its folder",
+        )  # fmt: skip
+    except UnsafeFileError as err:
+        raise UnsafeDatasetError(str(err)) from None
 
 
 def read_lerobot_tasks(root: str | os.PathLike) -> dict[int, str]:
@@ -1099,7 +1147,7 @@ def _import_episodes(ds, root, info, episodes, cam_keys, state_groups, image_siz
                disable=not progress)  # fmt: skip
     try:
         for (chunk, file), rows in sorted(by_file.items()):
-            path = root / data_template.format(chunk_index=chunk, file_index=file)
+            path = _dataset_file(root, data_template, "data_path", chunk_index=chunk, file_index=file)
             table = _read_table(path)
             lacking = [c for c in (ACTION, "episode_index") if c not in table.column_names]
             if lacking:
@@ -1162,11 +1210,11 @@ def _import_episodes(ds, root, info, episodes, cam_keys, state_groups, image_siz
                 )
                 for key, view in cam_keys.items():
                     if features[key]["dtype"] == "video":
-                        vpath = root / info["video_path"].format(
-                            video_key=key,
+                        vpath = _dataset_file(
+                            root, info["video_path"], "video_path", video_key=key,
                             chunk_index=int(r[f"videos/{key}/chunk_index"]),
                             file_index=int(r[f"videos/{key}/file_index"]),
-                        )
+                        )  # fmt: skip
                         if vpath not in streams:
                             streams[vpath] = _VideoStream(vpath)
                         # LeRobot decodes frame t of an episode at from_timestamp + timestamp[t]

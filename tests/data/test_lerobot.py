@@ -484,3 +484,42 @@ def test_collected_subset_exports_its_task_names(tmp_path, collected_subset):
     tasks = L.read_lerobot_tasks(out)
     assert tasks[2] == get_task("smoke", "close_drawer").language
     assert tasks[0] == get_task("smoke", "pick_place_bowl").language
+
+
+def test_image_stats_count_the_sampled_images_as_lerobot_does(tmp_path, smooth):
+    # LeRobot's get_feature_stats counts images (len of the sampled array), not pixels; its
+    # estimate_num_samples keeps every frame up to 100, then n ** 0.75
+    for n, sampled in [(5, 5), (100, 100), (400, 100), (1000, 177), (2000, 299)]:
+        frames = np.zeros((n, 3, 4, 4), np.uint8)
+        assert L._image_stats(frames)["count"].tolist() == [sampled], n
+    out = export_lerobot(smooth, tmp_path / "lr", progress=False)
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    for view in ("agentview", "wrist"):
+        key = f"observation.images.{view}"
+        assert [e[f"stats/{key}/count"] for e in eps] == [[12], [15], [18]]
+        stats = json.loads((out / "meta/stats.json").read_text())[key]
+        assert stats["count"] == [45]  # 3 episodes, every frame sampled; was 45 x 32 x 32
+        # the pooled mean is still the mean over every pixel of the sampled images
+        pix = smooth.data[(K.PIXELS, view)].double() / 255
+        np.testing.assert_allclose(np.ravel(stats["mean"]), pix.mean((0, 2, 3)), rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "field, template, match",
+    [
+        ("data_path", "../elsewhere/file-{file_index:03d}.parquet", "leads out of"),
+        ("data_path", "/tmp/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "leads out of"),
+        ("data_path", "data/{chunk_index.__class__}/file-{file_index:03d}.parquet", "uses"),
+        ("video_path", "../../{video_key}/file-{file_index:03d}.mp4", "leads out of"),
+        ("video_path", "videos/{video_key:{chunk_index}}/x.mp4", "uses"),
+    ],
+)
+def test_path_templates_of_info_json_stay_inside_the_dataset(tmp_path, smooth, field, template, match):
+    out = export_lerobot(smooth, tmp_path / "lr", progress=False)
+    info = json.loads((out / L.INFO_PATH).read_text())
+    info[field] = template
+    (out / L.INFO_PATH).write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=match) as err:
+        import_lerobot(out, tmp_path / "back", progress=False)
+    assert field in str(err.value) and str(out / L.INFO_PATH) in str(err.value)
+    assert not (tmp_path / "back").exists()
