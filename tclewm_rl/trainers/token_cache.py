@@ -5,6 +5,17 @@ the encoder checkpoint hash — and holds a memory-mapped tensor (or a TensorDic
 any part gives a different key: the old entry of the same ``name`` is evicted and the value is
 recomputed. Writes are atomic (a temporary folder renamed into place), so a crash mid-write never
 leaves an entry that looks valid.
+
+An entry is read through :func:`tclewm_rl.safe_io.load_memmap`: tensors only. A crafted entry (e.g. a
+pickled ``NonTensorData`` in its ``data`` folder) is never unpickled: it is discarded with a warning
+and recomputed.
+
+Several processes may share one cache (two comparisons, the ranks of a data-parallel run). Reading an
+entry, and publishing one together with evicting the other entries of its ``name`` and reading it back,
+happen under one lock per ``name`` (``fcntl.flock`` on ``<cache_dir>/.lock-<name>``), so a miss in one
+process never deletes an entry that another has just written before that one has read it back. Once
+read, an entry's tensors are memory-mapped: a later eviction unlinks the files but the mapping stays
+valid (POSIX), so the reader is unaffected. The encoding itself runs outside the lock.
 """
 
 from __future__ import annotations
@@ -18,15 +29,22 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDictBase
 from tqdm.auto import tqdm
 
 from tclewm_rl.checkpoints import file_digest  # moved below the trainers; re-exported here
+from tclewm_rl.errors import UnsafeFileError
+from tclewm_rl.safe_io import load_memmap, torch_dtype
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no advisory locks (share a cache with one process only)
+    fcntl = None
 
 log = logging.getLogger(__name__)
 
@@ -105,12 +123,29 @@ class TokenCache:
                 out.append(d)
         return out
 
+    @contextlib.contextmanager
+    def _locked(self, name: str) -> Iterator[None]:
+        """Hold the lock of ``name`` across processes (not re-entrant: never nest two)."""
+        if fcntl is None:  # pragma: no cover
+            yield
+            return
+        with open(self.cache_dir / f".lock-{name}", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
     # -- lookups -----------------------------------------------------------------------------
     def get(
         self, key_parts: Mapping[str, Any], *, name: str = "tokens"
     ) -> torch.Tensor | TensorDictBase | None:
-        """The cached value, or ``None`` when absent or unreadable (then it is removed)."""
+        """The cached value, or ``None`` when absent, unreadable or unsafe (then it is removed)."""
         d = self.entry_dir(key_parts, name=name)
+        with self._locked(name):
+            return self._read(d, key_parts)
+
+    def _read(self, d: Path, key_parts: Mapping[str, Any]) -> torch.Tensor | TensorDictBase | None:
         meta_path = d / _META
         if not meta_path.is_file():
             return None
@@ -121,12 +156,16 @@ class TokenCache:
             if meta["kind"] == "tensor":
                 value = MemoryMappedTensor.from_filename(
                     d / "data.memmap",
-                    dtype=getattr(torch, meta["dtype"]),
+                    dtype=torch_dtype(meta["dtype"], str(meta_path)),
                     shape=torch.Size(meta["shape"]),
                     mode="r",  # copy-on-write: in-place edits by a caller never reach the cache file
                 )
             else:
-                value = TensorDict.load_memmap(d / "data", mode="r")
+                value = load_memmap(d / "data", mode="r")  # tensors only: a pickle is refused unread
+        except UnsafeFileError as e:
+            log.warning("token cache entry %s is refused (%s); discarding it and recomputing", d, e)
+            shutil.rmtree(d, ignore_errors=True)
+            return None
         except Exception as e:  # noqa: BLE001 - a broken entry is a miss, not a crash
             log.warning("token cache entry %s is unreadable (%s: %s); recomputing", d, type(e).__name__, e)
             shutil.rmtree(d, ignore_errors=True)
@@ -146,27 +185,35 @@ class TokenCache:
 
         ``name`` groups the versions of one cache (e.g. one per dataset): on a miss, with
         ``evict_stale`` (default), other entries of the same ``name`` — made with an older
-        dataset or encoder — are deleted.
+        dataset or encoder, or by another process with another encoder — are deleted. Another
+        process that is reading one of them either has it mapped already (unaffected) or reads it
+        after the eviction (a miss: it recomputes); see the module's docstring.
         """
+        d = self.entry_dir(key_parts, name=name)
         value = self.get(key_parts, name=name)
         if value is not None:
             self.hits += 1
-            log.info("token cache hit: %s", self.entry_dir(key_parts, name=name).name)
+            log.info("token cache hit: %s", d.name)
             return value
         self.misses += 1
-        d = self.entry_dir(key_parts, name=name)
         t0 = time.perf_counter()
-        result = compute_fn()
+        result = compute_fn()  # outside the lock: other processes keep reading meanwhile
         if not isinstance(result, (torch.Tensor, TensorDictBase)):
             raise TypeError(f"compute_fn must return a Tensor or a TensorDict, got {type(result).__name__}")
-        self._write(d, key_parts, result)
-        log.info("token cache miss: computed %s in %.1fs", d.name, time.perf_counter() - t0)
-        if evict_stale:
-            for other in self.entries(name):
-                if other != d:
-                    log.info("token cache: evicting stale entry %s", other.name)
-                    shutil.rmtree(other, ignore_errors=True)
-        value = self.get(key_parts, name=name)
+        tmp = self._stage(d, key_parts, result)  # the files, outside the lock too
+        try:
+            with self._locked(name):  # publish, evict and read back as one step
+                self._publish(tmp, d)
+                log.info("token cache miss: computed %s in %.1fs", d.name, time.perf_counter() - t0)
+                if evict_stale:
+                    for other in self.entries(name):
+                        if other != d:
+                            log.info("token cache: evicting stale entry %s", other.name)
+                            shutil.rmtree(other, ignore_errors=True)
+                value = self._read(d, key_parts)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                shutil.rmtree(tmp)
         if value is None:  # pragma: no cover - only if the file system lost the write
             raise RuntimeError(f"token cache entry {d} could not be read back after writing")
         return value
@@ -180,13 +227,15 @@ class TokenCache:
             targets = self.entries(name)
         n = 0
         for d in targets:
-            if d.exists():
-                shutil.rmtree(d, ignore_errors=True)
-                n += 1
+            with self._locked(d.name.rsplit("-", 1)[0]):
+                if d.exists():
+                    shutil.rmtree(d, ignore_errors=True)
+                    n += 1
         return n
 
     # -- writing -----------------------------------------------------------------------------
-    def _write(self, d: Path, key_parts: Mapping[str, Any], value: torch.Tensor | TensorDictBase) -> None:
+    def _stage(self, d: Path, key_parts: Mapping[str, Any], value: torch.Tensor | TensorDictBase) -> Path:
+        """Write an entry into a temporary folder of the cache (``meta.json`` last) and return it."""
         tmp = Path(tempfile.mkdtemp(prefix=f".{d.name}.", dir=self.cache_dir))
         try:
             if isinstance(value, torch.Tensor):
@@ -214,17 +263,22 @@ class TokenCache:
                 json.dump(meta, f, indent=1, sort_keys=True)
                 f.flush()
                 os.fsync(f.fileno())
-            if d.exists():  # a broken or concurrent entry: replace it
-                shutil.rmtree(d, ignore_errors=True)
-            try:
-                os.replace(tmp, d)
-            except OSError:
-                # Another process (e.g. another rank) published the same entry first: keep theirs.
-                if not (d / _META).is_file():
-                    raise
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                shutil.rmtree(tmp)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return tmp
+
+    @staticmethod
+    def _publish(tmp: Path, d: Path) -> None:
+        """Rename the staged entry ``tmp`` into place (under the name's lock)."""
+        if d.exists():  # a broken or concurrent entry: replace it
+            shutil.rmtree(d, ignore_errors=True)
+        try:
+            os.replace(tmp, d)
+        except OSError:
+            # Another process (e.g. another rank) published the same entry first: keep theirs.
+            if not (d / _META).is_file():
+                raise
 
 
 def encode_frames(

@@ -160,3 +160,110 @@ def test_encode_frames_with_the_policy_encoder_feeds_the_cache(tmp_path):
     torch.testing.assert_close(tokens[2:4], policy.encode_pixels({c: pixels[c][2:4] for c in keys.CAMERAS}))
     cache.get_or_compute({"dataset": "toy", "encoder": "x"}, compute, name="toy")
     assert calls == [1]
+
+
+def test_a_crafted_entry_is_discarded_with_a_warning_and_recomputed_never_unpickled(tmp_path, caplog):
+    from crafted import plant_pickled_entry
+
+    cache = TokenCache(tmp_path / "cache")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return TensorDict({"tokens": torch.arange(12.0).reshape(4, 3)}, [4])
+
+    cache.get_or_compute(_parts(), compute, name="spatial")
+    marker = tmp_path / "marker"
+    plant_pickled_entry(cache.entry_dir(_parts(), name="spatial") / "data", marker)
+    with caplog.at_level("WARNING", logger="tclewm_rl.trainers.token_cache"):
+        value = cache.get_or_compute(_parts(), compute, name="spatial")
+    assert not marker.exists(), "the crafted cache entry's code ran"
+    assert calls == [1, 1] and torch.equal(value["tokens"], compute()["tokens"])  # recomputed
+    assert "notes" not in value.keys()
+    assert "is refused" in caplog.text and "NonTensorData" in caplog.text
+    # a dtype that is not one is unreadable, not getattr(torch, ...)
+    cache.get_or_compute(_parts(encoder="t"), CountingCompute(), name="t")
+    meta_path = cache.entry_dir(_parts(encoder="t"), name="t") / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "dtype": "load"}))
+    assert cache.get(_parts(encoder="t"), name="t") is None
+
+
+_RACER = r"""
+import sys, time
+from pathlib import Path
+import torch
+from tclewm_rl.trainers.token_cache import TokenCache
+
+role, cache_dir, sync = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+parts = {"dataset": "/data/spatial", "manifest": "m", "encoder": "wm:" + role}  # one encoder per process
+fill = {"A": 1.0, "B": 2.0}[role]
+
+
+def wait_for(path, timeout):
+    t0 = time.monotonic()
+    while not path.exists():
+        if time.monotonic() - t0 > timeout:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+class Pausing(TokenCache):
+    # Process A pauses right after publishing its entry, before it reads it back: the moment when,
+    # without a lock, another process's miss can evict it. B runs its whole miss meanwhile (or
+    # cannot, if the entry is protected), and A goes on after B finished or 4 s passed.
+    paused = False
+
+    def entries(self, name=None):
+        out = super().entries(name)
+        if role == "A" and not self.paused and (sync / "a_computed").exists():
+            self.paused = True
+            (sync / "a_published").touch()
+            print("b_finished_during_pause", wait_for(sync / "b_done", 4.0), flush=True)
+        return out
+
+
+cache = Pausing(cache_dir)
+if role == "B":
+    assert wait_for(sync / "a_published", 120)
+def compute():
+    if role == "A":
+        (sync / "a_computed").touch()
+    return torch.full((5, 3), fill)
+value = cache.get_or_compute(parts, compute, name="spatial-wm")
+assert torch.equal(value, torch.full((5, 3), fill)), value
+(sync / f"{role.lower()}_done").touch()
+if role == "A":  # its tokens stay valid even after B's miss evicted them from the cache folder
+    assert wait_for(sync / "b_done", 120)
+    assert torch.equal(value, torch.full((5, 3), fill))
+    assert not cache.entry_dir(parts, name="spatial-wm").exists()
+print("ok", role, flush=True)
+"""
+
+
+def test_two_processes_sharing_a_name_never_evict_an_entry_before_it_is_read_back(tmp_path):
+    # The race of two comparisons whose world-model-encoder BC stages share a dataset, hence a cache
+    # name: A publishes its tokens; B misses, publishes its own and evicts A's; A reads back nothing
+    # ("could not be read back after writing"). With the lock, B's miss waits until A has its tokens.
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("fcntl")
+    script, sync = tmp_path / "racer.py", tmp_path / "sync"
+    script.write_text(_RACER)
+    sync.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    procs = {r: subprocess.Popen([sys.executable, str(script), r, str(tmp_path / "cache"), str(sync)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+             for r in ("B", "A")}  # fmt: skip
+    out = {r: p.communicate(timeout=300) for r, p in procs.items()}
+    for r, p in procs.items():
+        assert p.returncode == 0, (r, out[r][1][-3000:])
+        assert f"ok {r}" in out[r][0]
+    # B could not run its miss while A was between publishing and reading back
+    assert "b_finished_during_pause False" in out["A"][0]
+    assert (sync / "a_done").stat().st_mtime_ns <= (sync / "b_done").stat().st_mtime_ns
+    # and the cache ends with B's entry alone (A's was evicted after A had read it)
+    assert [d.name.rsplit("-", 1)[0] for d in TokenCache(tmp_path / "cache").entries()] == ["spatial-wm"]
