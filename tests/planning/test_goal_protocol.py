@@ -131,3 +131,47 @@ def test_plan_example_end_to_end(tiny_wm, tmp_path):
     bad = subprocess.run(cmd[:2] + ["--wm-checkpoint", str(tmp_path / "nothing"), "--suite", "smoke"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 1 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
+
+
+def test_open_loop_r2_matches_a_naive_rollout_and_the_copy_baseline(tiny_wm, make_square_dataset, tmp_path):
+    from tclewm_rl.checkpoints import load_world_model
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.planning.diagnostics import open_loop_r2, rollout_latents
+
+    wm, _ = load_world_model(tiny_wm)
+    net = wm["predictor"].module
+    ctx, blk, fut = torch.randn(5, 3, 128), torch.randn(5, 2, 28), torch.randn(5, 4, 28)
+    fast = rollout_latents(net, ctx, blk, fut)
+    zs, acts = ctx, torch.cat([blk, fut], 1)
+    for t in range(4):  # LeWM's rollout: the full forward over the last h frames
+        zs = torch.cat([zs, net(zs[:, -3:], acts[:, t : t + 3])[:, -1:]], 1)
+    torch.testing.assert_close(fast, zs[:, 3:], rtol=1e-4, atol=1e-5)
+
+    ds = DemoDataset.open(make_square_dataset(tmp_path / "d", episodes=5, length=40))
+    res = open_loop_r2(wm, ds, max_k=3, split="all")
+    assert res["k"] == [1, 2, 3] and res["episodes"] == 5 and res["windows"] > 0
+    assert all(r <= 1 for r in res["r2"] + res["r2_copy"])
+    # the copy baseline by hand, for k = 1, on the first episode alone
+    one = open_loop_r2(wm, _OneEpisode(ds), max_k=1, split="all")
+    ep = ds.episode(0)
+    with torch.no_grad():
+        z = wm["encoder"].module(ep["pixels", "agentview"], ep["pixels", "wrist"], return_tokens=False)
+    ts = [z[s::4][: (40 - s) // 4] for s in range(4)]  # kept frames of each frame-skip offset
+    assert one["windows"] == sum(len(t) - 3 for t in ts)  # contexts at frames 2 .. n-2
+    last = torch.cat([t[2 : len(t) - 1] for t in ts])
+    tgt = torch.cat([t[3 : len(t)] for t in ts])
+    r2_copy = 1 - (last - tgt).square().sum() / (tgt - tgt.mean(0)).square().sum()
+    assert abs(one["r2_copy"][0] - float(r2_copy)) < 1e-4
+
+
+class _OneEpisode:
+    """The first episode of a dataset, with the dataset's interface."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def split(self, name):
+        return torch.tensor([0])
+
+    def episode(self, i):
+        return self.ds.episode(i)
