@@ -303,15 +303,28 @@ _RECORD_HINT = (
 )
 
 
-def inside(root: str | os.PathLike, rel: Any, *, what: str, hint: str = _RECORD_HINT) -> Path:
-    """``root / rel`` for a path that a record under ``root`` gives, refused when it leads elsewhere.
+def inside(
+    root: str | os.PathLike,
+    rel: Any,
+    *,
+    what: str,
+    hint: str = _RECORD_HINT,
+    base: str | os.PathLike | None = None,
+    absolute_ok: bool = False,
+) -> Path:
+    """``base / rel`` for a path that a record gives (``base`` defaults to ``root``), refused when it
+    leads out of ``root``.
 
-    ``rel`` must be a relative path (a string) that stays inside ``root`` once ``..`` and symbolic
-    links are resolved. ``what`` names the record and field in the error (e.g. ``"stage record
-    out/stages/collect-ab12/done.json: outputs.data"``); ``hint``, what to do, ends it.
+    ``rel`` must be a string; with ``absolute_ok`` it may be an absolute path inside ``root``, else it
+    must be relative. The check is lexical (``..`` resolved, symbolic links not followed): a record
+    names where to look, and a link inside ``root`` was put there by whoever owns the folder; what is
+    read there still goes through this module's readers. ``what`` names the record and the field in
+    the error (e.g. ``"stage record out/stages/collect-ab12/done.json: outputs.data"``), ``hint`` (what
+    to do) ends it.
 
     Raises:
-        UnsafeFileError: ``rel`` is absolute, not a string, or leads out of ``root``.
+        UnsafeFileError: ``rel`` is not a string, is absolute (without ``absolute_ok``), or leads out
+            of ``root``.
 
     Examples:
         >>> import tempfile
@@ -325,9 +338,11 @@ def inside(root: str | os.PathLike, rel: Any, *, what: str, hint: str = _RECORD_
         done.json: outputs.data is '/etc', which leads
     """
     root = Path(root)
+    start = Path(base) if base is not None else root
     if not isinstance(rel, str) or not rel:
-        raise UnsafeFileError(f"{what} is {rel!r}, not a relative path inside {str(root)!r}; {hint}")
-    target = root / rel
-    if Path(rel).is_absolute() or not target.resolve().is_relative_to(root.resolve()):
+        raise UnsafeFileError(f"{what} is {rel!r}, not a path inside {str(root)!r}; {hint}")
+    target = os.path.normpath(os.path.join(os.path.abspath(start), rel))
+    top = os.path.normpath(os.path.abspath(root))
+    if (os.path.isabs(rel) and not absolute_ok) or os.path.commonpath([top, target]) != top:
         raise UnsafeFileError(f"{what} is {rel!r}, which leads out of {str(root)!r}; {hint}")
-    return target
+    return Path(rel) if os.path.isabs(rel) else start / rel

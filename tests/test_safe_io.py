@@ -222,20 +222,20 @@ def test_inside_refuses_paths_that_leave_their_folder(tmp_path):
     root = tmp_path / "out"
     (root / "stages" / "a").mkdir(parents=True)
     assert inside(root, "stages/a", what="r") == root / "stages" / "a"
+    assert inside(root, "data", what="r", base=root / "stages" / "a") == root / "stages" / "a" / "data"
+    assert inside(root, str(root / "x"), what="r", absolute_ok=True) == root / "x"
     (tmp_path / "elsewhere").mkdir()
-    (root / "link").symlink_to(tmp_path / "elsewhere")
-    for bad in (
-        "/etc",
-        str(tmp_path / "elsewhere"),
-        "../elsewhere",
-        "stages/../../elsewhere",
-        "link",
-        "",
-        None,
-        3,
-    ):
+    (tmp_path / "outside").mkdir()
+    bad = ["/etc", str(tmp_path / "elsewhere"), "../elsewhere", "stages/../../elsewhere", "", None, 3]
+    for rel in bad:
         with pytest.raises(UnsafeFileError, match="record r is"):
-            inside(root, bad, what="record r")
+            inside(root, rel, what="record r")
+    for rel in (str(tmp_path / "outside"), "../../../outside", str(root) + "/../outside"):
+        with pytest.raises(UnsafeFileError, match="leads out of"):
+            inside(root, rel, what="r", base=root / "stages" / "a", absolute_ok=True)
+    # lexical: a link inside the folder is the folder owner's (what is read there is still checked)
+    (root / "link").symlink_to(tmp_path / "elsewhere")
+    assert inside(root, "link", what="r") == root / "link"
 
 
 def test_the_pyarrow_floor_has_cve_2023_47248_fixed(tmp_path):

@@ -14,6 +14,10 @@ One process runs a stage at a time: an exclusive ``flock`` on ``<stage dir>/.loc
 (:class:`StageLock`) is held while it runs; another process waits for it, or with
 ``StageCache(wait=False)`` gets :class:`StageBusy` and goes on with another stage
 (:mod:`tclewm_rl.experiments.scheduler`).
+
+A cached record is checked before it is used (:func:`read_record`): the paths of its outputs must lie
+under ``out``, so a ``done.json`` edited or copied from elsewhere cannot point the comparison at a
+dataset or checkpoint outside it.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from tclewm_rl.config import machine_info
+from tclewm_rl.errors import UnreadableFileError
+from tclewm_rl.safe_io import inside
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +48,7 @@ __all__ = [
     "StageCache",
     "StageLock",
     "stage_key",
+    "read_record",
     "stage_machines",
     "write_json_atomic",
 ]
@@ -85,6 +92,53 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _record_paths(value: Any, where: str):
+    """``(field, string)`` for every string of a record's ``outputs`` that could name a path outside
+    its stage directory: an absolute path, or one with a ``..`` component."""
+    if isinstance(value, str):
+        if os.path.isabs(value) or ".." in Path(value).parts:
+            yield where, value
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            yield from _record_paths(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            yield from _record_paths(v, f"{where}[{i}]")
+
+
+def read_record(done: Path, root: Path) -> dict:
+    """A stage's ``done.json``, checked before anything of it is used.
+
+    A record is JSON (it runs no code), but the comparison follows the paths in its ``outputs``
+    (``outputs.data`` is the dataset every later stage opens, ``outputs.checkpoint`` a model): each
+    path is relative to the stage directory, and one that leads out of ``root`` (the comparison's
+    ``--out``), such as an absolute ``outputs.data`` naming another folder, is refused.
+
+    Raises:
+        UnsafeFileError: an output path leads out of ``root``.
+        UnreadableFileError: the file is not a JSON record.
+    """
+    try:
+        rec = json.loads(done.read_text())
+    except (OSError, ValueError) as e:  # JSONDecodeError, UnicodeDecodeError
+        raise UnreadableFileError(
+            f"stage record {str(done)!r} is not readable JSON ({type(e).__name__}: {e}); delete its stage "
+            f"directory {str(done.parent)!r} to recompute the stage"
+        ) from None
+    if not isinstance(rec, dict) or not isinstance(rec.get("outputs", {}), Mapping):
+        raise UnreadableFileError(
+            f"stage record {str(done)!r} is not a stage record (a JSON object with an 'outputs' object); "
+            f"delete its stage directory {str(done.parent)!r} to recompute the stage"
+        )
+    for field, path in _record_paths(rec.get("outputs", {}), "outputs"):
+        inside(
+            root, path, what=f"stage record {str(done)!r}: {field}", base=done.parent, absolute_ok=True,
+            hint="a stage's outputs lie in its own directory, under --out (the record was edited or copied "
+            f"from another comparison); delete {str(done.parent)!r} to recompute the stage",
+        )  # fmt: skip
+    return rec
 
 
 class StageBusy(RuntimeError):
@@ -258,7 +312,7 @@ class StageCache:
     def _cached(self, done: Path, key: str, d: Path, label: str, *, warn: bool = True) -> dict | None:
         if not done.exists():
             return None
-        rec = json.loads(done.read_text())
+        rec = read_record(done, self.root)
         if rec.get("key") == key:
             return self._event({**rec, "dir": str(d), "status": "cached"}, label)
         if warn:
