@@ -1,37 +1,48 @@
-"""Success rates with their uncertainty: per-arm mean ± std over training seeds, a stratified
-bootstrap confidence interval of a difference between arms, and Fisher's exact test.
+"""Success rates with their uncertainty, with the training seed as the unit of replication.
 
-An *arm* (a method, or a baseline such as the random encoder) is evaluated per suite as
-``successes[S, K]`` out of ``rollouts[S, K]``: S training seeds x K tasks. The success of one
-training seed is its pooled success over its tasks' rollouts (with equal rollouts per task: the mean
-over tasks); the arm's success in a suite is the mean over its training seeds, and the average over
-suites is the mean of the per-suite values.
+An *arm* (a method, or a baseline such as the random encoder) is evaluated per *stratum* as
+``successes[S, K]`` out of ``rollouts[S, K]``: S training seeds x K tasks. A stratum is a suite
+(suite-wise and all-suite training), or one task in the single-task setting, where every
+(task, training seed) pair is a pipeline of its own. The success of one training seed is its pooled
+success over its tasks' rollouts; the arm's success in a stratum is the mean over its training
+seeds, and the average is the mean of the per-stratum values.
 
-The bootstrap is stratified and hierarchical, as rliable's (Agarwal et al., 2021, arXiv:2108.13264)
-stratified bootstrap: per bootstrap sample and per suite, the training seeds of each arm are
-resampled with replacement within the arm, then the rollouts of every (task, resampled seed)
-stratum are resampled with replacement within that stratum. Resampling ``n`` binary outcomes with
-``c`` successes gives ``Binomial(n, c / n)`` successes, which is how it is drawn (same
-distribution, no per-rollout loop). The CI is the percentile interval of the resampled difference.
-It includes both sources of variance (which encoder a training seed gives, and which rollouts
-succeed); with few seeds (3) the seed part of a percentile bootstrap is known to be somewhat
-narrow, so the interval is reported beside the per-seed values and beside Welch's t interval over
-training seeds (``welch``), which treats the seeds as the units and is the conservative one.
+**Seed level** (every stratum has >= 2 training seeds in each arm): the training seeds are the
+units. Rollouts of one policy are not independent draws of the method (Agarwal et al., 2021,
+arXiv:2108.13264), so a test that pools them overstates significance. Per stratum h and arm,
+ȳ_h is the mean of the S_h seed successes and v_h = s_h² / S_h its variance estimate (s_h² the
+sample variance over seeds: it holds the seed-to-seed spread and each seed's rollout noise, so
+nothing is added on top). The difference Δ_h = ȳ_a,h − ȳ_b,h has variance v_a,h + v_b,h, and the
+average Δ = (1/H) Σ_h Δ_h has (1/H²) Σ_h (v_a,h + v_b,h): strata are independent runs, so no seed
+of one suite is paired with a seed of another. Its degrees of freedom are Welch–Satterthwaite's,
+(Σ v)² / Σ v² / (S − 1) over the (arm, stratum) components. The p-value is the two-sided t test of
+Δ = 0 with the same standard error and degrees of freedom as the interval Δ ± t_df · se, so p < α
+exactly when the (1 − α) interval excludes 0. An arm's own interval is the same t interval of its
+mean (S − 1 degrees of freedom per stratum, Satterthwaite's over strata for the average).
 
-The p-value is Fisher's exact test (two-sided) on the pooled 2 x 2 table of successes and failures
-(scipy.stats.fisher_exact). It treats rollouts as independent draws and so tests "the two arms'
-policies differ on these rollouts"; the bootstrap CI is the statement that includes seed variance.
+The method was chosen by simulation (``benchmarks/stats_calibration.py``; the issue's design:
+2 suites x 10 tasks, 3 seeds per arm, 200 rollouts per seed, base rates 0.3 and 0.6, seed SDs of
+0, 5 and 10 points). Fisher's test on pooled rollouts rejected a true null far too often once
+seeds spread; the stratified two-stage bootstrap and a seed-level percentile bootstrap undercover
+at 3 seeds; this t interval held its size and coverage at every point (the table is in
+:mod:`tclewm_rl.analysis.stats_calibration`'s docstring and the README).
+
+**Rollouts only** (a stratum with a single training seed, as in the budget pilot): there is no
+seed-level variance to estimate. The interval is the percentile bootstrap of rollouts within
+(task, seed) (``n_boot`` seeded resamples; with more seeds it also resamples seeds, rliable's
+stratified bootstrap), and the p-value Fisher's exact test on the pooled 2 x 2 table. Both speak
+about these policies' rollouts, not about the method, and are labelled ``"rollouts only"``.
 
 Examples:
-    >>> import numpy as np
-    >>> raw = Arm.from_counts([[[2, 1], [0, 3]]], [[[10, 10], [10, 10]]])  # 1 suite, 2 seeds, 2 tasks
-    >>> tc = Arm.from_counts([[[5, 4], [6, 3]]], [[[10, 10], [10, 10]]])
+    >>> n = [[[100, 100], [100, 100]]]  # 1 suite, 2 training seeds x 2 tasks, 100 rollouts each
+    >>> raw = Arm.from_counts([[[20, 10], [10, 25]]], n)
+    >>> tc = Arm.from_counts([[[50, 40], [60, 35]]], n)
     >>> s = arm_summary(raw)
-    >>> round(s["suites"][0]["mean"], 3), s["suites"][0]["rollouts"]
-    (0.15, 40)
-    >>> d = compare_arms(tc, raw, n_boot=2000, seed=0)
-    >>> round(d["avg"]["delta"], 3), d["avg"]["ci"][0] > 0, d["avg"]["p"] < 0.01
-    (0.3, True, True)
+    >>> round(s["suites"][0]["mean"], 4), s["suites"][0]["rollouts"], s["suites"][0]["method"]
+    (0.1625, 400, 'seed level')
+    >>> d = compare_arms(tc, raw)
+    >>> round(d["avg"]["delta"], 3), round(d["avg"]["df"], 2), d["avg"]["ci"][0] > 0, d["avg"]["p"] < 0.05
+    (0.3, 2.0, True, True)
 """
 
 from __future__ import annotations
@@ -44,27 +55,46 @@ import numpy as np
 __all__ = [
     "Arm",
     "arm_summary",
+    "binomial_floor",
     "bootstrap_success",
     "compare_arms",
     "fisher_exact_p",
+    "fisher_exact_p_batch",
+    "seed_level_difference",
+    "seed_level_mean",
+    "t_inference",
     "welch_interval",
     "CONFIDENCE",
+    "N_BOOT",
+    "ROLLOUTS_ONLY",
+    "SEED_LEVEL",
 ]
 
 CONFIDENCE = 0.95
 N_BOOT = 10_000
+SEED_LEVEL = "seed level"
+ROLLOUTS_ONLY = "rollouts only"
+_SEED_LEVEL_TEXT = (
+    "seed level: t interval and test on the mean of training-seed successes per stratum (Welch–"
+    "Satterthwaite df; the average's variance is the sum of the strata's over n_strata²); p < 0.05 "
+    "exactly when the 95 % CI excludes 0"
+)
+_ROLLOUTS_ONLY_TEXT = (
+    "rollouts only (a stratum with one training seed): bootstrap of rollouts within (task, seed); "
+    "Fisher exact two-sided on pooled counts"
+)
 
 
 @dataclass(frozen=True)
 class Arm:
-    """Evaluation counts of one arm: per suite ``successes[S, K]`` and ``rollouts[S, K]`` (ints)."""
+    """Evaluation counts of one arm: per stratum ``successes[S, K]`` and ``rollouts[S, K]`` (ints)."""
 
     successes: tuple[np.ndarray, ...]
     rollouts: tuple[np.ndarray, ...]
 
     @classmethod
     def from_counts(cls, successes: Sequence, rollouts: Sequence) -> Arm:
-        """One ``[S, K]`` array of successes and of rollouts per suite (S and K may differ by suite)."""
+        """One ``[S, K]`` array of successes and of rollouts per stratum (S and K may differ by stratum)."""
         succ, roll = [], []
         if len(successes) != len(rollouts) or not len(successes):
             raise ValueError(
@@ -91,74 +121,161 @@ class Arm:
     def num_suites(self) -> int:
         return len(self.successes)
 
+    def num_seeds(self, suite: int) -> int:
+        return int(self.successes[suite].shape[0])
+
     def seed_success(self, suite: int) -> np.ndarray:
         """[S] pooled success of each training seed in ``suite``."""
         return self.successes[suite].sum(1) / self.rollouts[suite].sum(1)
 
 
-def _mean_std(x: np.ndarray) -> dict:
-    x = np.asarray(x, dtype=np.float64)
-    return {
-        "mean": float(x.mean()),
-        # sample standard deviation over training seeds (n - 1); 0 for a single seed
-        "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
-        "n_seeds": int(x.size),
-        "per_seed": x.tolist(),
-    }
+# ----------------------------------------------------------------------------------------------
+# Seed level: a t interval and the test it inverts (vectorised over any leading batch dims)
+# ----------------------------------------------------------------------------------------------
+def t_inference(estimate, variances, dof, confidence: float = CONFIDENCE) -> dict[str, np.ndarray]:
+    """Two-sided t test of ``estimate = 0`` and the interval it inverts, Welch–Satterthwaite df.
 
+    Args:
+        estimate: ``[*B]`` the estimates.
+        variances: ``[*B, C]`` independent variance components whose sum is var(estimate) (each
+            one already weighted, e.g. s² / S / H² for one arm in one of H strata).
+        dof: ``[C]`` (or ``[*B, C]``) the degrees of freedom of each component (S − 1).
+        confidence: coverage of the interval.
 
-def _per_seed_over_suites(arm: Arm) -> np.ndarray | None:
-    """[S] per training-seed index, the mean success over suites (None if suites differ in S)."""
-    if len({x.shape[0] for x in arm.successes}) != 1:
-        return None
-    return np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
+    Returns:
+        ``{"se", "df", "lo", "hi", "p"}``, each ``[*B]``. ``df = (Σ v)² / Σ (v² / dof)``; the
+        interval is ``estimate ± t_{(1+confidence)/2, df} · se`` and ``p = 2 P(T_df > |estimate| / se)``,
+        so ``p < 1 − confidence`` exactly when the interval excludes 0. Where every component is 0
+        (all seeds agree exactly, e.g. every rollout failed) ``se = 0``, the interval is the point
+        and ``p`` is 1 if the estimate is 0, else 0.
 
-
-def arm_summary(
-    arm: Arm, *, n_boot: int | None = None, seed: int = 0, confidence: float = CONFIDENCE
-) -> dict:
-    """Per suite and averaged over suites: success mean ± std over seeds, rollouts and successes.
-
-    ``avg`` takes, per training-seed index, the mean over suites, then mean ± std over seeds (the
-    suites must have the same number of seeds); its ``rollouts`` are the total. With ``n_boot``,
-    every entry also has ``ci``: the percentile interval of the arm's success under the stratified
-    bootstrap of :func:`compare_arms` (``seed`` seeds its generator), the average's of the mean
-    over suites.
+    Examples:
+        >>> r = t_inference(0.1, [[0.02**2, 0.03**2]], [2, 2])
+        >>> round(float(r["se"][0]), 4), round(float(r["df"][0]), 2), bool(r["lo"][0] < 0 < r["hi"][0])
+        (0.0361, 3.48, True)
     """
-    suites = []
-    for i in range(arm.num_suites):
-        suites.append(
-            {
-                **_mean_std(arm.seed_success(i)),
-                "rollouts": int(arm.rollouts[i].sum()),
-                "successes": int(arm.successes[i].sum()),
-            }
-        )
-    per_seed = _per_seed_over_suites(arm)
-    avg = None
-    if per_seed is not None:
-        avg = {
-            **_mean_std(per_seed),
-            "rollouts": sum(s["rollouts"] for s in suites),
-            "successes": sum(s["successes"] for s in suites),
-        }
-    if n_boot is not None:
-        _check_bootstrap(n_boot, confidence)
-        rng = np.random.default_rng(seed)
-        q = [(1 - confidence) / 2, (1 + confidence) / 2]
-        reps = [bootstrap_success(arm, i, n_boot, rng) for i in range(arm.num_suites)]
-        for entry, r in zip(suites, reps):
-            entry["ci"] = _percentile_interval(r, q)
-        if avg is not None:
-            avg["ci"] = _percentile_interval(np.mean(reps, axis=0), q)
-    return {"suites": suites, "avg": avg}
+    from scipy.stats import t
+
+    _check_confidence(confidence)
+    v = np.asarray(variances, dtype=np.float64)
+    est = np.broadcast_to(np.asarray(estimate, dtype=np.float64), v.shape[:-1])
+    dof = np.broadcast_to(np.asarray(dof, dtype=np.float64), v.shape)
+    if (v < 0).any() or (dof < 1).any():
+        raise ValueError("variance components must be >= 0 and their degrees of freedom >= 1")
+    var = v.sum(-1)
+    se = np.sqrt(var)
+    pos = var > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        df = np.where(pos, var**2 / (v**2 / dof).sum(-1), np.nan)
+        half = np.where(pos, t.ppf((1 + confidence) / 2, df) * se, 0.0)
+        p = np.where(pos, 2 * t.sf(np.abs(est) / np.where(pos, se, 1.0), df), (est == 0).astype(float))
+    return {"se": se, "df": df, "lo": est - half, "hi": est + half, "p": np.minimum(p, 1.0)}
+
+
+def _seed_moments(y, floor=None) -> tuple[np.ndarray, np.ndarray, int]:
+    y = np.asarray(y, dtype=np.float64)
+    S = y.shape[-1]
+    if S < 2:
+        raise ValueError(f"a seed-level interval needs >= 2 training seeds per arm and stratum; got {S}")
+    s2 = y.var(-1, ddof=1)
+    if floor is not None:
+        s2 = np.maximum(s2, floor)
+    return y.mean(-1), s2 / S, S
+
+
+def binomial_floor(successes, rollouts, rollouts_per_seed) -> np.ndarray:
+    """The variance one seed's success has from its rollouts alone, at the stratum's pooled rate.
+
+    ``p̃ (1 − p̃) / n`` with ``p̃ = (successes + ½) / (rollouts + 1)`` (the pooled counts of both
+    arms in the stratum; the half keeps it above 0 when every rollout failed or succeeded) and ``n``
+    the arm's rollouts per seed. A seed's success varies at least this much between training seeds,
+    whatever the seeds' sample variance says: it keeps a few agreeing seeds (2 seeds that both
+    scored 3/20) from claiming a zero-width interval.
+
+    Examples:
+        >>> round(float(binomial_floor(120, 400, 200)), 6)  # p̃ = 120.5 / 401, 200 rollouts per seed
+        0.001051
+    """
+    p = (np.asarray(successes, dtype=np.float64) + 0.5) / (np.asarray(rollouts, dtype=np.float64) + 1.0)
+    return p * (1 - p) / np.asarray(rollouts_per_seed, dtype=np.float64)
+
+
+def seed_level_difference(
+    a: Sequence, b: Sequence, confidence: float = CONFIDENCE, *, floor_a=None, floor_b=None
+) -> dict[str, list | dict]:
+    """Δ = mean(a) − mean(b) per stratum and averaged over strata, from per-seed successes.
+
+    Args:
+        a, b: per stratum an array ``[*B, S]`` of the arm's per-training-seed successes (S >= 2;
+            it may differ by arm and stratum; ``*B`` are batch dims, e.g. simulation replicates).
+        confidence: coverage of the intervals.
+        floor_a, floor_b: per stratum ``[*B]`` (or None) a lower bound on the arm's per-seed
+            variance (:func:`binomial_floor`); the sample variance over seeds is used above it.
+
+    Returns:
+        ``{"strata": [per stratum], "avg": {...}}``, each ``{"delta", "se", "df", "lo", "hi", "p"}``
+        of ``[*B]`` arrays (see :func:`t_inference`). The average's variance is the sum of the
+        strata's over H²: independent runs, no pairing of seeds across strata.
+
+    Examples:
+        >>> r = seed_level_difference([[0.31, 0.42, 0.36]], [[0.25, 0.22, 0.30]])
+        >>> round(float(r["avg"]["delta"]), 3), round(float(r["avg"]["df"]), 2)
+        (0.107, 3.67)
+    """
+    if len(a) != len(b) or not len(a):
+        raise ValueError(f"got {len(a)} and {len(b)} strata; compare the arms on the same (>= 1) strata")
+    H = len(a)
+    fa = [None] * H if floor_a is None else list(floor_a)
+    fb = [None] * H if floor_b is None else list(floor_b)
+    if len(fa) != H or len(fb) != H:
+        raise ValueError(f"give one variance floor per stratum ({H}); got {len(fa)} and {len(fb)}")
+    strata, means, comps, dofs = [], [], [], []
+    for ya, yb, fla, flb in zip(a, b, fa, fb):
+        (ma, va, Sa), (mb, vb, Sb) = _seed_moments(ya, fla), _seed_moments(yb, flb)
+        d = ma - mb
+        strata.append({"delta": d, **t_inference(d, np.stack([va, vb], -1), [Sa - 1, Sb - 1], confidence)})
+        means.append(d)
+        comps += [va / H**2, vb / H**2]
+        dofs += [Sa - 1, Sb - 1]
+    d = np.mean(means, axis=0)
+    avg = {"delta": d, **t_inference(d, np.stack(comps, -1), dofs, confidence)}
+    return {"strata": strata, "avg": avg}
+
+
+def seed_level_mean(a: Sequence, confidence: float = CONFIDENCE, *, floor=None) -> dict[str, list | dict]:
+    """An arm's success per stratum and averaged over strata with its t interval (``p`` tests 0).
+
+    ``a``: per stratum ``[*B, S]`` per-seed successes (S >= 2); ``floor``: per stratum a lower
+    bound on the per-seed variance, as in :func:`seed_level_difference`. Same return as
+    :func:`seed_level_difference`, with ``"mean"`` for ``"delta"``.
+    """
+    if not len(a):
+        raise ValueError("give at least one stratum")
+    H = len(a)
+    fl = [None] * H if floor is None else list(floor)
+    strata, means, comps, dofs = [], [], [], []
+    for y, f in zip(a, fl):
+        m, v, S = _seed_moments(y, f)
+        strata.append({"mean": m, **t_inference(m, v[..., None], [S - 1], confidence)})
+        means.append(m)
+        comps.append(v / H**2)
+        dofs.append(S - 1)
+    m = np.mean(means, axis=0)
+    return {"strata": strata, "avg": {"mean": m, **t_inference(m, np.stack(comps, -1), dofs, confidence)}}
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollouts only: bootstrap and Fisher's exact test
+# ----------------------------------------------------------------------------------------------
+def _check_confidence(confidence: float) -> None:
+    if not 0 < confidence < 1:
+        raise ValueError(f"{confidence=} must be in (0, 1)")
 
 
 def _check_bootstrap(n_boot: int, confidence: float) -> None:
     if n_boot < 100:
         raise ValueError(f"{n_boot=} is too few for a percentile interval; use >= 100 (default {N_BOOT})")
-    if not 0 < confidence < 1:
-        raise ValueError(f"{confidence=} must be in (0, 1)")
+    _check_confidence(confidence)
 
 
 def _percentile_interval(reps: np.ndarray, q) -> list[float]:
@@ -167,7 +284,13 @@ def _percentile_interval(reps: np.ndarray, q) -> list[float]:
 
 
 def bootstrap_success(arm: Arm, suite: int, n_boot: int, rng: np.random.Generator) -> np.ndarray:
-    """[n_boot] bootstrap replicates of the arm's success in ``suite`` (seeds, then rollouts)."""
+    """[n_boot] bootstrap replicates of the arm's success in ``suite`` (seeds, then rollouts).
+
+    Per replicate the training seeds are resampled with replacement within the arm, then the
+    rollouts of every (task, resampled seed) within that stratum: ``n`` binary outcomes with ``c``
+    successes resample to ``Binomial(n, c / n)`` successes (same distribution, no per-rollout loop).
+    With one seed it is the rollout bootstrap alone, the ``"rollouts only"`` interval.
+    """
     c, n = arm.successes[suite], arm.rollouts[suite]
     S = c.shape[0]
     idx = rng.integers(0, S, size=(n_boot, S))  # resample training seeds within the arm
@@ -192,89 +315,226 @@ def fisher_exact_p(successes_a: int, rollouts_a: int, successes_b: int, rollouts
     return float(fisher_exact(table, alternative="two-sided").pvalue)
 
 
+def fisher_exact_p_batch(successes_a, rollouts_a: int, successes_b, rollouts_b: int) -> np.ndarray:
+    """:func:`fisher_exact_p` for arrays of successes (``[*B]`` each) at fixed rollout counts.
+
+    The two-sided p sums the hypergeometric probabilities of the tables no more likely than the
+    observed one, with scipy's relative tolerance of 1e-7 for ties.
+
+    Examples:
+        >>> [round(float(p), 2) for p in fisher_exact_p_batch([10, 5], 300, [5, 5], 300)]
+        [0.3, 1.0]
+    """
+    from scipy.special import gammaln
+
+    ca, cb = np.asarray(successes_a, dtype=np.int64), np.asarray(successes_b, dtype=np.int64)
+    if (ca < 0).any() or (ca > rollouts_a).any() or (cb < 0).any() or (cb > rollouts_b).any():
+        raise ValueError(f"need 0 <= successes <= rollouts ({rollouts_a}, {rollouts_b}) in both arms")
+    ca, cb = np.broadcast_arrays(ca, cb)
+    na, nb = rollouts_a, rollouts_b
+    k = (ca + cb)[..., None]  # successes in both arms: the table's fixed margin
+    lf = gammaln(np.arange(na + nb + 2, dtype=np.float64))  # log(n!) = lf[n + 1]
+
+    def logpmf(x):  # log P(x of the k successes fall in arm a), hypergeometric; -inf off its support
+        # C(k, x) C(na + nb − k, na − x) / C(na + nb, na), from log factorials (indices clipped off
+        # the support, where the value is replaced by -inf)
+        ok = (x >= np.maximum(0, k - nb)) & (x <= np.minimum(k, na))
+        x = np.clip(x, np.maximum(0, k - nb), np.minimum(k, na))
+        v = lf[k + 1] - lf[x + 1] - lf[k - x + 1]
+        v = v + lf[na + nb - k + 1] - lf[na - x + 1] - lf[nb - k + x + 1]
+        return np.where(ok, v - (lf[na + nb + 1] - lf[na + 1] - lf[nb + 1]), -np.inf)
+
+    logp = logpmf(np.arange(na + 1))  # [*B, na + 1]
+    obs = logpmf(ca[..., None])
+    keep = logp <= obs + np.log1p(1e-7)
+    return np.minimum(np.where(keep, np.exp(logp), 0.0).sum(-1), 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-arm summaries and differences between arms
+# ----------------------------------------------------------------------------------------------
+def _mean_std(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    return {
+        "mean": float(x.mean()),
+        # sample standard deviation over training seeds (n - 1); 0 for a single seed
+        "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+        "n_seeds": int(x.size),
+        "per_seed": x.tolist(),
+    }
+
+
+def _per_seed_over_suites(arm: Arm) -> np.ndarray | None:
+    """[S] per training-seed index, the mean success over suites (None if suites differ in S).
+
+    Descriptive only (the average's "mean ± std over seeds"); no interval pairs seeds across suites.
+    """
+    if len({x.shape[0] for x in arm.successes}) != 1:
+        return None
+    return np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
+
+
+def _seed_level(*arms: Arm) -> bool:
+    return all(arm.num_seeds(i) >= 2 for arm in arms for i in range(arm.num_suites))
+
+
+def _t_fields(r: dict, i=()) -> dict:
+    df = float(r["df"][i])
+    return {
+        "ci": [float(r["lo"][i]), float(r["hi"][i])],
+        "se": float(r["se"][i]),
+        "df": None if np.isnan(df) else df,
+    }
+
+
+def _floors(a: Arm, b: Arm) -> tuple[list, list]:
+    """Per stratum each arm's :func:`binomial_floor` at the stratum's pooled rate of both arms."""
+    fa, fb = [], []
+    for i in range(a.num_suites):
+        succ = a.successes[i].sum() + b.successes[i].sum()
+        roll = a.rollouts[i].sum() + b.rollouts[i].sum()
+        fa.append(binomial_floor(succ, roll, a.rollouts[i].sum() / a.num_seeds(i)))
+        fb.append(binomial_floor(succ, roll, b.rollouts[i].sum() / b.num_seeds(i)))
+    return fa, fb
+
+
+def arm_summary(arm: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: float = CONFIDENCE) -> dict:
+    """Per suite and averaged over suites: success mean ± std over seeds with a CI, rollouts, successes.
+
+    ``ci`` is the seed-level t interval of the mean when every suite has >= 2 training seeds
+    (``method: "seed level"``, with ``se`` and ``df``); otherwise the percentile interval of the
+    stratified bootstrap (``n_boot`` resamples, ``seed`` seeds its generator; ``method: "rollouts
+    only"``). ``avg`` is the mean over suites; its ``std`` and ``per_seed`` take, per training-seed
+    index, the mean over suites (a description; present when the suites have the same number of
+    seeds), its interval is that of the mean of the suites' means. Its ``rollouts`` are the total.
+    """
+    suites = []
+    for i in range(arm.num_suites):
+        suites.append(
+            {
+                **_mean_std(arm.seed_success(i)),
+                "rollouts": int(arm.rollouts[i].sum()),
+                "successes": int(arm.successes[i].sum()),
+            }
+        )
+    per_seed = _per_seed_over_suites(arm)
+    avg = {
+        **(
+            _mean_std(per_seed)
+            if per_seed is not None
+            else {"mean": float(np.mean([s["mean"] for s in suites]))}
+        ),
+        "rollouts": sum(s["rollouts"] for s in suites),
+        "successes": sum(s["successes"] for s in suites),
+    }
+    if _seed_level(arm):
+        floor = [
+            binomial_floor(
+                arm.successes[i].sum(), arm.rollouts[i].sum(), arm.rollouts[i].sum() / arm.num_seeds(i)
+            )
+            for i in range(arm.num_suites)
+        ]
+        r = seed_level_mean([arm.seed_success(i) for i in range(arm.num_suites)], confidence, floor=floor)
+        for entry, ri in zip(suites, r["strata"]):
+            entry.update(_t_fields(ri), method=SEED_LEVEL)
+        avg.update(_t_fields(r["avg"]), method=SEED_LEVEL)
+    else:
+        _check_bootstrap(n_boot, confidence)
+        rng = np.random.default_rng(seed)
+        q = [(1 - confidence) / 2, (1 + confidence) / 2]
+        reps = [bootstrap_success(arm, i, n_boot, rng) for i in range(arm.num_suites)]
+        for entry, rep in zip(suites, reps):
+            entry.update(ci=_percentile_interval(rep, q), method=ROLLOUTS_ONLY)
+        avg.update(ci=_percentile_interval(np.mean(reps, axis=0), q), method=ROLLOUTS_ONLY)
+    return {"suites": suites, "avg": avg, "method": SEED_LEVEL if _seed_level(arm) else ROLLOUTS_ONLY}
+
+
 def compare_arms(
     a: Arm, b: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: float = CONFIDENCE
 ) -> dict:
     """Δ = success(a) − success(b) per suite and averaged over suites, with a CI and a p-value.
 
     Args:
-        a, b: the two arms, evaluated on the same suites (in the same order).
-        n_boot: bootstrap resamples (10,000 by default).
-        seed: seed of the bootstrap's generator (the result is a pure function of the inputs).
-        confidence: coverage of the percentile interval.
+        a, b: the two arms, evaluated on the same suites (strata), in the same order.
+        n_boot: bootstrap resamples of the rollouts-only interval (10,000 by default).
+        seed: seed of that bootstrap's generator (the result is a pure function of the inputs).
+        confidence: coverage of the interval.
 
     Returns:
-        ``{"suites": [per suite], "avg": {...}, "n_boot", "confidence", "method"}``, each entry
-        ``{"delta", "ci": [lo, hi], "p", "successes": [a, b], "rollouts": [a, b]}``. ``p`` is the
-        two-sided Fisher exact test on the pooled counts of that entry.
+        ``{"suites": [per suite], "avg": {...}, "method", "method_text", "confidence", "n_boot",
+        "seed"}``, each entry ``{"delta", "ci": [lo, hi], "p", "method", "successes": [a, b],
+        "rollouts": [a, b]}``. With >= 2 training seeds per arm in every suite (``method: "seed
+        level"``) ``ci`` and ``p`` come from the seed-level t test (entries add ``se`` and ``df``):
+        ``p < 1 − confidence`` exactly when ``ci`` excludes 0. Otherwise (``"rollouts only"``)
+        ``ci`` is the stratified bootstrap's and ``p`` Fisher's exact test on the entry's pooled
+        counts, neither with seed-to-seed variance.
     """
     if a.num_suites != b.num_suites:
         raise ValueError(
             f"arms cover {a.num_suites} and {b.num_suites} suites; compare them on the same suites"
         )
-    _check_bootstrap(n_boot, confidence)
-    rng = np.random.default_rng(seed)
-    q = [(1 - confidence) / 2, (1 + confidence) / 2]
-    out, reps = [], []
-    for i in range(a.num_suites):
-        ra, rb = bootstrap_success(a, i, n_boot, rng), bootstrap_success(b, i, n_boot, rng)
-        reps.append(ra - rb)
-        out.append(_entry(a.seed_success(i).mean() - b.seed_success(i).mean(), ra - rb, q,
-                          [int(a.successes[i].sum()), int(b.successes[i].sum())],
-                          [int(a.rollouts[i].sum()), int(b.rollouts[i].sum())]))  # fmt: skip
-        out[-1]["welch"] = welch_interval(a.seed_success(i), b.seed_success(i), confidence)
-    avg = _entry(
-        float(np.mean([e["delta"] for e in out])),
-        np.mean(reps, axis=0),
-        q,
-        [sum(e["successes"][0] for e in out), sum(e["successes"][1] for e in out)],
-        [sum(e["rollouts"][0] for e in out), sum(e["rollouts"][1] for e in out)],
-    )
-    pa, pb = _per_seed_over_suites(a), _per_seed_over_suites(b)
-    avg["welch"] = None if pa is None or pb is None else welch_interval(pa, pb, confidence)
+    _check_confidence(confidence)
+    counts = [
+        (
+            [int(a.successes[i].sum()), int(b.successes[i].sum())],
+            [int(a.rollouts[i].sum()), int(b.rollouts[i].sum())],
+        )
+        for i in range(a.num_suites)
+    ]
+    total = ([sum(c[0][k] for c in counts) for k in (0, 1)], [sum(c[1][k] for c in counts) for k in (0, 1)])
+    deltas = [float(a.seed_success(i).mean() - b.seed_success(i).mean()) for i in range(a.num_suites)]
+    out = []
+    if _seed_level(a, b):
+        method, text = SEED_LEVEL, _SEED_LEVEL_TEXT
+        fa, fb = _floors(a, b)
+        r = seed_level_difference(
+            [a.seed_success(i) for i in range(a.num_suites)],
+            [b.seed_success(i) for i in range(b.num_suites)],
+            confidence,
+            floor_a=fa,
+            floor_b=fb,
+        )
+        entries = [(d, ri) for d, ri in zip(deltas, r["strata"])] + [(float(np.mean(deltas)), r["avg"])]
+        for (d, ri), (succ, roll) in zip(entries, [*counts, total]):
+            out.append({"delta": d, **_t_fields(ri), "p": float(ri["p"]), "method": method,
+                        "successes": succ, "rollouts": roll})  # fmt: skip
+    else:
+        method, text = ROLLOUTS_ONLY, _ROLLOUTS_ONLY_TEXT
+        _check_bootstrap(n_boot, confidence)
+        rng = np.random.default_rng(seed)
+        q = [(1 - confidence) / 2, (1 + confidence) / 2]
+        reps = [
+            bootstrap_success(a, i, n_boot, rng) - bootstrap_success(b, i, n_boot, rng)
+            for i in range(a.num_suites)
+        ]
+        reps.append(np.mean(reps, axis=0))
+        for d, rep, (succ, roll) in zip([*deltas, float(np.mean(deltas))], reps, [*counts, total]):
+            p = fisher_exact_p(succ[0], roll[0], succ[1], roll[1])
+            # "welch": None tells readers of results format <= 5 that no interval over seeds exists
+            out.append({"delta": d, "ci": _percentile_interval(rep, q), "p": p, "method": method,
+                        "successes": succ, "rollouts": roll, "welch": None})  # fmt: skip
     return {
-        "suites": out,
-        "avg": avg,
-        "n_boot": n_boot,
+        "suites": out[:-1],
+        "avg": out[-1],
+        "method": method,
+        "method_text": text,
         "confidence": confidence,
+        "n_boot": n_boot,
         "seed": seed,
-        "method": "stratified bootstrap (seeds within arm, rollouts within (task, seed)); "
-        "Fisher exact two-sided on pooled counts",
     }
 
 
 def welch_interval(a: Sequence[float], b: Sequence[float], confidence: float = CONFIDENCE) -> dict | None:
-    """Welch's t interval of mean(a) − mean(b) from per-training-seed successes (None below 2 seeds).
-
-    The seeds are the units, so the interval carries the seed-to-seed variance (and, inside each
-    seed's success, the rollout noise) with the t distribution's small-sample width; with 3 seeds
-    per arm it is much wider than the stratified bootstrap, whose seed part is narrow at S = 3.
+    """Welch's t interval and test of mean(a) − mean(b) from per-training-seed successes of one
+    stratum (None below 2 seeds in either arm): :func:`seed_level_difference` for one stratum.
 
     Examples:
         >>> w = welch_interval([0.30, 0.34, 0.38], [0.20, 0.22, 0.24])
-        >>> round(w["delta"], 3), round(w["df"], 2), w["ci"][0] > 0
-        (0.12, 2.94, True)
+        >>> round(w["delta"], 3), round(w["df"], 2), w["ci"][0] > 0, w["p"] < 0.05
+        (0.12, 2.94, True, True)
     """
-    from scipy.stats import t
-
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.size < 2 or b.size < 2:
         return None
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    se = float(np.sqrt(va + vb))
-    delta = float(a.mean() - b.mean())
-    if se == 0.0:
-        return {"delta": delta, "ci": [delta, delta], "df": None, "se": 0.0}
-    df = float((va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1)))
-    h = float(t.ppf((1 + confidence) / 2, df)) * se
-    return {"delta": delta, "ci": [delta - h, delta + h], "df": df, "se": se}
-
-
-def _entry(delta, reps: np.ndarray, q, successes, rollouts) -> dict:
-    return {
-        "delta": float(delta),
-        "ci": _percentile_interval(reps, q),
-        "p": fisher_exact_p(successes[0], rollouts[0], successes[1], rollouts[1]),
-        "successes": successes,
-        "rollouts": rollouts,
-    }
+    r = seed_level_difference([a], [b], confidence)["strata"][0]
+    return {"delta": float(r["delta"]), **_t_fields(r), "p": float(r["p"])}
