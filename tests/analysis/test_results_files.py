@@ -1,0 +1,208 @@
+"""Results under results/: the committed decisive record, the README tables regenerated from it
+(scripts/readme_tables.py), and the export of a finished comparison's run directory."""
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tclewm_rl.analysis.results_files import (
+    RESULTS_FORMAT,
+    arms_from_results,
+    check_results,
+    export_comparison,
+    load_results,
+    marked_block,
+    results_tables,
+)
+from tclewm_rl.analysis.stats import compare_arms, welch_interval
+
+ROOT = Path(__file__).resolve().parents[2]
+DECISIVE = ROOT / "results" / "decisive-2026-12-17"
+SCRIPT = ROOT / "scripts" / "readme_tables.py"
+
+
+def _script(*args, cwd=ROOT):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], capture_output=True, text=True,
+                          timeout=300, cwd=cwd, env=env)  # fmt: skip
+
+
+def _main():
+    """The script's ``main``, imported from its file (each subprocess would import torch again)."""
+    spec = importlib.util.spec_from_file_location("readme_tables", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_the_decisive_record_holds_what_the_readme_reported():
+    rec = load_results(DECISIVE)
+    assert rec["source"] == "transcribed" and rec["rollouts"] is None and "lost" in rec["note"]
+    assert rec["strata"] == ["spatial", "goal"] and rec["config"]["precision"] == {"wm": "bf16", "bc": "bf16"}
+    # the README's successes / rollouts per arm and suite (Results, 2026-12-17)
+    totals = {"raw": (174, 346), "tc": (204, 340), "random": (164, 301), "oracle": (554, 450)}
+    arms = arms_from_results(rec)
+    for lab, (sp, go) in totals.items():
+        assert [int(arms[lab].successes[i].sum()) for i in (0, 1)] == [sp, go]
+        assert [int(arms[lab].rollouts[i].sum()) for i in (0, 1)] == [600, 600]
+    assert arms["tc"].seed_success(0).tolist() == [0.415, 0.29, 0.315]  # 41.5, 29.0, 31.5 %
+
+
+def test_tables_are_the_seed_level_statistics_and_agree_with_themselves():
+    rec = load_results(DECISIVE)
+    md = results_tables(rec)
+    arms = arms_from_results(rec)
+    d = compare_arms(arms["tc"], arms["random"])
+    # spatial's TC − random: both seed spreads (6.6, 3.4 points) are above the binomial floor (3.3),
+    # so it is Welch's t over seeds
+    w = welch_interval(arms["tc"].seed_success(0), arms["random"].seed_success(0))
+    assert d["suites"][0]["ci"] == pytest.approx(w["ci"]) and d["suites"][0]["p"] == pytest.approx(w["p"])
+    assert "| Raw LeWM − Random frozen encoder | +1.7 [" in md
+    cells = re.findall(r"([+−]\d+\.\d) \[([+−]\d+\.\d), ([+−]\d+\.\d)\], p = ([\d.e-]+)", md)
+    assert len(cells) == 9  # 3 differences x (2 suites + average)
+    for _delta, lo, hi, p in cells:
+        lo, hi = (float(x.replace("−", "-")) for x in (lo, hi))
+        assert (float(p) < 0.05) == (lo > 0 or hi < 0)
+    assert "29.0 ± 3.0 %" in md and "(25.5, 30.5, 31.0; 174/600)" in md and "(520/1200)" in md
+
+
+def test_script_prints_checks_and_writes_the_marked_block(tmp_path, capsys):
+    rec = load_results(DECISIVE)
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\nno markers\n")
+    # end to end: the printed block, and a failed check as a one-line error with exit status 1
+    out = _script(DECISIVE, "--check", readme)
+    assert (
+        out.returncode == 1 and out.stderr.startswith("error: ") and "results-tables: decisive" in out.stderr
+    )
+    main = _main()
+    assert main([str(DECISIVE)]) == 0
+    assert capsys.readouterr().out.strip() == marked_block(rec)
+    name = rec["experiment"]
+    readme.write_text(
+        f"# x\n\n<!-- results-tables: {name} -->\nold\n<!-- /results-tables: {name} -->\n\nend\n"
+    )
+    with pytest.raises(SystemExit):  # stale tables fail the check
+        main([str(DECISIVE), "--check", str(readme)])
+    assert main([str(DECISIVE), "--write", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("# x\n\n") and text.endswith("\n\nend\n") and marked_block(rec) in text
+    assert main([str(DECISIVE), "--check", str(readme)]) == 0
+    readme.write_text(text.replace("+2.0 [", "+2.1 ["))
+    with pytest.raises(SystemExit):
+        main([str(DECISIVE), "--check", str(readme)])
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        main([str(tmp_path / "nope")])
+
+
+def test_readme_tables_match_the_results_files():
+    readme = (ROOT / "README.md").read_text()
+    if "<!-- results-tables: decisive-2026-12-17 -->" not in readme:
+        pytest.skip("README.md has no generated results block yet (scripts/readme_tables.py --write)")
+    assert _main()([str(DECISIVE), "--check", str(ROOT / "README.md")]) == 0
+
+
+def test_bad_records_are_refused_with_what_is_wrong():
+    rec = load_results(DECISIVE)
+    with pytest.raises(ValueError, match="format"):
+        check_results({**rec, "format": "x"})
+    with pytest.raises(ValueError, match="no counts for arm 'oracle'"):
+        check_results({**rec, "counts": {k: v for k, v in rec["counts"].items() if k != "oracle"}})
+    broken = json.loads(json.dumps(rec))
+    broken["counts"]["tc"]["goal"][0]["successes"] = 300
+    with pytest.raises(ValueError, match="tc/goal/seed 0"):
+        check_results(broken)
+    with pytest.raises(ValueError, match="names an arm"):
+        check_results({**rec, "comparisons": [["tc", "nobody"]]})
+
+
+# ----------------------------------------------------------------------------------------------
+# export of a finished comparison
+# ----------------------------------------------------------------------------------------------
+TASKS = ["t0", "t1"]
+
+
+def _stage(root: Path, name: str, stage: str, outputs: dict, label: str) -> str:
+    """A finished stage directory as the stage cache leaves it (``done.json`` written last)."""
+    d = root / "stages" / name
+    d.mkdir(parents=True)
+    (d / "checkpoint.pt").write_bytes(b"weights that must not be exported")
+    done = {"stage": stage, "key": name.split("-")[1], "label": label, "config": {"what": stage},
+            "inputs": {}, "outputs": outputs, "seconds": 1.5, "attempt_seconds": [1.5],
+            "finished": "2026-12-18T00:00:00Z", "machine": {"cpu": "test cpu", "cores": 2}}  # fmt: skip
+    (d / "done.json").write_text(json.dumps(done))
+    return os.path.relpath(d, root)
+
+
+def _comparison_dir(root: Path, rng) -> dict:
+    """A comparison's run directory with the files the exporter reads (the report's results.json
+    and every stage's done.json; evaluations with per-rollout records as ``evaluate`` writes them)."""
+    from tclewm_rl.collectors.evaluate import summarize_rollouts
+
+    runs, truth = {}, {}
+    for suite in ("spatial", "goal"):
+        r = {"collect": _stage(root, f"collect-{suite}00", "collect", {}, f"{suite}/collect"),
+             "wm": {}, "bc": {}, "eval": {}, "analyze": {}}  # fmt: skip
+        for lab in ("raw", "tc"):
+            for seed in range(2):
+                k = f"{suite}{lab}{seed}"
+                r["wm"][f"{lab}/seed{seed}"] = _stage(
+                    root, f"wm-{k}", "wm", {"checkpoint": "checkpoint.pt"}, k
+                )
+                r["bc"][f"{lab}/seed{seed}"] = _stage(
+                    root, f"bc-{k}", "bc", {"checkpoint": "checkpoint.pt"}, k
+                )
+                rel = _stage(root, f"eval-{k}", "eval", {"results": "results.json"}, k)
+                recs = [{"task": t, "seed": 0, "init_state": i, "slot": i, "grasped": True, "steps": 10,
+                         "success": bool(rng.random() < 0.5)} for t in TASKS for i in range(5)]  # fmt: skip
+                ev = {"config": {"suite": suite, "tasks": TASKS}, "policy": {"kind": "bc"},
+                      **summarize_rollouts(recs, TASKS, 1), "rollouts": recs, "videos": []}  # fmt: skip
+                (root / rel / "results.json").write_text(json.dumps(ev))
+                r["eval"][f"{lab}/seed{seed}"] = rel
+                truth[(suite, lab, seed)] = [sum(x["success"] for x in recs if x["task"] == t) for t in TASKS]
+        runs[suite] = r
+    comp = {"format": "tclewm-rl/compare/5", "suites": ["spatial", "goal"], "config": {"seeds": 2},
+            "variants": [{"label": "raw", "method": "raw", "display": "Raw"},
+                         {"label": "tc", "method": "tc", "display": "TC"}],
+            "statistics": {"comparisons": [{"a": "tc", "b": "raw"}]}, "runs": runs,
+            "machines": {"test cpu": 13}}  # fmt: skip
+    (root / "results.json").write_text(json.dumps(comp))
+    return truth
+
+
+def test_export_gathers_records_configs_and_machines_without_checkpoints(tmp_path):
+    run = tmp_path / "run"
+    truth = _comparison_dir(run, np.random.default_rng(0))
+    dest = tmp_path / "results" / "toy"
+    path = export_comparison(run, dest)
+    rec = load_results(dest)
+    assert path == dest / "results.json" and rec["experiment"] == "toy" and rec["source"] == "exported"
+    assert rec["comparisons"] == [["tc", "raw"]] and rec["machines"] == {"test cpu": 13}
+    for (suite, lab, seed), per_task in truth.items():
+        s = rec["counts"][lab][suite][seed]
+        assert s["seed"] == seed and [s["tasks"][t]["successes"] for t in TASKS] == per_task
+        assert s["rollouts"] == 10
+        rolls = json.loads((dest / rec["rollouts"][suite][lab][str(seed)]).read_text())
+        assert len(rolls["rollouts"]) == 10 and rolls["config"]["tasks"] == TASKS
+    stages = json.loads((dest / "stages.json").read_text())
+    assert len(stages) == 2 * (1 + 3 * 4) and all(s["machine"]["cpu"] == "test cpu" for s in stages)
+    assert not list(dest.rglob("*.pt"))  # no checkpoints
+    assert (
+        json.loads((dest / "comparison.json").read_text())["runs"]
+        == json.loads((run / "results.json").read_text())["runs"]
+    )
+    arms = arms_from_results(rec)
+    assert arms["tc"].successes[0].shape == (2, 2)  # per task where the records give it
+    assert "| TC − Raw |" in results_tables(rec)
+    with pytest.raises(FileExistsError, match="exists"):
+        export_comparison(run, dest)
+    with pytest.raises(FileNotFoundError, match="is the comparison finished"):
+        export_comparison(tmp_path / "empty", tmp_path / "results" / "other")
+    assert RESULTS_FORMAT == rec["format"]
