@@ -26,17 +26,19 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import run, setup_logging  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse(argv: list[str] | None = None) -> CompareConfig:
+    """The validated config of this command line; runs nothing."""
     parser = config_parser(CompareConfig, description=__doc__, skip=("suite",))
     # --suite a --suite b and --suite a b both work
     parser.add_argument(
@@ -51,7 +53,53 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.suite:
         parser.error("--suite is required (e.g. --suite goal)")
     # Create config: defaults, then what was given on the command line.
-    cfg = config_from_args(CompareConfig(suite=args.suite), args)
+    return config_from_args(CompareConfig(suite=args.suite), args)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:+.1f}"
+
+
+def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
+    """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
+    root = Path(cfg.out)
+    ran = sum(s.get("status") in ("ran", "resumed") for s in out.get("stages", []))
+    res = out.get("results")
+    if res is None:  # --stage: the stages up to it, no report yet
+        rest = [a for i, a in enumerate(argv) if a != "--stage" and (i == 0 or argv[i - 1] != "--stage")]
+        return dict(
+            done=f"ran the comparison's stages up to {cfg.stage!r} ({ran} run, the rest cached)",
+            outputs={"stages": root / "stages"},
+            next_steps=[(command("compare.py", *rest), "the remaining stages and the report")],
+        )
+    meaning = "results.md lists each arm's success with its 95 % CI and every difference with its CI and p."
+    try:  # the headline: the first difference (TC vs its Raw partner), averaged over suites
+        c = res["statistics"]["comparisons"][0]
+        avg = c["avg"]
+        lo, hi = avg["ci"]
+        meaning = (
+            f"Δ({c['a']} − {c['b']}) averaged over {', '.join(cfg.suite)}: {_pct(avg['delta'])} points "
+            f"[{_pct(lo)}, {_pct(hi)}] (95 % CI), p = {avg['p']:.2g}; an interval that covers 0 does not "
+            f"separate the arms. {meaning}"
+        )
+    except (KeyError, IndexError, TypeError, ValueError):
+        pass
+    return dict(
+        done=f"compared the arms on {', '.join(cfg.suite)} ({ran} stages run, the rest cached)",
+        outputs={
+            "results": f"{root / 'results.md'}, {root / 'results.json'}, {root / 'results.png'}",
+            "stages": root / "stages",
+        },
+        meaning=meaning,
+        next_steps=[
+            (command("compare.py", *argv, "--plan"), "where it stands: every stage, its key, its minutes")
+        ],
+    )
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse(argv)
     setup_logging()
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
@@ -60,6 +108,8 @@ def main(argv: list[str] | None = None) -> dict:
         sys.stdout.write(out["plan"])
     elif out["results"] is not None:
         sys.stdout.write(open(md).read())
+    if not out.get("plan"):  # --plan ran and wrote nothing
+        finish(**ending(cfg, out, argv))
     return out
 
 

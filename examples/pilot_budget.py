@@ -16,29 +16,87 @@ compare.py's, so re-running resumes. Every option is a field of
 
 from __future__ import annotations
 
+import json
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.cli import run, setup_logging  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse(argv: list[str] | None = None) -> PilotConfig:
+    """The validated config of this command line; runs nothing."""
     parser = config_parser(PilotConfig, description=__doc__)
     args = parser.parse_args(argv)
     # Create config: defaults, then what was given on the command line.
-    cfg = config_from_args(PilotConfig(), args)
+    return config_from_args(PilotConfig(), args)
+
+
+def _without(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option`` and the values after it."""
+    out, skipping = [], False
+    for a in argv:
+        if a == option or a.startswith(option + "="):
+            skipping = a == option
+            continue
+        if skipping and not a.startswith("--"):
+            continue
+        skipping = False
+        out.append(a)
+    return out
+
+
+def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
+    """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
+    root = Path(cfg.out)
+    if out.get("results") is None:
+        return dict(
+            done=f"ran the pilot's {cfg.arms[0]} arm (nothing to compare yet)",
+            outputs={"stages": root / "stages"},
+            next_steps=[
+                (command("pilot_budget.py", *_without(argv, "--arms")), "both arms and the pilot's table")
+            ],
+        )
+    meaning = ""
+    try:
+        b = json.loads((root / "budget.json").read_text())
+        lo, hi = b["delta_ci"]
+        verdict = "the first significant budget" if b["significant"] else "none was significant: the best"
+        meaning = (
+            f"chosen {b['label']} (demos per task : WM steps : BC steps), {verdict}: trained − random "
+            f"{100 * b['delta']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {b['p']:.2g} "
+            "(one training seed)."
+        )
+    except (OSError, KeyError, TypeError, ValueError):
+        pass
+    return dict(
+        done=f"pilot of {len(cfg.budgets)} budget(s) on {cfg.suite}",
+        outputs={"results": f"{root / 'pilot.md'}, {root / 'pilot.json'}", "budget": root / "budget.json"},
+        meaning=meaning,
+        next_steps=[
+            (
+                command("compare.py", "--suite", cfg.suite, "--seeds", 3, "--preset", "decisive",
+                        "--budget", root / "budget.json", "--out", root),
+                "the comparison at this budget",
+            )
+        ],
+    )  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse(argv)
     setup_logging()
     # Run every budget (cached stages are skipped), then print the table.
     out = run_pilot(cfg)
-    if out["results"] is None:  # one arm only: nothing to compare yet
-        print(f"the {cfg.arms[0]} arm's stages are in {cfg.out}/stages; run without --arms to compare")
-    else:
+    if out["results"] is not None:  # one arm only: nothing to compare yet (the ending says so)
         sys.stdout.write(open(os.path.join(cfg.out, "pilot.md")).read())
+    finish(**ending(cfg, out, argv))
     return out
 
 
