@@ -5,9 +5,13 @@ For each budget (demonstrations per task, world-model steps, BC steps) of a ladd
 and recorded; the default ``tc`` was chosen before any TC-vs-Raw policy result of the decisive
 comparison existed) and BC on its frozen encoder, and BC on a random frozen encoder of the same
 architecture, evaluates both in closed loop (>= 200 rollouts each by default), and reports the
-success of each with a 95 % CI, Δ(trained − random) with a stratified-bootstrap 95 % CI, Fisher's
-exact two-sided p, and two cheap proxies: the BC validation action error and the held-out linear
-decodability of the task's object poses (from z and from the visual tokens, both encoders).
+success of each with a 95 % CI, Δ(trained − random) with a bootstrap 95 % CI, Fisher's exact
+two-sided p, and two cheap proxies: the BC validation action error and the held-out linear
+decodability of the task's object poses (from z and from the visual tokens, both encoders). With one
+training seed per arm these statistics are *rollouts only* (``"statistics": "rollouts only"`` in
+every row, and so labelled in ``pilot.md``): they test these two policies' rollouts, not the
+methods, since no seed-to-seed variance can be estimated from one seed
+(:mod:`tclewm_rl.analysis.stats`).
 
 It then writes ``budget.json``: the first budget of the ladder (order them by cost) at which the
 trained encoder beats the random one with p < ``alpha``, or, when none does, the budget with the
@@ -222,7 +226,8 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
         for k, ev in evs.items():
             s, r = eval_counts(ev, tasks)
             arms[k] = Arm.from_counts([[s]], [[r]])
-        d = compare_arms(arms["trained"], arms["random"], n_boot=cfg.n_boot, seed=i)["avg"]
+        cmp = compare_arms(arms["trained"], arms["random"], n_boot=cfg.n_boot, seed=i)
+        d = cmp["avg"]
         success = {}
         for k, arm in arms.items():
             reps = bootstrap_success(arm, 0, cfg.n_boot, np.random.default_rng(100 + i))
@@ -243,6 +248,7 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
                 "delta": d["delta"],
                 "delta_ci": d["ci"],
                 "p": d["p"],
+                "statistics": cmp["method"],  # "rollouts only": one training seed per arm
                 "significant": bool(d["p"] < cfg.alpha and d["delta"] > 0),
                 "val_action_mse": {k: _final_val(bc) for k, bc in bcs.items()},
                 "object_pose": {
@@ -295,7 +301,7 @@ def _write_results(cfg: PilotConfig, rows: list[dict], skipped: list[str], *, do
         "p": chosen["p"],
         "rule": (
             f"first budget (in the given order) where trained ({cfg.method}) beats random with Fisher p < "
-            f"{cfg.alpha}"
+            f"{cfg.alpha} (rollouts only)"
             if significant
             else f"no budget reached p < {cfg.alpha}: the largest Δ"
         ),
@@ -333,13 +339,16 @@ def _markdown(cfg: PilotConfig, rows: list[dict], budget: dict, skipped: list[st
         "",
         f"Suite `{cfg.suite}`; trained encoder: **{cfg.method}** (fixed before any TC-vs-Raw policy "
         f"result); training seed {cfg.seed}; evaluation: {cfg.rollouts_per_task} init states × "
-        f"{cfg.eval_seeds} seed(s) per task. Success % with a 95 % bootstrap CI (rollouts resampled "
-        "within tasks) and counts; Δ = "
-        "trained − random with its stratified-bootstrap 95 % CI; p: two-sided Fisher exact test. Proxies: BC "
+        f"{cfg.eval_seeds} seed(s) per task. **Rollouts only:** with one training seed per arm, the CIs "
+        "and p below resample or pool these two policies' rollouts and carry no seed-to-seed variance, so "
+        "they say how these policies differ, not how the methods do. Success % with a 95 % bootstrap CI "
+        "(rollouts resampled within tasks) and counts; Δ = trained − random with its bootstrap 95 % CI; p: "
+        "two-sided Fisher exact test on the pooled rollouts. Proxies: BC "
         "validation action MSE and held-out linear decodability (Pearson) of the task's object poses, from "
         "z / from the visual tokens.",
         "",
-        "| demos/task | WM steps | BC steps | trained % | random % | Δ [95 % CI] | p | val action MSE "
+        "| demos/task | WM steps | BC steps | trained % | random % | Δ [95 % CI], rollouts only | "
+        "Fisher p, rollouts only | val action MSE "
         "trained / random | object poses z: trained / random | tokens: trained / random | stage s |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]

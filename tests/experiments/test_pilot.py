@@ -39,6 +39,9 @@ def test_pilot_script_end_to_end_then_cached_and_the_decisive_preset_reads_its_b
             for f in ("z", "tokens"):
                 assert -1 <= r["object_pose"][f][arm] <= 1, (f, arm)
         assert 0 <= r["p"] <= 1 and r["delta_ci"][0] <= r["delta"] <= r["delta_ci"][1]
+        assert r["statistics"] == "rollouts only"  # one training seed: no seed-level test
+    md = (out / "pilot.md").read_text()
+    assert "**Rollouts only:**" in md and "| Δ [95 % CI], rollouts only | Fisher p, rollouts only |" in md
     # only the fixed method was trained: one WM per budget, no Raw anywhere
     wms = [json.loads(p.read_text())["config"] for p in (out / "stages").glob("wm-*/done.json")]
     assert sorted(c["steps"] for c in wms) == [2, 3] and {c["method"] for c in wms} == {"tc"}
