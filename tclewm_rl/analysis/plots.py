@@ -220,8 +220,10 @@ def plot_comparison(results: Mapping, path) -> Path:
 
     Left: success per arm in every suite and on average; the bar is the mean over training seeds,
     each dot one seed. Right: every difference of ``results["statistics"]["comparisons"]`` (TC − Raw,
-    trained − random) per column, with its 95 % stratified-bootstrap CI (thick) and Welch's t interval
-    over seeds (thin), in percentage points.
+    trained − random) per column, with its 95 % CI and p (:func:`tclewm_rl.analysis.stats.compare_arms`:
+    the seed-level t interval with >= 2 training seeds per arm, else the rollouts-only bootstrap), in
+    percentage points; an entry of results format <= 5 with a Welch interval beside its CI shows it
+    as a thin line.
 
     Examples:
         >>> arm = {"mean": 0.4, "std": 0.0, "n_seeds": 1, "per_seed": [0.4], "rollouts": 200, "successes": 80}
@@ -289,7 +291,12 @@ def plot_comparison(results: Mapping, path) -> Path:
     axd.axvline(0, color="black", lw=0.8, ls="--")
     axd.set_xlabel("Δ success (percentage points)")
     # two short lines: the long tick labels push this axis right, and one long line ran off the figure
-    axd.set_title("Δ with 95 % intervals\nthick: stratified bootstrap; thin: Welch t over seeds", fontsize=9)
+    methods = {c[col].get("method") for c, col, _ in rows}
+    titles = {"seed level": "seed level: t over training seeds", "rollouts only": "rollouts only (one seed)"}
+    # results format <= 5 entries have no method: their CI was the stratified bootstrap
+    what = titles.get(next(iter(methods), None), "thick: stratified bootstrap; thin: Welch t over seeds")
+    what = what if len(methods) <= 1 else "seed level where >= 2 seeds, else rollouts only"
+    axd.set_title(f"Δ with 95 % intervals and p\n{what}", fontsize=9)
     axd.grid(axis="x", alpha=0.3)
     axd.margins(x=0.25)  # room for the p-values right of the intervals
     return _save(fig, path)
