@@ -59,10 +59,10 @@ def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
     logs = f"{out / 'logs'} ({cfg.logger}), {out / 'summary.json'}" if cfg.logger != "none" else ""
     outputs = {"checkpoint": summary["checkpoint"], "logs": logs or str(out / "summary.json")}
     metrics = summary.get("final_val") or summary.get("final_train") or {}
-    done = (
-        f"trained a {METHODS[cfg.method]} world model, {summary['steps']} steps in "
-        f"{summary['train_wall_s_this_session']:.0f} s ({summary['precision']} on {summary['device']})"
-    )
+    session = " this session" if cfg.resume else ""  # a resumed run's seconds are this session's
+    wall, where = summary["train_wall_s_this_session"], f"{summary['precision']} on {summary['device']}"
+    done = f"trained a {METHODS[cfg.method]} world model, {summary['steps']} steps in {wall:.0f} s{session}"
+    done += f" ({where})"
     if summary["steps"] < cfg.steps:  # --stop-after: a session, not the run
         done = f"stopped a {METHODS[cfg.method]} world model at step {summary['steps']} of {cfg.steps}"
         resume = [*argv, *([] if "--resume" in argv else ["--resume"])]
