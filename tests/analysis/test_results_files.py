@@ -34,9 +34,9 @@ def _script(*args, cwd=ROOT):
                           timeout=300, cwd=cwd, env=env)  # fmt: skip
 
 
-def _main():
+def _main(script=SCRIPT):
     """The script's ``main``, imported from its file (each subprocess would import torch again)."""
-    spec = importlib.util.spec_from_file_location("readme_tables", SCRIPT)
+    spec = importlib.util.spec_from_file_location(script.stem, script)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod.main
@@ -181,9 +181,9 @@ def test_export_gathers_records_configs_and_machines_without_checkpoints(tmp_pat
     run = tmp_path / "run"
     truth = _comparison_dir(run, np.random.default_rng(0))
     dest = tmp_path / "results" / "toy"
-    path = export_comparison(run, dest)
+    path = _main(ROOT / "scripts" / "export_results.py")([str(run), str(dest)])  # export_comparison
     rec = load_results(dest)
-    assert path == dest / "results.json" and rec["experiment"] == "toy" and rec["source"] == "exported"
+    assert path == str(dest / "results.json") and rec["experiment"] == "toy" and rec["source"] == "exported"
     assert rec["comparisons"] == [["tc", "raw"]] and rec["machines"] == {"test cpu": 13}
     for (suite, lab, seed), per_task in truth.items():
         s = rec["counts"][lab][suite][seed]
