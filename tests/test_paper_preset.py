@@ -35,7 +35,8 @@ def _run(script: str, *args) -> subprocess.CompletedProcess:
 def test_paper_preset_end_to_end_at_224_px(tmp_path):
     data, wm, bc, ev, an = (tmp_path / n for n in ("data", "wm", "bc", "eval", "analysis"))
     _run("collect_demos.py", "--suite", "smoke", "--tasks", *TASKS, "--demos-per-task", 3,
-         "--image-size", 224, "--val-fraction", 0.34, "--out", data, "--no-progress", "--threads", 2)  # fmt: skip
+         "--image-size", 224, "--val-fraction", 0.34, "--out", data, "--no-progress",
+         "--threads", 2)  # fmt: skip
     _run("train_wm.py", "--preset", "paper", "--data", data, "--out", wm, "--steps", 3, "--batch-size", 4,
          "--num-directions", 64, "--precision", "fp32", "--val-every", 3, "--val-batches", 1, "--no-progress",
          "--threads", 2)  # fmt: skip
