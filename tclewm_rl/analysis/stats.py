@@ -20,12 +20,21 @@ of one suite is paired with a seed of another. Its degrees of freedom are Welch�
 exactly when the (1 − α) interval excludes 0. An arm's own interval is the same t interval of its
 mean (S − 1 degrees of freedom per stratum, Satterthwaite's over strata for the average).
 
-The method was chosen by simulation (``benchmarks/stats_calibration.py``; the issue's design:
-2 suites x 10 tasks, 3 seeds per arm, 200 rollouts per seed, base rates 0.3 and 0.6, seed SDs of
-0, 5 and 10 points). Fisher's test on pooled rollouts rejected a true null far too often once
-seeds spread; the stratified two-stage bootstrap and a seed-level percentile bootstrap undercover
-at 3 seeds; this t interval held its size and coverage at every point (the table is in
-:mod:`tclewm_rl.analysis.stats_calibration`'s docstring and the README).
+Each arm's per-seed variance is floored at the rollouts' binomial variance at the stratum's pooled
+rate (:func:`binomial_floor`): seeds cannot truly agree more closely than their rollouts allow, and
+without the floor two seeds that both scored 3/20 would claim a zero-width interval.
+
+The method was chosen by simulation (``benchmarks/stats_calibration.py --replicates 4000``, the
+issue's design: 2 suites x 10 tasks, 3 seeds per arm, 200 rollouts per seed, base rates 0.3 and 0.6,
+seed SDs of 0, 5 and 10 points). With no true effect it rejected in 0.2–3.9 % of replicates per
+suite and on average, and its interval covered the true difference in 96.0–99.9 %, also with a
++10-point effect; with unequal seed spreads (10 or 8 against 2 points) it rejected in 3.2–4.5 %
+(without the floor: up to 5.2 %, coverage down to 94.8 %). Pooled Fisher rejected in 24–26 % at a
+seed SD of 5 points and 51–52 % at 10; the two-stage stratified bootstrap of results format 5 in
+8–10 % and 12–15 %; a seed-level percentile bootstrap in 15–20 % at every SD. A quasi-binomial model
+is 13–21 % narrower but rejects in 6.2–7.3 % when one arm's seeds spread more than the other's (it
+pools their dispersion). The floor costs nothing from a seed SD of 5 points on and makes the
+interval 10 % wider (more conservative) at 0.
 
 **Rollouts only** (a stratum with a single training seed, as in the budget pilot): there is no
 seed-level variance to estimate. The interval is the percentile bootstrap of rollouts within

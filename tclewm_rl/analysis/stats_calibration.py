@@ -20,6 +20,11 @@ p >= 0.10); and the methods of results format 5: Fisher's exact test on pooled r
 (``fisher``), the two-stage stratified bootstrap (``boot2``, its CI; its "test" is the CI excluding
 0) and Welch's interval with seed i of every stratum paired for the average (``welch_paired``).
 
+The study (4,000 replicates per point; the table is in the README) chose ``seed_t``: of the
+methods with a per-suite test, it alone kept its size at or below 5 % and its coverage at or above
+95 % at every point, unequal seed spreads between the arms included; see
+:mod:`tclewm_rl.analysis.stats` for the figures and the reasons against the others.
+
 Examples:
     >>> rng = np.random.default_rng(0)
     >>> sim = simulate(rng, 4, base=(0.3, 0.6), effect=0.0, seed_sd=0.05)
