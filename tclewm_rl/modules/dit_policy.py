@@ -138,6 +138,13 @@ class DiTHeadConfig:
     mlp_ratio: float = dataclasses.field(default=4.0, metadata={"help": "MLP hidden = mlp_ratio·width"})
     dropout: float = dataclasses.field(default=0.0, metadata={"help": "attention/MLP dropout"})
     time_freq_dim: int = dataclasses.field(default=128, metadata={"help": "sinusoidal size for γ"})
+    task_id_offset: int = dataclasses.field(
+        default=0,
+        metadata={
+            "help": "added to every task id before the task embedding: a head that numbers the tasks of "
+            "several suites as one (the all-suites comparison) reads each suite's own task ids"
+        },
+    )
 
     def __post_init__(self):
         for name in ("token_dim", "num_tasks", "action_dim", "horizon", "num_visual_tokens", "width"):
@@ -145,6 +152,8 @@ class DiTHeadConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if self.depth < 1:
             raise ValueError(f"depth={self.depth} must be >= 1")
+        if self.task_id_offset < 0:
+            raise ValueError(f"task_id_offset={self.task_id_offset} must be >= 0")
         if self.heads < 1 or self.width % self.heads:
             raise ValueError(f"width={self.width} must be a positive multiple of heads={self.heads}")
         if self.mlp_ratio <= 0:
@@ -381,6 +390,8 @@ class DiTHead(nn.Module):
         task embedding; with ``gammas`` (1-D: the flow times a sampler will query, e.g. its Euler
         grid) also the AdaLN modulations of those times, computed in one batched call.
         ``tokens`` [*, N, C], ``task_id`` [*]."""
+        if self.cfg.task_id_offset:
+            task_id = task_id + self.cfg.task_id_offset  # the numbering the embedding was trained in
         self._check(tokens, task_id)
         batch = tokens.shape[:-2]
         mem = self.token_norm(

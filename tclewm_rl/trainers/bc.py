@@ -148,6 +148,17 @@ class TrainBCConfig(TrainConfig):
         "exclude chunk steps past the episode end from the loss (default: learn to hold the last action)",
     )
     oracle_token_dim: int = _f(64, "token width of the oracle-state baseline")
+    action_stats: str = _f(
+        "",
+        "dataset whose action mean/std normalise the actions (default: the training data's); the all-suites "
+        "comparison passes the union of its suites",
+    )
+    task_id_offset: int = _f(
+        0,
+        "added to the data's and the env's task ids before the head's task embedding (the all-suites "
+        "comparison numbers the tasks of several suites as one)",
+    )
+    num_tasks: int = _f(0, "entries of the head's task embedding (0: as many as the data's task ids need)")
     seed: int = _f(0, "seed of head init, random encoder and frame sampling")
     precision: Literal["auto", "fp32", "bf16"] = _f(
         "auto", "auto = bf16 on GPUs that support it and, with --fast, on AMX/AVX512-BF16 CPUs; else fp32"
@@ -176,7 +187,7 @@ class TrainBCConfig(TrainConfig):
             at_least_1=("steps", "batch_size", "horizon", "euler_steps", "grid", "log_every", "ckpt_every",
                         "oracle_token_dim", "eval_workers"),
             at_least_0=("val_every", "val_batches", "stop_after", "eval_rollouts", "eval_max_tasks",
-                        "threads"),
+                        "threads", "task_id_offset", "num_tasks"),
         )  # fmt: skip
         if self.encoder not in ("wm", "random", "oracle"):
             raise ValueError(f"encoder={self.encoder!r} must be 'wm', 'random' or 'oracle'")
@@ -363,15 +374,29 @@ class BCTrainer:
         self.device = resolve_device(cfg.device)
         self.precision = resolve_bc_precision(cfg.precision, self.device, fast=cfg.fast)
         self.dataset = dataset
-        if keys.ACTION not in dataset.stats:
-            raise ValueError(f"dataset {dataset.path} has no action statistics; is it empty?")
-        stats = dataset.stats[keys.ACTION]
+        stats_ds = dataset
+        if cfg.action_stats:
+            from tclewm_rl.data import DemoDataset
+
+            stats_ds = DemoDataset.open(cfg.action_stats)
+        if keys.ACTION not in stats_ds.stats:
+            raise ValueError(f"dataset {stats_ds.path} has no action statistics; is it empty?")
+        stats = stats_ds.stats[keys.ACTION]
         if stats["mean"].numel() != keys.ACTION_DIM:
             raise ValueError(
-                f"dataset {dataset.path} has {stats['mean'].numel()}-D actions; the policy emits "
+                f"dataset {stats_ds.path} has {stats['mean'].numel()}-D actions; the policy emits "
                 f"{keys.ACTION_DIM}-D end-effector-delta actions"
             )
-        num_tasks = max(int(dataset.episode_task_ids.max()) + 1, len(dataset.manifest.get("tasks") or []))
+        needed = cfg.task_id_offset + max(
+            int(dataset.episode_task_ids.max()) + 1, len(dataset.manifest.get("tasks") or [])
+        )
+        num_tasks = cfg.num_tasks or needed
+        if num_tasks < cfg.task_id_offset + int(dataset.episode_task_ids.max()) + 1:
+            raise ValueError(
+                f"num_tasks={cfg.num_tasks} is too few for the task ids of {dataset.path} (up to "
+                f"{int(dataset.episode_task_ids.max())}) shifted by task_id_offset={cfg.task_id_offset}; "
+                f"raise --num-tasks to >= {cfg.task_id_offset + int(dataset.episode_task_ids.max()) + 1}"
+            )
         self.encoder_info: dict[str, Any] = {"kind": cfg.encoder}
         self.state_keys: list = []
         seed_everything(cfg.seed)
@@ -388,6 +413,7 @@ class BCTrainer:
                 num_tasks=num_tasks,
                 horizon=cfg.horizon,
                 num_visual_tokens=int(inputs.shape[-2]),
+                task_id_offset=cfg.task_id_offset,
             )
             seed_everything(cfg.seed)  # head init independent of whether the cache was hit
             self.policy = make_bc_policy(
@@ -468,7 +494,7 @@ class BCTrainer:
         mean, std = ref.mean(0), ref.std(0, correction=0)
         head_cfg = DiTHeadConfig.preset(
             cfg.preset, token_dim=cfg.oracle_token_dim, num_tasks=num_tasks, horizon=cfg.horizon,
-            num_visual_tokens=len(dims),
+            num_visual_tokens=len(dims), task_id_offset=cfg.task_id_offset,
         )  # fmt: skip
         self.encoder_info = {"kind": "oracle", "state_keys": [list(k) for k in self.state_keys], "dims": dims}
         head = OracleStateHead(head_cfg, dims, mean, std)

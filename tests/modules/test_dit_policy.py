@@ -162,3 +162,17 @@ def test_head_under_cpu_bf16_autocast_matches_fp32():
     v.float().pow(2).mean().backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
     assert (v.float() - ref).norm() / ref.norm() < 0.05
+
+
+def test_task_id_offset_shifts_the_task_embedding_lookup():
+    """A head whose tasks are numbered in a union of suites reads each suite's own ids (0-based)."""
+    base = dict(token_dim=16, num_tasks=6, width=32, depth=1, heads=2, num_visual_tokens=3)
+    plain, shifted = DiTHead(DiTHeadConfig(**base)), DiTHead(DiTHeadConfig(**base, task_id_offset=4))
+    shifted.load_state_dict(plain.state_dict())
+    x, g, tok = torch.randn(2, 8, 7), torch.rand(2), torch.randn(2, 3, 16)
+    own = torch.tensor([0, 1])
+    assert torch.equal(shifted(x, g, tok, own), plain(x, g, tok, own + 4))
+    with pytest.raises(ValueError, match="task_id values must be in"):
+        shifted(x, g, tok, torch.tensor([0, 2]))  # 2 + 4 is outside the 6 entries
+    with pytest.raises(ValueError, match="task_id_offset=-1"):
+        DiTHeadConfig(**base, task_id_offset=-1)

@@ -400,3 +400,30 @@ def test_fast_step_equals_the_eager_step(setup, tmp_path):
     diff = sum((w_eager[k].double() - w_fast[k].double()).square().sum() for k in w_eager)
     step = sum((w_eager[k].double() - w0[k].double()).square().sum() for k in w_eager)
     assert step > 0 and (diff / step).sqrt() < 1e-2
+
+
+def test_union_task_numbering_and_action_statistics_from_another_dataset(setup, tmp_path):
+    """The all-suites comparison's BC head: trained on one suite's data with the tasks numbered in a union
+    of suites (task_id_offset, num_tasks) and the union's action statistics (action_stats)."""
+    other = make_dataset(tmp_path / "other", episodes=4, seed=3)  # stands for the union of the suites
+    cfg = _cfg(setup, tmp_path / "u", task_id_offset=5, num_tasks=9, action_stats=str(other))
+    trainer = BCTrainer(cfg, DemoDataset.open(setup["data"]))
+    head = trainer.policy.head.cfg
+    assert (head.num_tasks, head.task_id_offset) == (9, 5)
+    union_mean = DemoDataset.open(other).stats["action"]["mean"]
+    assert torch.allclose(trainer.policy.normalizer.mean, union_mean)
+    assert not torch.allclose(union_mean, DemoDataset.open(setup["data"]).stats["action"]["mean"])
+    # the data's own ids (0, 1) are looked up as 5, 6 in the embedding, in training and at inference
+    from tclewm_rl import keys
+    from tclewm_rl.modules.policy import VISUAL_TOKENS
+
+    batch = trainer.data.sample(32)
+    ids = batch[keys.TASK_ID]
+    assert set(ids.tolist()) == {0, 1}
+    ctx = trainer.policy.head.prepare(batch[VISUAL_TOKENS], trainer.policy.task_ids(batch, ids.shape))
+    assert torch.equal(ctx["task"], trainer.policy.head.task_emb(ids + 5))
+    trainer.update(batch)  # and it trains
+    with pytest.raises(ValueError, match="num_tasks=6 is too few"):
+        BCTrainer(_cfg(setup, tmp_path / "v", task_id_offset=5, num_tasks=6), DemoDataset.open(setup["data"]))
+    default = _cfg(setup, tmp_path / "w")
+    assert (default.task_id_offset, default.num_tasks, default.action_stats) == (0, 0, "")  # the data's own
