@@ -13,6 +13,10 @@
     python examples/compare.py --suite spatial --suite goal --seeds 3 --preset decisive \
         --budget ~/runs/pilot/budget.json --out ~/runs/decisive   # the comparison at that budget
     python examples/compare.py --suite spatial --out ~/runs/decisive --plan   # what is done, running, to do
+    python examples/compare.py --setting single-task --suite long --seeds 2 --preset cpu \
+        --demos-per-task 50 --precision fp32 --out ~/runs/single_long   # one WM + BC head per task
+    python examples/compare.py --setting all-suites --suite spatial --suite object --suite goal \
+        --suite long --out ~/runs/all_suites   # one WM on the 40 tasks, then one BC head per suite
 
 Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
 finished one), so re-running the same command resumes a killed run and skips finished stages,

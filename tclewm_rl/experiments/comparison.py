@@ -21,6 +21,17 @@ training seeds per suite and on average, with the rollouts per arm; Δ(TC − Ra
 random) with a stratified-bootstrap 95 % CI and Fisher's exact p (:mod:`tclewm_rl.analysis.stats`,
 ``results.json["statistics"]``); the representation summary, figure links, compute per stage).
 
+Settings (``setting``, the paper's three task aggregations): ``suite`` (the default, above: one
+world model and one BC head per suite), ``single-task`` (per task of every suite its own collection,
+world models, BC heads, evaluations and analyses, each on that task's demonstrations only, BC
+:data:`SINGLE_TASK_BC_STEPS` steps unless ``bc_steps`` is given; the tables have a column per task
+and every (task, training seed) is an independent unit of the statistics) and ``all-suites`` (the
+suites' collections joined by a ``union`` stage, one world model per method and seed on it, then per
+suite the BC heads on its own demonstrations, with the union's task ids and action statistics, its
+evaluations and analyses). Stages are content-addressed whatever the setting: a stage two settings
+compute alike (a suite restricted to one task and that task's single-task run train the same world
+models) is one stage, and the suite setting's keys are those it had before settings existed.
+
 Presets: ``cpu`` and ``paper`` (:data:`~tclewm_rl.experiments.presets.COMPARE_PRESETS`), and
 ``decisive``, whose demonstrations per task and WM / BC steps come from the ``budget.json`` of the
 pilot (:mod:`tclewm_rl.experiments.pilot`, ``--budget``) rather than from this file.
@@ -73,6 +84,7 @@ from tclewm_rl.experiments.stages import (
     eval_stage,
     native_bf16,
     stage_precision,
+    union_stage,
     wm_stage,
 )
 
@@ -80,17 +92,56 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "COMPARE_PRESETS",
+    "SETTINGS",
     "STAGES",
     "CompareConfig",
+    "Group",
     "StageCache",
     "Baseline",
     "Variant",
     "make_baselines",
+    "make_groups",
     "make_variants",
     "run_comparison",
 ]
 
 STAGES: tuple[str, ...] = ("collect", "wm", "bc", "eval", "analyze", "report")
+SETTINGS: tuple[str, ...] = ("suite", "single-task", "all-suites")  # the paper's task aggregations
+SINGLE_TASK_BC_STEPS = 4000  # the paper's BC steps per task in the single-task setting
+UNION_LABEL = "all-suites"  # the run label of the union's world models
+
+
+@dataclass(frozen=True)
+class Group:
+    """What one collection of demonstrations serves: a suite (settings ``suite`` and ``all-suites``) or
+    one task of a suite (``single-task``), named as the results tables name it (``goal``,
+    ``long/<task>``), with the tasks it trains on and is evaluated on (None: every task of the suite)."""
+
+    name: str
+    suite: str
+    tasks: tuple[str, ...] | None
+
+
+def make_groups(cfg: CompareConfig) -> list[Group]:
+    """The groups of ``cfg``'s setting, in ``--suite`` order (each suite's tasks in ``--tasks`` or task-id
+    order).
+
+    Examples:
+        >>> cfg = CompareConfig(suite=["smoke"], tasks=["open_drawer", "close_drawer"], setting="single-task")
+        >>> [g.name for g in make_groups(cfg)]
+        ['smoke/open_drawer', 'smoke/close_drawer']
+    """
+    from tclewm_rl.envs import list_tasks
+
+    out = []
+    for suite in cfg.suite:
+        tasks = cfg.suite_tasks(suite)
+        if cfg.setting != "single-task":
+            out.append(Group(suite, suite, None if tasks is None else tuple(tasks)))
+            continue
+        for task in tasks if tasks is not None else list_tasks(suite):
+            out.append(Group(f"{suite}/{task}", suite, (task,)))
+    return out
 
 
 @dataclass
@@ -113,7 +164,19 @@ class CompareConfig:
     """
 
     suite: list[str] = _f(None, "suites to compare (repeat --suite or give several)")
-    tasks: list[str] | None = _f(None, "restrict every suite to these tasks (default: all tasks)")
+    tasks: list[str] | None = _f(
+        None,
+        "restrict the suites to these tasks: a bare name restricts every suite, SUITE/TASK only that "
+        "suite (default: all tasks)",
+    )
+    setting: Literal["suite", "single-task", "all-suites"] = _f(
+        "suite",
+        "task aggregation, the paper's three settings: suite (one world model and one BC head per suite, "
+        "on its tasks' demonstrations), single-task (one world model and one BC head per task, on that "
+        f"task's demonstrations only; BC {SINGLE_TASK_BC_STEPS} steps unless --bc-steps) or all-suites (one "
+        "world model on the union of every --suite's demonstrations, then one BC head per suite on its "
+        "frozen encoder, with the union's task ids and action statistics)",
+    )
     seeds: int = _f(3, "training seeds 0..N-1 of the world models and BC heads")
     preset: Literal["cpu", "paper", "decisive"] = _f(
         "decisive",
@@ -187,6 +250,19 @@ class CompareConfig:
             self.tasks = list(self.tasks)
             if not self.tasks:
                 raise ValueError("tasks=[] selects nothing; omit --tasks to use every task")
+            bad = [t for t in self.tasks if "/" in t and t.split("/", 1)[0] not in self.suite]
+            if bad:
+                raise ValueError(
+                    f"tasks={bad} name suites that are not compared ({self.suite}); write SUITE/TASK with "
+                    "one of the --suite, or a bare task name for every suite"
+                )
+        if self.setting not in SETTINGS:
+            raise ValueError(f"setting={self.setting!r} must be one of {list(SETTINGS)}")
+        if self.setting == "all-suites" and len(self.suite) < 2:
+            raise ValueError(
+                f"setting='all-suites' trains one world model on the union of several suites, got suite="
+                f"{self.suite}; name at least two --suite (one suite alone is --setting suite)"
+            )
         self.window = list(self.window or [PAPER_WINDOW])
         self.baselines = list(BASELINES if self.baselines is None else self.baselines)
         if self.baselines == ["none"]:
@@ -271,6 +347,8 @@ class CompareConfig:
         v = getattr(self, name)
         if v is not None:
             return v
+        if name == "bc_steps" and self.setting == "single-task":
+            return SINGLE_TASK_BC_STEPS  # the paper's, whatever the suite budget says
         if self.budget and name in BUDGET_KEYS:
             return self._budget_snapshot()[0][name]
         if self.budget and name == "precision":
@@ -295,6 +373,19 @@ class CompareConfig:
         """The pilot's budget file as read when this config was made (None without ``--budget``)."""
         return self._budget_snapshot()[2] if self.budget else None
 
+    def suite_tasks(self, suite: str) -> list[str] | None:
+        """The tasks of ``suite`` that ``tasks`` selects (bare names and ``suite/TASK`` entries, in the
+        given order), or None for every task."""
+        if self.tasks is None:
+            return None
+        mine = [t for t in self.tasks if "/" not in t or t.startswith(f"{suite}/")]
+        picked = [t.split("/", 1)[1] if "/" in t else t for t in mine]
+        if not picked:
+            raise ValueError(
+                f"tasks={self.tasks} select no task of suite {suite!r}; add {suite}/TASK or a bare task name"
+            )
+        return picked
+
     @property
     def model_preset(self) -> str:
         """The model-size / trainer preset (cpu or paper) of the WM and BC stages."""
@@ -308,49 +399,63 @@ class CompareConfig:
         return dataclasses.asdict(self)
 
 
-def _baseline_bc(cache, cfg, s, data, suite, lab, seed) -> None:
-    s["bc"][(lab, seed)] = bc_stage(cache, cfg, data, None, seed, f"{suite}/{lab}/seed{seed}", encoder=lab)
+def _baseline_bc(cache, cfg, s, data, group, lab, seed, union=None) -> None:
+    s["bc"][(lab, seed)] = bc_stage(
+        cache, cfg, data, None, seed, f"{group}/{lab}/seed{seed}", encoder=lab, union=union
+    )
 
 
-def _method_wm(cache, cfg, s, data, v, seed) -> None:
-    s["wm"][(v.label, seed)] = wm_stage(cache, cfg, data, v, seed)
+def _method_wm(cache, cfg, s, data, v, seed, label) -> None:
+    s["wm"][(v.label, seed)] = wm_stage(cache, cfg, data, v, seed, label=label)
 
 
-def _method_bc(cache, cfg, s, data, suite, lab, seed) -> None:
+def _method_bc(cache, cfg, s, data, group, lab, seed, union=None) -> None:
     wm = s["wm"][(lab, seed)]
-    s["bc"][(lab, seed)] = bc_stage(cache, cfg, data, wm, seed, f"{suite}/{lab}/seed{seed}")
+    s["bc"][(lab, seed)] = bc_stage(cache, cfg, data, wm, seed, f"{group}/{lab}/seed{seed}", union=union)
 
 
-def _eval_job(cache, cfg, s, suite, tasks, lab, seed) -> None:
+def _eval_job(cache, cfg, s, suite, tasks, group, lab, seed) -> None:
     bc = s["bc"][(lab, seed)]
-    s["eval"][(lab, seed)] = eval_stage(cache, cfg, suite, tasks, bc, f"{suite}/{lab}/seed{seed}")
+    s["eval"][(lab, seed)] = eval_stage(cache, cfg, suite, tasks, bc, f"{group}/{lab}/seed{seed}")
 
 
-def _analyze_job(cache, cfg, s, data, variants, suite, seed) -> None:
+def _analyze_job(cache, cfg, s, data, variants, group, seed) -> None:
     wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
     s["analyze"][seed] = analyze_stage(
-        cache, cfg, data, wms, f"{suite}/seed{seed}", random_seed=seed if "random" in cfg.baselines else None
+        cache, cfg, data, wms, f"{group}/seed{seed}", random_seed=seed if "random" in cfg.baselines else None
     )
 
 
 def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -> dict:
-    """The per-suite records in the order ``--order forward`` makes them (tables and reports follow
+    """The per-group records in the order ``--order forward`` makes them (tables and reports follow
     insertion order), whatever order the stages ran in."""
     wm_keys = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
     bc_keys = wm_keys + [(b.label, seed) for seed in range(cfg.seeds) for b in baselines]
     out = {}
-    for suite in cfg.suite:
-        if suite not in per_suite:
+    for g in make_groups(cfg):
+        if g.name not in per_suite:
             continue
-        s = per_suite[suite]
-        out[suite] = {
+        s = per_suite[g.name]
+        out[g.name] = {
             "collect": s["collect"],
             "wm": {k: s["wm"][k] for k in wm_keys if k in s["wm"]},
             "bc": {k: s["bc"][k] for k in bc_keys if k in s["bc"]},
             "eval": {k: s["eval"][k] for k in bc_keys if k in s["eval"]},
             "analyze": {k: s["analyze"][k] for k in range(cfg.seeds) if k in s["analyze"]},
+            **({"union": s["union"]} if s.get("union") else {}),
         }
     return out
+
+
+def _records(per_suite: dict) -> list[dict]:
+    """Every stage record of ``per_suite`` once (the all-suites world models are every suite's)."""
+    out: dict[str, dict] = {}
+    for s in per_suite.values():
+        recs = [s["collect"], *([s["union"]] if s.get("union") else [])]
+        recs += [r for k in ("wm", "bc", "eval", "analyze") for r in s[k].values()]
+        for r in recs:
+            out.setdefault(f"{r['stage']}-{r['key']}", r)
+    return list(out.values())
 
 
 def _warn_about_precision(cfg: CompareConfig) -> None:
@@ -397,39 +502,59 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
         STAGES[last],
     )
     t0 = time.perf_counter()
-    per_suite: dict[str, dict] = {}
+    per_suite: dict[str, dict] = {}  # per group (a suite, or a task in the single-task setting)
     rev = cfg.order == "reverse"
-    for suite in cfg.suite[::-1] if rev else cfg.suite:
-        s = per_suite[suite] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
-        s["collect"] = data = collect_stage(cache, cfg, suite)
+
+    def ordered(items):
+        """Forward's order, or its reverse: every kind of stage is walked over one canonical list,
+        so the two processes meet once per kind instead of queueing behind each other."""
+        items = list(items)
+        return items[::-1] if rev else items
+
+    method_jobs = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
+    by_label = {v.label: v for v in variants}
+    base_jobs = [(b.label, sd) for sd in range(cfg.seeds) for b in baselines]
+    groups = make_groups(cfg)
+    datas: dict[str, dict] = {}
+    union, shared = None, None
+    if cfg.setting == "all-suites":
+        # every suite's demonstrations, then one dataset of them all and the world models on it
+        for g in ordered(groups):
+            datas[g.name] = collect_stage(cache, cfg, g.suite, tasks=g.tasks)
+        union = union_stage(cache, cfg, {g.suite: datas[g.name] for g in groups})
+        shared = {"wm": {}}
+        if last >= STAGES.index("wm"):
+            run_jobs(cache, [
+                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, shared, union, by_label[lab], sd,
+                                                 f"{UNION_LABEL}/{lab}/seed{sd}"))
+                for lab, sd in ordered(method_jobs)
+            ])  # fmt: skip
+    for g in ordered(groups):
+        s = per_suite[g.name] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
+        data = datas.get(g.name) or collect_stage(cache, cfg, g.suite, tasks=g.tasks, label=g.name)
+        s["collect"] = data
         tasks = data["config"]["tasks"]
-
-        def ordered(items):
-            """Forward's order, or its reverse: every kind of stage is walked over one canonical list,
-            so the two processes meet once per kind instead of queueing behind each other."""
-            items = list(items)
-            return items[::-1] if rev else items
-
-        method_jobs = [(v.label, seed) for seed in range(cfg.seeds) for v in variants]
-        by_label = {v.label: v for v in variants}
-        base_jobs = [(b.label, sd) for sd in range(cfg.seeds) for b in baselines]
+        if shared is not None:
+            s["wm"] = shared["wm"]  # the world models of the union, shared by every suite
+            s["union"] = union
         jobs: list[Job] = []  # in this process's order of preference
         bc_jobs = [
-            Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, suite, lab, sd))
+            Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, g.name, lab, sd, union))
             for lab, sd in ordered(base_jobs)
         ] if last >= STAGES.index("bc") else []  # fmt: skip
         jobs += bc_jobs if rev else []  # first: the other process starts with the world models
-        if last >= STAGES.index("wm"):
+        if last >= STAGES.index("wm") and shared is None:
             jobs += [
-                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, s, data, by_label[lab], sd))
+                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, s, data, by_label[lab], sd,
+                                                 f"{g.name}/{lab}/seed{sd}"))
                 for lab, sd in ordered(method_jobs)
-            ]
+            ]  # fmt: skip
         if last >= STAGES.index("bc"):
             jobs += [
                 Job(
                     ("bc", lab, sd),
                     (("wm", lab, sd),),
-                    partial(_method_bc, cache, cfg, s, data, suite, lab, sd),
+                    partial(_method_bc, cache, cfg, s, data, g.name, lab, sd, union),
                 )
                 for lab, sd in ordered(method_jobs)
             ]
@@ -439,14 +564,14 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
                 Job(
                     ("eval", lab, sd),
                     (("bc", lab, sd),),
-                    partial(_eval_job, cache, cfg, s, suite, tasks, lab, sd),
+                    partial(_eval_job, cache, cfg, s, g.suite, tasks, g.name, lab, sd),
                 )
                 for lab, sd in ordered([*method_jobs, *base_jobs])
             ]
         if last >= STAGES.index("analyze"):
             jobs += [
                 Job(("analyze", sd), tuple(("wm", v.label, sd) for v in variants),
-                     partial(_analyze_job, cache, cfg, s, data, variants, suite, sd))
+                     partial(_analyze_job, cache, cfg, s, data, variants, g.name, sd))
                 for sd in ordered(range(cfg.seeds))
             ]  # fmt: skip
         run_jobs(cache, jobs)
@@ -454,7 +579,10 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     if last >= STAGES.index("report"):
         report_stage(cache, cfg, [*variants, *baselines], per_suite)
     if cfg.plan:
-        return {"stages": cache.events, "results": None, "plan": plan_markdown(cache.events)}
+        return {
+            "stages": cache.events, "results": None, "plan": plan_markdown(cache.events),
+            "records": _records(per_suite),  # with each stage's config and input keys
+        }  # fmt: skip
     results = None
     if last >= STAGES.index("report"):
         results = json.loads((Path(cfg.out) / "results.json").read_text())

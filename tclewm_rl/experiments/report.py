@@ -43,22 +43,32 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
                 upstream[f"{suite}/{stage}/{lab}/{seed}"] = r
         for seed, r in s["analyze"].items():
             upstream[f"{suite}/analyze/{seed}"] = r
+        if s.get("union"):  # the all-suites setting's dataset of every suite
+            upstream["union"] = s["union"]
     conf = {
         "format": RESULTS_FORMAT,
         "variants": [dataclasses.asdict(v) for v in variants],
         "seeds": cfg.seeds,
         "n_boot": cfg.n_boot,
     }
+    if cfg.setting != "suite":  # the setting's tables; the suite setting's key is as before settings
+        conf["setting"] = cfg.setting
     root = Path(cfg.out)
 
     def work(d: Path, resumed: bool) -> dict:
         agg = aggregate(cfg, variants, per_suite)
         timings: dict[str, dict] = {}
-        for r in upstream.values():
+        # once per stage: the all-suites setting's world models are upstream of every suite
+        stages, seen = {}, set()
+        for name, r in upstream.items():
+            if r["key"] not in seen:
+                seen.add(r["key"])
+                stages[name] = r
+        for r in stages.values():
             t = timings.setdefault(r["stage"], {"runs": 0, "seconds": 0.0})
             t["runs"] += 1
             t["seconds"] += float(r.get("seconds") or 0.0)
-        machines = stage_machines(upstream.values())
+        machines = stage_machines(stages.values())
         from tclewm_rl.config import describe_machine
 
         stage_times = [
@@ -69,7 +79,7 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
                 "finished": r.get("finished"),
                 "machine": describe_machine(r["machine"]) if r.get("machine") else None,
             }
-            for name, r in upstream.items()
+            for name, r in stages.items()
         ]
         results = {
             "format": RESULTS_FORMAT,
@@ -102,6 +112,7 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
                 }
                 for suite, s in per_suite.items()
             },
+            "setting": cfg.setting,
             "compute_seconds": timings,
             "stage_seconds": stage_times,  # the wall time of every stage, as recorded when it ran
             "machines": machines,

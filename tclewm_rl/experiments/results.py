@@ -21,8 +21,17 @@ from tclewm_rl.experiments.stages import eval_counts
 if TYPE_CHECKING:
     from tclewm_rl.experiments.comparison import CompareConfig
 
-__all__ = ["REPRESENTATION_KEYS", "RESULTS_FIGURE", "aggregate", "machines_md", "markdown", "stage_times_md"]
+__all__ = ["REPRESENTATION_KEYS", "RESULTS_FIGURE", "aggregate", "machines_md", "markdown", "stage_times_md",
+           "units"]  # fmt: skip
 
+# what a results table's columns are in each task-aggregation setting but the default (suite)
+SETTING_LINES = {
+    "single-task": "Setting `single-task`: one world model and one BC head per task, each trained on that "
+    "task's demonstrations only; each (task, training seed) is an independent unit.",
+    "all-suites": "Setting `all-suites`: one world model per method and seed on the union of every suite's "
+    "demonstrations, then one BC head per suite on its frozen encoder (the union's task ids and action "
+    "statistics).",
+}
 RESULTS_FIGURE = "results.png"  # beside results.md / results.json (analysis.plots.plot_comparison)
 # Rows of the representation summary (keys of analyze_checkpoints' report.json "scalars").
 REPRESENTATION_KEYS: tuple[str, ...] = (
@@ -148,6 +157,28 @@ def _eval_outputs(s: dict, label: str, seed: int) -> dict:
     return s["eval"].get((label, seed), {}).get("outputs", {})
 
 
+def units(cfg: CompareConfig, variants: list, per_suite: dict) -> list[dict]:
+    """One record per independent unit of the comparison: an arm's policy of one training seed on one
+    group (a suite, or in the single-task setting one task, which trains its own world model and BC
+    head), with its success counts per task and in all. The seed-level statistics take these units
+    (with 2 seeds, a single-task comparison on 10 tasks has 20 units per arm, not 2)."""
+    out = []
+    for v in variants:
+        for group, s in per_suite.items():
+            tasks = s["collect"]["config"]["tasks"]
+            for seed in range(cfg.seeds):
+                rec = s["eval"].get((v.label, seed))
+                if rec is None or not rec.get("outputs", {}).get("results"):
+                    continue
+                succ, roll = eval_counts(rec, tasks)
+                out.append({
+                    "arm": v.label, "group": group, "suite": s["collect"]["config"]["suite"], "seed": seed,
+                    "successes": int(sum(succ)), "rollouts": int(sum(roll)),
+                    "tasks": {t: {"successes": a, "rollouts": b} for t, a, b in zip(tasks, succ, roll)},
+                })  # fmt: skip
+    return out
+
+
 def aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
     """``variants``: every row of the table, methods (:class:`Variant`) and baselines (:class:`Baseline`)."""
     success: dict[str, dict] = {}
@@ -226,6 +257,7 @@ def aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
         "success": success,
         "delta": delta,
         "statistics": _statistics(cfg, variants, per_suite),
+        "units": units(cfg, variants, per_suite),
         "stagewise": stagewise,
         "per_task": per_task,
         "representation": representation,
@@ -241,7 +273,9 @@ def markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, tim
     lines = [
         "# Raw LeWM vs TC-LeWM",
         "",
-        f"Preset `{cfg.preset}`; suites {', '.join(suites)}; {cfg.seeds} training seed(s); "
+        *([SETTING_LINES[cfg.setting], ""] if cfg.setting != "suite" else []),
+        f"Preset `{cfg.preset}`; {'tasks' if cfg.setting == 'single-task' else 'suites'} "
+        f"{', '.join(suites)}; {cfg.seeds} training seed(s); "
         f"{cfg.resolved('demos_per_task')} demonstrations per task; evaluation: "
         f"{cfg.resolved('rollouts_per_task')} init states × {cfg.resolved('eval_seeds')} seed(s) per task.",
         "",

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -36,6 +36,7 @@ __all__ = [
     "eval_stage",
     "native_bf16",
     "stage_precision",
+    "union_stage",
     "wm_config",
     "wm_stage",
 ]
@@ -47,11 +48,18 @@ def _image_size(preset: str) -> int:
     return int(get_preset(preset).encoder.image_size)
 
 
-def collect_stage(cache: StageCache, cfg: CompareConfig, suite: str) -> dict:
+def collect_stage(
+    cache: StageCache, cfg: CompareConfig, suite: str, *, tasks: Sequence[str] | None = None, label: str = ""
+) -> dict:
+    """Expert demonstrations of ``tasks`` of ``suite`` (default: the tasks ``cfg.tasks`` selects, else
+    all). The same tasks, demonstrations per task, image size and seeds give the same stage, whichever
+    setting asks for it."""
     from tclewm_rl.collectors import CollectConfig, collect_demonstrations
     from tclewm_rl.envs import list_tasks
 
-    tasks = list(cfg.tasks) if cfg.tasks is not None else list_tasks(suite)
+    if tasks is None:
+        tasks = cfg.suite_tasks(suite)
+    tasks = list(tasks) if tasks is not None else list_tasks(suite)
     if not tasks:
         raise ValueError(f"suite {suite!r} has no tasks (yet); choose another --suite")
     conf = {
@@ -86,7 +94,7 @@ def collect_stage(cache: StageCache, cfg: CompareConfig, suite: str) -> dict:
         }
 
     _warn_about_other_collections(cache, conf)
-    return cache.run("collect", conf, {}, work, label=suite)
+    return cache.run("collect", conf, {}, work, label=label or suite)
 
 
 def _warn_about_other_collections(cache: StageCache, conf: dict) -> None:
@@ -168,8 +176,12 @@ _WM_NON_KEY = {
     "progress",
     "threads",
 }
+UNION_FORMAT = 1  # bump when the union dataset's layout changes
+# the all-suites setting's union numbering of the task ids (0: the dataset's own numbering)
+_BC_UNION_FIELDS = ("task_id_offset", "num_tasks")
 _BC_NON_KEY = {
     "wm_checkpoint",
+    "action_stats",  # a path (the union's dataset): the union stage is an input of the BC stage instead
     # where the random encoder's architecture comes from (a WM checkpoint of the preset, or the
     # preset itself); the stage's "preset" key field already fixes the architecture
     "random_architecture",
@@ -204,7 +216,9 @@ _EVAL_NON_KEY = {
 }
 
 
-def wm_stage(cache: StageCache, cfg: CompareConfig, data: dict, v: Variant, seed: int) -> dict:
+def wm_stage(
+    cache: StageCache, cfg: CompareConfig, data: dict, v: Variant, seed: int, *, label: str = ""
+) -> dict:
     from tclewm_rl.trainers.world_model import CHECKPOINT_NAME, train_world_model
 
     base = wm_config(cfg, v, seed)
@@ -232,13 +246,13 @@ def wm_stage(cache: StageCache, cfg: CompareConfig, data: dict, v: Variant, seed
             "precision": summary["precision"],
         }
 
-    return cache.run(
-        "wm", conf, {"data": data}, work, label=f"{data['config']['suite']}/{v.label}/seed{seed}"
-    )
+    label = label or f"{data['config']['suite']}/{v.label}/seed{seed}"
+    return cache.run("wm", conf, {"data": data}, work, label=label)
 
 
 def data_dir(cache: StageCache, data: dict) -> str:
-    return str((cache.path("collect", data["key"]) / data["outputs"]["data"]).absolute())
+    """The dataset directory of a ``collect`` or ``union`` stage's record."""
+    return str((cache.path(data.get("stage", "collect"), data["key"]) / data["outputs"]["data"]).absolute())
 
 
 def bc_stage(
@@ -250,10 +264,15 @@ def bc_stage(
     label: str,
     *,
     encoder: Literal["wm", "random", "oracle"] = "wm",
+    union: dict | None = None,
 ) -> dict:
     """BC on the frozen encoder of ``wm`` (``encoder="wm"``), on an untrained encoder of ``wm``'s
     architecture seeded with ``seed`` (``"random"``: ``wm`` only supplies the architecture, which
-    the preset fixes, so it is not an input of the stage), or on oracle state (``wm`` unused)."""
+    the preset fixes, so it is not an input of the stage), or on oracle state (``wm`` unused).
+
+    With ``union`` (the all-suites setting's :func:`union_stage`), BC still trains on ``data`` (one
+    suite's demonstrations) but with the union's task ids (the suite's offset in the union added to
+    its own) and the union's action statistics."""
     from tclewm_rl.trainers.bc import CHECKPOINT_NAME, TrainBCConfig, train_bc
 
     over = {k: v for k, v in (("steps", cfg.resolved("bc_steps")), ("batch_size", cfg.bc_batch_size)) if v}
@@ -263,6 +282,13 @@ def bc_stage(
     # a random encoder without a WM stage takes the preset's architecture (the same weights: the
     # architecture and the seed fix them)
     arch = cfg.model_preset if encoder == "random" and not wm else ""
+    if union is not None:
+        suite = data["config"]["suite"]
+        over |= dict(
+            action_stats=data_dir(cache, union),
+            task_id_offset=int(union["config"]["offsets"][suite]),
+            num_tasks=int(union["config"]["num_tasks"]),
+        )
     base = TrainBCConfig.from_preset(
         cfg.model_preset, wm_checkpoint=wm_ckpt if encoder != "oracle" else "", encoder=encoder,
         random_architecture=arch,
@@ -270,7 +296,12 @@ def bc_stage(
         **over,
     )  # fmt: skip
     conf = {k: val for k, val in base.to_dict().items() if k not in _BC_NON_KEY}
+    for k in _BC_UNION_FIELDS:  # in the key only where set: every other BC stage keeps its key
+        if conf.get(k) == 0:
+            conf.pop(k)
     inputs = {"data": data, "wm": wm} if encoder == "wm" else {"data": data}
+    if union is not None:
+        inputs["union"] = union  # whose action statistics and task numbering the head uses
 
     def work(d: Path, resumed: bool) -> dict:
         ckpt = d / CHECKPOINT_NAME
@@ -396,6 +427,80 @@ def analyze_stage(
 
     inputs = {"data": data, **{f"wm/{k}": r for k, r in wms.items()}}
     return cache.run("analyze", conf, inputs, work, label=label)
+
+
+UNION_CHUNK = 64  # episodes copied per commit of the union dataset
+
+
+def union_stage(cache: StageCache, cfg: CompareConfig, datas: Mapping[str, dict]) -> dict:
+    """One dataset of every suite's demonstrations (the all-suites setting's world-model data).
+
+    ``datas`` maps each suite, in ``--suite`` order, to its ``collect`` record. The union numbers the
+    tasks across suites: a task's id is its id within its suite plus the suite's offset, the number of
+    tasks of the suites before it (``offsets``; ``num_tasks`` in all), so that the ids of different
+    suites never coincide. Its action statistics are those of every suite's demonstrations together;
+    the BC heads of the setting read both (:func:`bc_stage` with ``union``).
+    """
+    from tclewm_rl import keys
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.data.dataset import str_to_key
+    from tclewm_rl.envs import list_tasks
+
+    offsets, n = {}, 0
+    for suite in datas:
+        offsets[suite] = n
+        n += len(list_tasks(suite))
+    conf = {
+        "format": UNION_FORMAT,
+        "suites": {s: list(r["config"]["tasks"]) for s, r in datas.items()},
+        "offsets": offsets,
+        "num_tasks": n,
+    }
+
+    def work(d: Path, resumed: bool) -> dict:
+        sources = {s: DemoDataset.open(data_dir(cache, r)) for s, r in datas.items()}
+        first = next(iter(sources.values())).manifest
+        # the keys every suite records: privileged object poses differ per suite (the oracle baseline
+        # and the analyses read each suite's own collection, never the union)
+        common = [k for k in first["schema"] if all(k in ds.schema for ds in sources.values())]
+        dropped = sorted({k for ds in sources.values() for k in ds.schema} - set(common))
+        names = {
+            f"{s}/{name}": offsets[s] + int(tid)
+            for s, ds in sources.items()
+            for tid, name in sorted(ds.task_names.items())
+        }
+        union = DemoDataset.create(
+            d / "data",
+            capacity=sum(ds.num_frames for ds in sources.values()),
+            info={
+                "suite": "+".join(sources),
+                "tasks": list(names),
+                "task_ids": names,  # explicit: the union's ids are not positions in a suite's registry
+                "env_config": first.get("env_config"),
+                "source": {
+                    "kind": "union",
+                    "suites": {s: r["key"] for s, r in datas.items()},
+                    "dropped_keys": dropped,
+                },  # fmt: skip
+            },
+            overwrite=True,  # an unfinished attempt starts over
+            val_fraction=first["split"]["val_fraction"],
+            split_seed=first["split"]["seed"],
+        )
+        for s, ds in sources.items():
+            infos = ds.manifest["episodes"]["info"]
+            for lo in range(0, ds.num_episodes, UNION_CHUNK):
+                eps, info = [], []
+                for e in range(lo, min(lo + UNION_CHUNK, ds.num_episodes)):
+                    ep = ds.episode(e).select(*(str_to_key(k) for k in common)).clone()
+                    ep.set(keys.TASK_ID, ep.get(keys.TASK_ID) + offsets[s])
+                    eps.append(ep)
+                    info.append({**(infos[e] or {}), "suite": s, "source_episode": e})
+                union.append_episodes(eps, episode_info=info)
+        union.set_status("complete")
+        return {"data": "data", "episodes": int(union.num_episodes), "frames": int(union.num_frames)}
+
+    return cache.run("union", conf, dict(datas), work, label="+".join(datas))
 
 
 def eval_counts(rec: dict, tasks: Sequence[str]) -> tuple[list[int], list[int]]:
