@@ -24,7 +24,9 @@ if TYPE_CHECKING:
 __all__ = ["RESULTS_FORMAT", "report_stage", "results_figure"]
 
 # 3: per-stage wall times, concrete precision; 4: per-task success; 5: every arm's success with a CI
-RESULTS_FORMAT = "tclewm-rl/compare/5"
+# 6: seed-level statistics (t over training seeds, its CI inverting its p) wherever >= 2 seeds per arm,
+#    "rollouts only" labelled where one seed
+RESULTS_FORMAT = "tclewm-rl/compare/6"
 
 
 def results_figure(results: dict, root: Path) -> Path:

@@ -98,16 +98,17 @@ def _delta_cell(e: dict | None) -> str:
         return "–"
     lo, hi = e["ci"]
     cell = f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {e['p']:.3g}"
-    if e.get("welch"):
-        wlo, whi = e["welch"]["ci"]
-        cell += f"; t over seeds [{100 * wlo:+.1f}, {100 * whi:+.1f}]"
-    return cell
+    # one training seed somewhere: the CI and p see only these policies' rollouts (analysis.stats)
+    return cell + " (rollouts only)" if e.get("method") == "rollouts only" else cell
 
 
 def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
-    """Per-arm success with rollouts, and Δ with a stratified-bootstrap 95 % CI and Fisher's p for
-    every TC arm vs its Raw partner and every trained arm vs the random encoder
-    (:mod:`tclewm_rl.analysis.stats`). Arms without every (suite, seed) evaluation are left out."""
+    """Per-arm success with rollouts and a 95 % CI, and Δ with a 95 % CI and p for every TC arm vs
+    its Raw partner and every trained arm vs the random encoder (:mod:`tclewm_rl.analysis.stats`):
+    with >= 2 training seeds per arm the seed-level t test and the interval it inverts (the
+    training seed, or in the single-task setting the (task, seed) pair, as the unit), with one seed
+    the rollouts-only bootstrap and Fisher's p. Arms without every (group, seed) evaluation are
+    left out."""
     from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms
 
     suites = list(per_suite)
@@ -127,7 +128,7 @@ def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
             counts[a.label] = Arm.from_counts(succ, roll)
     out_arms = {}
     for j, (lab, arm) in enumerate(counts.items()):
-        # per arm a fixed bootstrap stream, apart from the comparisons' (seeds 0, 1, ...)
+        # per arm a fixed bootstrap stream (rollouts only), apart from the comparisons' (seeds 0, 1, ...)
         summ = arm_summary(arm, n_boot=cfg.n_boot, seed=_ARM_BOOT_SEED + j)
         out_arms[lab] = {**dict(zip(suites, summ["suites"])), "avg": summ["avg"]}
     pairs = []
@@ -144,7 +145,7 @@ def _statistics(cfg: CompareConfig, arms: Sequence, per_suite: dict) -> dict:
         d = compare_arms(counts[a], counts[b], n_boot=cfg.n_boot, seed=i)
         comparisons.append(
             {"a": a, "b": b, **{su: e for su, e in zip(suites, d["suites"])}, "avg": d["avg"],
-             **{k: d[k] for k in ("n_boot", "confidence", "seed", "method")}}
+             **{k: d[k] for k in ("n_boot", "confidence", "seed", "method", "method_text")}}
         )  # fmt: skip
     return {"arms": out_arms, "comparisons": comparisons}
 
@@ -305,8 +306,8 @@ def markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, tim
     lines += ["", "Std is the sample standard deviation over training seeds (0 with one seed).", ""]
     if any("ci" in (st["arms"].get(v.label, {}).get(s) or {}) for v in variants for s in suites):
         lines += [
-            "Success rate (%) — 95 % CI (the stratified bootstrap of the differences below), "
-            "successes / rollouts",
+            "Success rate (%) — 95 % CI (the method of the differences below: t over training seeds, "
+            "or rollouts only with one seed), successes / rollouts",
             "",
             "| Method | " + " | ".join(suites) + " | Avg. |",
             "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
@@ -325,11 +326,17 @@ def markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, tim
         lines += [
             "## Differences (percentage points): Δ [95 % CI], p",
             "",
-            f"CI: stratified bootstrap ({c0['n_boot']} resamples; training seeds resampled within each arm, "
-            "rollouts within each (task, seed)), percentile interval. p: two-sided Fisher exact test on "
-            "the pooled success counts (rollouts as independent draws). t over seeds: Welch's t interval "
-            "from the per-seed successes (the seeds as units; conservative with 3 seeds). Avg.: mean of "
-            "the per-suite Δ.",
+            (
+                "CI and p: the seed-level t test over training seeds and the interval it inverts (p < 0.05 "
+                "exactly when the 95 % CI excludes 0; Welch–Satterthwaite df, each arm's seed variance at "
+                "least its rollouts' binomial variance; the average's variance is the sum of the groups' "
+                "over their number squared: independent runs, no seed paired across groups)."
+                if c0["method"] == "seed level"
+                else f"Rollouts only (one training seed): CI from the bootstrap of rollouts ({c0['n_boot']} "
+                "resamples within each (task, seed)), p from Fisher's exact test on the pooled counts; "
+                "neither carries seed-to-seed variance."
+            )
+            + " Avg.: mean of the per-group Δ.",
             "",
             "| Comparison | " + " | ".join(suites) + " | Avg. |",
             "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
