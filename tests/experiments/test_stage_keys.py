@@ -25,7 +25,8 @@ from tclewm_rl.experiments import comparison as compare
 
 BASE = dict(suite=["spatial"], seeds=2, device="cpu", progress=False)
 
-# (stage, label) -> key, label as the plan lists it; computed on 25482cc.
+# (stage, label) -> key, label as the plan lists it; computed on 25482cc. The report's keys are those of
+# RESULTS_FORMAT tclewm-rl/compare/6 (8e529c6: seed-level statistics); format 5's are beside them.
 GOLDEN: dict[str, dict[tuple[str, str], str]] = {
     "cpu-fp32": {
         ("collect", "spatial"): "adb2fd9e1f98a5f9",
@@ -51,7 +52,7 @@ GOLDEN: dict[str, dict[tuple[str, str], str]] = {
         ("eval", "spatial/oracle/seed1"): "28f7c0d2e37396df",
         ("analyze", "spatial/seed0"): "111e50cf16ce3be3",
         ("analyze", "spatial/seed1"): "b93458226ee1c531",
-        ("report", "report"): "6f50bbc336938d88",
+        ("report", "report"): "029715d79945d79c",  # results format 6 (25482cc: 6f50bbc336938d88)
     },
     "cpu-bf16": {
         ("collect", "spatial"): "adb2fd9e1f98a5f9",
@@ -77,7 +78,7 @@ GOLDEN: dict[str, dict[tuple[str, str], str]] = {
         ("eval", "spatial/oracle/seed1"): "9397047b6b787e98",
         ("analyze", "spatial/seed0"): "9893f93b697030ed",
         ("analyze", "spatial/seed1"): "c59759b02c69fe56",
-        ("report", "report"): "004521cd93a9d13b",
+        ("report", "report"): "cdd95813829ef1ae",  # results format 6 (25482cc: 004521cd93a9d13b)
     },
     "decisive-fp32": {
         ("collect", "spatial"): "83ede8e246249775",
@@ -103,7 +104,7 @@ GOLDEN: dict[str, dict[tuple[str, str], str]] = {
         ("eval", "spatial/oracle/seed1"): "cf5dc412450fb19e",
         ("analyze", "spatial/seed0"): "f81d79cc48a85958",
         ("analyze", "spatial/seed1"): "c84bfa7021426b1b",
-        ("report", "report"): "9d41f43847e44d4e",
+        ("report", "report"): "6c5b85ae97411225",  # results format 6 (25482cc: 9d41f43847e44d4e)
     },
 }
 
