@@ -110,8 +110,7 @@ def test_each_setting_has_its_own_keys_and_the_suite_setting_is_the_default(tmp_
     assert {e["config"]["steps"] for (st, _), e in plan.items() if st == "bc"} == {3000}
 
 
-@pytest.mark.slow
-def test_single_task_setting_end_to_end(tmp_path, cli_args):
+def test_single_task_setting_end_to_end(tmp_path, cli_args):  # ~55 s on the 2-core EPYC
     """examples/compare.py --setting single-task: per task a collection, a world model per method, a BC
     head and an evaluation, each task's results in its own column, and one unit per (task, seed)."""
     out = tmp_path / "single"
@@ -149,7 +148,7 @@ def test_single_task_setting_end_to_end(tmp_path, cli_args):
     assert set(res["statistics"]["comparisons"][0]) >= {*groups, "avg"}
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # ~100 s on the 2-core EPYC: a spatial collection and evaluation besides smoke's
 def test_all_suites_setting_end_to_end(tmp_path):
     """One world model per method on the union of two suites' demonstrations, then per suite a BC head on
     its frozen encoder with the union's task ids and action statistics, evaluated on that suite."""
