@@ -2,8 +2,8 @@
 
 :class:`LatentCEMPlanner` subclasses :class:`torchrl.modules.CEMPlanner` and keeps its loop: draw
 candidates from a Gaussian per step of the horizon, clip them to the env's action spec, roll every
-candidate through the env with ``env.rollout`` (TorchRL's precomputed-action policy), score the
-returns with post-``done`` rewards masked, refit mean and std to the top k. It adds LeWM's parts
+candidate through the env, score the returns with post-``done`` rewards masked (TorchRL's
+``_mask_post_done_reward``), refit mean and std to the top k. It adds LeWM's parts
 (public LeWM code; docs/design.md "Latent planning"):
 
 - the current mean is kept as candidate 0 (a plan never gets worse than its mean by resampling);
@@ -16,9 +16,12 @@ returns with post-``done`` rewards masked, refit mean and std to the top k. It a
 - a receding horizon: ``execute_blocks`` = R, how many blocks of each plan the caller executes
   before it re-plans (LeWM: all H).
 
-The rollouts run with ``return_contiguous=False`` (TorchRL stacks the steps lazily) and start from
-a shallow copy of the candidates' start: nothing in the latent env writes in place, so TorchRL's
-deep clone of it per iteration would copy for nothing.
+How the candidates are rolled out is ``rollout``: ``"step"`` (the default) steps the env with
+TorchRL's ``env.step`` and ``step_mdp`` and keeps only the rewards and done flags of each step;
+``"rollout"`` calls ``env.rollout`` as ``CEMPlanner`` does. The two give the same plan;
+``env.rollout`` also stacks every step's whole state into one trajectory (``maybe_dense_stack``:
+about 37 MB per iteration at LeWM's settings, mostly the cached modulations), which CEM never reads
+and which cost about a quarter of a planning call here (``benchmarks/planning.py`` times both).
 
 :func:`bare_cem_plan` is the same algorithm as one batched loop on the predictor without TorchRL
 (the speed reference of ``benchmarks/planning.py``); with the same seed both give the same plan.
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import NestedKey, TensorDictBase
+from torchrl.envs.utils import step_mdp
 from torchrl.modules.planners import CEMPlanner
 from torchrl.modules.planners.cem import _PrecomputedActionsSequentialSetter
 from torchrl.modules.planners.common import _mask_post_done_reward, _planning_done_keys
@@ -64,6 +68,8 @@ class LatentCEMPlanner(CEMPlanner):
         keep_mean: keep the current mean as candidate 0.
         warm_start: start from the shifted previous plan when the input carries one.
         init_std: the std of the first iteration (1 = the dataset's action spread, z-scored).
+        rollout: ``"step"`` (env.step + step_mdp, keeping rewards and done flags) or ``"rollout"``
+            (``env.rollout``, as ``CEMPlanner``); the same plan either way.
         plan_key, prev_plan_key, is_init_key: where the plan is written, the previous plan read,
             and the reset flag read.
 
@@ -95,6 +101,7 @@ class LatentCEMPlanner(CEMPlanner):
         keep_mean: bool = True,
         warm_start: bool = True,
         init_std: float = 1.0,
+        rollout: str = "step",
         plan_key: NestedKey = PLAN,
         prev_plan_key: NestedKey = PREV_PLAN,
         is_init_key: NestedKey = keys.IS_INIT,
@@ -116,11 +123,14 @@ class LatentCEMPlanner(CEMPlanner):
             raise ValueError(f"execute_blocks={execute_blocks} must be in [1, H={planning_horizon}]")
         if not init_std > 0:
             raise ValueError(f"{init_std=} must be > 0")
+        if rollout not in ("step", "rollout"):
+            raise ValueError(f"{rollout=} must be 'step' (env.step loop) or 'rollout' (env.rollout)")
         super().__init__(env, planning_horizon, optim_steps, num_candidates, top_k)
         self.execute_blocks = R
         self.keep_mean = keep_mean
         self.warm_start = warm_start
         self.init_std = float(init_std)
+        self.rollout = rollout
         self.plan_key = plan_key
         self.prev_plan_key = prev_plan_key
         self.next_prev_plan_key = (
@@ -169,14 +179,7 @@ class LatentCEMPlanner(CEMPlanner):
             if self.keep_mean:
                 actions[..., :1, :, :] = mean
             actions = self.action_spec.project(actions)
-            rollout = self.env.rollout(
-                max_steps=H,
-                policy=_PrecomputedActionsSequentialSetter(actions),
-                auto_reset=False,
-                tensordict=start.clone(False),
-                break_when_any_done=False,
-                return_contiguous=False,
-            )
+            rollout = self._imagine(start, actions, done_keys)  # [*, N, H]
             returns = _mask_post_done_reward(
                 rollout, reward_key=self.reward_key, done_key=done_keys, time_dim=TIME_DIM
             ).sum(dim=TIME_DIM, keepdim=True)  # [*, N, 1, 1]
@@ -185,6 +188,27 @@ class LatentCEMPlanner(CEMPlanner):
             mean = best.mean(dim=K_DIM, keepdim=True)
             std = best.std(dim=K_DIM, keepdim=True)
         return self.action_spec.project(mean.squeeze(K_DIM))  # [*, H, A]
+
+    def _imagine(self, start: TensorDictBase, actions: torch.Tensor, done_keys) -> TensorDictBase:
+        """Roll every candidate [*, N] through the env with its actions [*, N, H, A]; returns the
+        steps' rewards and done flags (and, with ``rollout="rollout"``, everything) as [*, N, H]."""
+        H = actions.shape[-2]
+        if self.rollout == "rollout":
+            return self.env.rollout(
+                max_steps=H,
+                policy=_PrecomputedActionsSequentialSetter(actions),
+                auto_reset=False,
+                tensordict=start.clone(False),
+                break_when_any_done=False,
+            )
+        td, steps = start.clone(False), []
+        keep = [self.reward_key, *done_keys]
+        for t in range(H):
+            td.set(self.action_key, actions[..., t, :])
+            td = self.env.step(td)
+            steps.append(td.select(*keep))
+            td = step_mdp(td, keep_other=True, exclude_action=True)
+        return torch.stack(steps, dim=-1)
 
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs) -> TensorDictBase:
         if "params" in kwargs or "vmap" in kwargs:

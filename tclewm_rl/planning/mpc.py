@@ -13,6 +13,8 @@ actor writes as ``("next", key)``, so TorchRL's ``step_mdp`` (``env.rollout``, t
 carries them to the next step: the history (``_mpc_latents``, ``_mpc_blocks``, ``_mpc_valid``),
 the action queue (``_mpc_queue``, ``_mpc_pos``) and the planner's warm start (``_plan_mean``).
 Where ``is_init`` is set (TorchRL's ``InitTracker``) or the keys are absent, the row starts afresh.
+In a collector, append :meth:`MPCActor.make_tensordict_primer` to the env so that its
+``step_mdp`` knows the keys.
 """
 
 from __future__ import annotations
@@ -59,9 +61,23 @@ class MPCActor(TensorDictModuleBase):
         self.history, self.latent_dim, self.block_dim = env.history, env.latent_dim, env.action_dim
         self.frame_skip = self.block_dim // keys.ACTION_DIM
         self.execute_blocks = planner.execute_blocks
-        self.in_keys = [*((keys.PIXELS, c) for c in self.cameras), goal_key, keys.IS_INIT]
-        self.out_keys = [keys.ACTION] + [("next", k) for k in (LATENTS, BLOCKS, VALID, QUEUE, POS, PREV_PLAN)]
+        state = (LATENTS, BLOCKS, VALID, QUEUE, POS, PREV_PLAN)
+        # the carried state is an input too: collectors hand a policy its in_keys only
+        self.in_keys = [*((keys.PIXELS, c) for c in self.cameras), goal_key, keys.IS_INIT, *state]
+        self.out_keys = [keys.ACTION] + [("next", k) for k in state]
         self.num_plans = 0  # planning calls so far (diagnostics)
+
+    def make_tensordict_primer(self):
+        """The ``TensorDictPrimer`` that puts the actor's state keys into an env's specs, so that the
+        collectors' ``step_mdp`` carries them (as TorchRL's ``TdMpc2Planner`` does); append it to
+        the env (``TransformedEnv(env, actor.make_tensordict_primer())``)."""
+        from torchrl.data import Unbounded
+        from torchrl.envs.transforms import TensorDictPrimer
+
+        fresh = self._fresh((), torch.device("cpu"))
+        return TensorDictPrimer(
+            {k: Unbounded(shape=v.shape, dtype=v.dtype) for k, v in fresh.items()}, expand_specs=True
+        )
 
     def _fresh(self, batch, device) -> TensorDict:
         h, D, A, Q = self.history, self.latent_dim, self.block_dim, self.execute_blocks * self.frame_skip

@@ -20,11 +20,12 @@ def _final(toy, plan):
     return plan.sum(-2) * toy.gain  # z0 = 0
 
 
+@pytest.mark.parametrize("rollout", ["step", "rollout"])
 @pytest.mark.parametrize("batch", [(), (2,)])
-def test_finds_the_known_optimum_of_a_quadratic_toy(toy, batch):
+def test_finds_the_known_optimum_of_a_quadratic_toy(toy, batch, rollout):
     torch.manual_seed(0)
     env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
-    planner = LatentCEMPlanner(env, 5, optim_steps=30, num_candidates=300, top_k=30)
+    planner = LatentCEMPlanner(env, 5, optim_steps=30, num_candidates=300, top_k=30, rollout=rollout)
     out = planner(_toy_start(env, batch))
     plan = out["plan"]
     assert plan.shape == (*batch, 5, 4)
@@ -70,10 +71,11 @@ def test_warm_start_from_a_good_plan_beats_a_cold_start(toy):
     assert cost(warm) < cost(cold) - 5  # the shifted plan alone costs 8, zeros 33.25
 
 
-def test_torchrl_planner_and_bare_loop_give_the_same_plan(small_predictor):
+@pytest.mark.parametrize("rollout", ["step", "rollout"])
+def test_torchrl_planner_and_bare_loop_give_the_same_plan(small_predictor, rollout):
     env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5)
     start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
-    planner = LatentCEMPlanner(env, 5, optim_steps=4, num_candidates=40, top_k=6)
+    planner = LatentCEMPlanner(env, 5, optim_steps=4, num_candidates=40, top_k=6, rollout=rollout)
     torch.manual_seed(5)
     a = planner(start.clone())["plan"]
     torch.manual_seed(5)
@@ -90,3 +92,5 @@ def test_bad_settings_are_refused(toy):
         LatentCEMPlanner(env, 5, num_candidates=10, top_k=20)
     with pytest.raises(ValueError, match="execute_blocks"):
         LatentCEMPlanner(env, 5, execute_blocks=6)
+    with pytest.raises(ValueError, match="rollout"):
+        LatentCEMPlanner(env, 5, rollout="scan")

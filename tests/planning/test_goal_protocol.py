@@ -175,3 +175,55 @@ class _OneEpisode:
 
     def episode(self, i):
         return self.ds.episode(i)
+
+
+def test_whole_task_protocol_runs_through_the_evaluation_collector(tiny_wm):
+    from tclewm_rl.planning.task_protocol import evaluate_task_protocol
+
+    res = evaluate_task_protocol(
+        str(tiny_wm), "smoke", ["pick_place_bowl"], k=8, horizon=2, optim_steps=1, num_candidates=8, top_k=2,
+        rollouts_per_task=1, max_steps=24,
+    )  # fmt: skip
+    (rec,) = res["rollouts"]
+    assert rec["task"] == "pick_place_bowl" and rec["init_state"] == 0
+    assert rec["steps"] == 24 or rec["success"]  # the untrained model rarely succeeds; the episode runs out
+    assert res["tasks"]["pick_place_bowl"]["rollouts"] == 1
+
+
+def test_mpc_state_survives_a_torchrl_collector(tiny_wm):
+    """The collectors hand a policy its in_keys only and carry what the env's specs name: with the
+    actor's primer on the env, its history and queue reach the next step (no re-plan every step)."""
+    from tclewm_rl.checkpoints import load_world_model
+    from tclewm_rl.collectors.demos import make_collector, split_rollout
+    from tclewm_rl.collectors.evaluate import make_eval_env
+    from tclewm_rl.planning.mpc import make_mpc_actor
+
+    wm, _ = load_world_model(tiny_wm)
+    actor = make_mpc_actor(wm, horizon=2, optim_steps=1, num_candidates=8, top_k=2)
+    goal = torch.zeros(128)
+
+    def policy(td):
+        td.set("goal_latent", goal)
+        return actor(td)
+
+    def env_fn():
+        env = make_eval_env("smoke", "pick_place_bowl", slots=[0], num_states=1, max_steps=24)
+        env.append_transform(actor.make_tensordict_primer())
+        return env
+
+    from tensordict.nn import TensorDictModuleBase
+
+    class Wrapped(TensorDictModuleBase):
+        in_keys, out_keys = actor.in_keys, actor.out_keys
+
+        def forward(self, td):
+            return policy(td)
+
+    collector = make_collector([env_fn], lambda: Wrapped(), backend="direct", frames_per_batch=24)
+    try:
+        (ep,) = split_rollout(next(iter(collector)))
+    finally:
+        collector.shutdown()
+    assert ep.shape[0] == 24
+    # 3 plans in 24 steps (every 2 blocks of 4), plus at most one the collector makes to probe keys
+    assert 3 <= actor.num_plans <= 4

@@ -1,0 +1,32 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_planning_benchmark_quick(tmp_path):
+    out = tmp_path / "bench.json"
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "planning.py"),
+            "--quick",
+            "--threads",
+            "1",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "TorchRL/bare calls/s ratio" in res.stdout and "2048^2 fp32 matmul" in res.stdout
+    r = json.loads(out.read_text())
+    assert r["gflop_per_call"]["naive"] > 1.5 * r["gflop_per_call"]["incremental"]
+    assert r["torchrl_over_bare_calls_per_s"] > 0 and r["load_before"]
