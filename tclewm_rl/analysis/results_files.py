@@ -149,8 +149,9 @@ def _p(p: float) -> str:
 
 def _arm_cell(e: dict, with_seeds: bool) -> str:
     lo, hi = e["ci"]
-    seeds = ", ".join(_pct(x) for x in e["per_seed"]) + "; " if with_seeds and "per_seed" in e else ""
-    std = f" ± {_pct(e['std'])}" if "std" in e else ""
+    several = e.get("n_seeds", 1) > 1  # one seed: no spread to show
+    seeds = ", ".join(_pct(x) for x in e["per_seed"]) + "; " if with_seeds and several else ""
+    std = f" ± {_pct(e['std'])}" if "std" in e and several else ""
     return f"{_pct(e['mean'])}{std} % [{_pct(lo)}, {_pct(hi)}] ({seeds}{e['successes']}/{e['rollouts']})"
 
 
@@ -187,11 +188,12 @@ def results_tables(rec: Mapping[str, Any]) -> str:
         if method == "seed level"
         else "95 % CI: bootstrap of rollouts; rollouts only"
     )
-    lines = [
-        f"Success (mean ± std over training seeds [{ci_name}]; per seed {', '.join(map(str, seeds))}; "
-        "successes / rollouts):",
-        "",
-    ]
+    head = (
+        f"mean ± std over training seeds [{ci_name}]; per seed {', '.join(map(str, seeds))}"
+        if len(seeds) > 1
+        else f"training seed {seeds[0]} [{ci_name}]"
+    )
+    lines = [f"Success ({head}; successes / rollouts):", ""]
     transpose = rec.get("setting") == "single-task" or len(strata) > 4
     labels = list(arms)
     if not transpose:

@@ -109,6 +109,24 @@ def test_readme_tables_match_the_results_files():
     assert _main()([str(DECISIVE), "--check", str(ROOT / "README.md")]) == 0
 
 
+def test_every_committed_record_loads_and_renders():
+    dirs = sorted(p.parent for p in (ROOT / "results").glob("*/results.json"))
+    assert {d.name for d in dirs} >= {"decisive-2026-12-17", "pilot-2026-12-17"}
+    for d in dirs:
+        rec = load_results(d)
+        assert rec["experiment"] == d.name and results_tables(rec)
+
+
+def test_the_pilot_record_is_rollouts_only_with_the_readmes_fisher_p():
+    from tclewm_rl.analysis.stats import fisher_exact_p
+
+    rec = load_results(ROOT / "results" / "pilot-2026-12-17")
+    md = results_tables(rec)
+    assert "rollouts only" in md and "± " not in md  # one training seed: no spread, no seed-level test
+    assert "+15.0 [" in md and f"p = {fisher_exact_p(79, 200, 49, 200):.2g}" == "p = 0.0018"
+    assert "p = 0.0018" in md and "p = 0.069" in md  # the README's Fisher p of both rungs
+
+
 def test_bad_records_are_refused_with_what_is_wrong():
     rec = load_results(DECISIVE)
     with pytest.raises(ValueError, match="format"):
