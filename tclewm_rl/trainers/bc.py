@@ -700,7 +700,7 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
         check_resume_config(
             TrainBCConfig(**state["train_config"]), cfg,
             ("preset", "encoder", "steps", "batch_size", "lr", "weight_decay", "horizon", "seed",
-             "mask_padding", "grid"),
+             "mask_padding", "grid", "task_id_offset", "num_tasks"),
         )  # fmt: skip
         trainer.load_state_dict(state)
         logger_state = state.get("logger")
