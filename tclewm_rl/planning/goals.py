@@ -40,6 +40,7 @@ __all__ = [
     "GoalPair",
     "SceneTolerance",
     "build_goal_pairs",
+    "goal_distance",
     "make_baseline",
     "run_pair",
     "scene_matches",
@@ -128,6 +129,18 @@ def scene_matches(scene: dict, goal: dict, tol: SceneTolerance = SceneTolerance(
     if any(abs(scene["joints"][j] - f) > tol.joint_fraction for j, f in goal["joints"].items()):
         return False
     return scene["gripper_closed"] == goal["gripper_closed"]
+
+
+def goal_distance(scene: dict, goal: dict) -> dict[str, float]:
+    """How far ``scene`` is from ``goal``: EE distance and the largest object distance (metres),
+    the largest joint difference (fraction of range)."""
+    objects = [float(np.linalg.norm(scene["objects"][n] - p)) for n, p in goal["objects"].items()]
+    joints = [abs(scene["joints"][j] - f) for j, f in goal["joints"].items()]
+    return {
+        "start_ee_dist": float(np.linalg.norm(scene["ee_pos"] - goal["ee_pos"])),
+        "start_object_dist": max(objects, default=0.0),
+        "start_joint_dist": max(joints, default=0.0),
+    }
 
 
 def make_goal_env(
@@ -241,7 +254,8 @@ def run_pair(
     run ``policy`` for ``budget`` steps (default 2k), checking the scene against the goal after
     every step. ``goal_latent`` is written under ``"goal_latent"`` for an MPC actor.
 
-    Returns ``{"solved_at_start", "success", "steps", "frames"?}``.
+    Returns ``{"solved_at_start", "start_ee_dist", "start_object_dist", "start_joint_dist",
+    "success", "steps", "frames"?}`` (the start's distances to the goal: how far the pair is).
     """
     from tclewm_rl.planning.latent_env import GOAL_LATENT
 
@@ -250,7 +264,11 @@ def run_pair(
     for a in pair.actions[: pair.t0]:
         td.set(keys.ACTION, a.clone())
         td = step_mdp(env.step(td))
-    out: dict[str, Any] = {"solved_at_start": scene_matches(scene_of(env), pair.goal_scene, tol)}
+    start = scene_of(env)
+    out: dict[str, Any] = {
+        "solved_at_start": scene_matches(start, pair.goal_scene, tol),
+        **goal_distance(start, pair.goal_scene),
+    }
     cameras = list(pair.goal_pixels)
     frames = {c: [td.get((keys.PIXELS, c)).clone()] for c in cameras} if keep_frames else None
     success, steps = False, budget

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import math
+import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,13 +115,15 @@ def _summary(records: list[dict], methods: list[str]) -> dict[str, dict]:
 def _markdown(results: dict) -> str:
     lines = [f"# Goal protocol: {results['config']['suite']} ({results['config']['wm_checkpoint']})", ""]
     for k, block in results["by_k"].items():
-        c = block["counts"]
+        c, d = block["counts"], block["start_distance_median"]
         lines += [
             f"## k = {k} (budget {2 * int(k)} steps, horizon {block['horizon']} blocks)",
             "",
             f"{c['pairs']} pairs from {c['replays']} expert replays "
             f"({c['too_short']} replays shorter than k); "
-            f"{c['solved_at_start']} pairs already solved at the start, left out.",
+            f"{c['solved_at_start']} pairs already solved at the start, left out. Median distance of the "
+            f"others' start from the goal: EE {100 * d['ee']:.1f} cm, farthest object "
+            f"{100 * d['object']:.1f} cm, joints {100 * d['joint']:.0f} % of range.",
             "",
             "| method | success | 95 % CI (Wilson) | pairs |",
             "| --- | --- | --- | --- |",
@@ -198,6 +201,8 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
                         res = run_pair(env, pair, policy, goal_latent=goal_latent, keep_frames=want_video)
                         rec = {**pair.record(), "method": m, "success": res["success"], "steps": res["steps"],
                                "solved_at_start": res["solved_at_start"],
+                               **{k: round(res[k], 4) for k in ("start_ee_dist", "start_object_dist",
+                                                                "start_joint_dist")},
                                "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
                         records.append(rec)
                         solved0 = res["solved_at_start"]
@@ -209,7 +214,12 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
             log.info(
                 "k=%d %s: %d pairs", k, task, sum(r["task"] == task for r in records) // len(cfg.methods)
             )
+        first = [r for r in records if r["method"] == cfg.methods[0] and not r["solved_at_start"]]
         results["by_k"][str(k)] = {
+            "start_distance_median": {
+                d: statistics.median(r[f"start_{d}_dist"] for r in first) if first else math.nan
+                for d in ("ee", "object", "joint")
+            },
             "horizon": H,
             "execute_blocks": cfg.execute_blocks or H,
             "counts": counts,
