@@ -169,15 +169,18 @@ class ARPredictor(nn.Module):
         z = z.reshape(-1, T, D)  # [B', T, D]
         mod = mod.reshape(-1, T, depth, 6 * D)
         mask = mask_last = None  # None: every slot is a frame (causal attention, positions 0..T-1)
-        if num_valid is None:
-            x = z + self.pos_embed[:T].to(z.dtype)
-        else:
+        if num_valid is not None:
             n = num_valid.reshape(-1, 1).to(device=z.device, dtype=torch.long)  # [B', 1]
             if n.shape[0] != z.shape[0] or bool(((n < 1) | (n > T)).any()):
                 raise ValueError(
                     f"num_valid must hold one int in 1..T={T} per row of the batch {tuple(batch)}, got "
                     f"{num_valid.reshape(-1).tolist()[:8]}"
                 )
+            if bool((n == T).all()):
+                num_valid = None  # no padding anywhere: the unmasked path (same result, no gathers)
+        if num_valid is None:
+            x = z + self.pos_embed[:T].to(z.dtype)
+        else:
             pos = torch.arange(T, device=z.device) - (T - n)  # [B', T]; < 0: padding
             valid = pos >= 0
             x = z + self.pos_embed[pos.clamp(min=0)].to(z.dtype)
