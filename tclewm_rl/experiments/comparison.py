@@ -576,16 +576,17 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
             ]  # fmt: skip
         run_jobs(cache, jobs)
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
+    report = None
     if last >= STAGES.index("report"):
-        report_stage(cache, cfg, [*variants, *baselines], per_suite)
+        report = report_stage(cache, cfg, [*variants, *baselines], per_suite)
     if cfg.plan:
         return {
             "stages": cache.events, "results": None, "plan": plan_markdown(cache.events),
             "records": _records(per_suite),  # with each stage's config and input keys
         }  # fmt: skip
     results = None
-    if last >= STAGES.index("report"):
-        results = json.loads((Path(cfg.out) / "results.json").read_text())
+    if report is not None:  # this command's report (its keyed copy: another command may publish next)
+        results = json.loads((Path(report["dir"]) / "results.json").read_text())
     counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
     log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)
     return {"stages": cache.events, "results": results, "wall_s": round(time.perf_counter() - t0, 2)}

@@ -2,13 +2,19 @@
 
 Its key holds the results format and the keys of every upstream stage, so it reruns whenever any
 stage does; the numbers and tables come from :mod:`tclewm_rl.experiments.results`.
+
+The three files are written into the report stage's own (keyed) directory, and copied from there to
+the root of ``--out`` by every command that reaches the report, whether it ran or was cached: one
+``--out`` may hold several comparisons (spatial, then goal, then both), so the root always shows the
+one just run, never a cached report's leftovers (``results.md``'s links are relative to ``--out``,
+where it is read).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -21,7 +27,9 @@ from tclewm_rl.experiments.stages import stage_precision
 if TYPE_CHECKING:
     from tclewm_rl.experiments.comparison import CompareConfig
 
-__all__ = ["RESULTS_FORMAT", "report_stage", "results_figure"]
+__all__ = ["RESULTS_FILES", "RESULTS_FORMAT", "publish_results", "report_stage", "results_figure"]
+
+RESULTS_FILES = ("results.json", "results.md", RESULTS_FIGURE)  # in the stage, copied to --out
 
 # 3: per-stage wall times, concrete precision; 4: per-task success; 5: every arm's success with a CI
 # 6: seed-level statistics (t over training seeds, its CI inverting its p) wherever >= 2 seeds per arm,
@@ -119,23 +127,34 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
             "stage_seconds": stage_times,  # the wall time of every stage, as recorded when it ran
             "machines": machines,
         }
-        write_json_atomic(root / "results.json", results)
-        results_figure(results, root)
+        write_json_atomic(d / "results.json", results)
+        results_figure(results, d)
         md = markdown(cfg, variants, agg, per_suite, timings) + stage_times_md(stage_times)
         md += machines_md(machines)
-        tmp = root / "results.md.tmp"
+        tmp = d / "results.md.tmp"
         tmp.write_text(md)
-        os.replace(tmp, root / "results.md")
-        return {"results_json": str(root / "results.json"), "results_md": str(root / "results.md")}
+        os.replace(tmp, d / "results.md")
+        return {"results_json": "results.json", "results_md": "results.md", "results_png": RESULTS_FIGURE}
 
     rec = cache.run("report", conf, upstream, work, label="report")
     if cache.plan:  # listed with its key and status; a plan writes nothing
         return rec
-    if rec["status"] == "cached" and not (
-        (root / "results.json").exists() and (root / "results.md").exists()
-    ):
-        work(Path(rec["dir"]), False)  # the marker survived but the tables were deleted: rewrite them
-    elif rec["status"] == "cached" and not (root / RESULTS_FIGURE).exists():
-        # results of an older version, or a deleted figure: draw it from the results file
-        results_figure(json.loads((root / "results.json").read_text()), root)
+    d = Path(rec["dir"])
+    if not all((d / name).is_file() for name in RESULTS_FILES):
+        # a report stage from before its results lived in its directory, or deleted files: the
+        # upstream records are all here, so rewrite them (cheap: no stage reruns)
+        work(d, False)
+    publish_results(d, root)
     return rec
+
+
+def publish_results(d: Path, root: Path) -> None:
+    """Copy the report stage ``d``'s results files to ``root`` (each atomically: a temporary file
+    beside it, then ``os.replace``), replacing whatever an earlier command left there."""
+    for name in RESULTS_FILES:
+        tmp = root / f".{name}.tmp-{os.getpid()}"
+        try:
+            shutil.copyfile(d / name, tmp)
+            os.replace(tmp, root / name)
+        finally:
+            tmp.unlink(missing_ok=True)
