@@ -68,6 +68,12 @@ class CollectConfig:
         ray_tmpdir: Ray's temp dir (default ``out/.ray``, falling back to a short /tmp path when
             that would exceed the Unix-socket path limit).
         progress: show a tqdm bar.
+        action_noise: a noisy expert, DART-style (Laskey et al. 2017, arXiv:1703.09327): Gaussian
+            noise of this std (action units) on the six motion dims of every executed action; the
+            closed-loop expert sees the perturbed state and corrects it, so the demonstrations
+            cover states off the expert's own path (what a world model that a planner queries off
+            that path needs). The stored action is the executed one. 0 (default): the clean expert,
+            and the manifest records nothing new.
 
     Examples:
         >>> from tclewm_rl.collectors import CollectConfig
@@ -94,8 +100,13 @@ class CollectConfig:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     ray_tmpdir: str | None = None
     progress: bool = True
+    action_noise: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(
+                f"action_noise={self.action_noise} must be in [0, 1] (std of the noise on actions in [-1, 1])"
+            )
         if self.demos_per_task < 1:
             raise ValueError(f"demos_per_task={self.demos_per_task} must be >= 1")
         if self.workers < 1:
@@ -131,19 +142,50 @@ def make_expert_env(suite: str, task: str, image_size: int, seed: int, env_kwarg
     return make_env(suite, task, image_size=image_size, seed=seed, **(env_kwargs or {}))
 
 
-def make_expert_policy(suite: str, task: str, seed: int, env_kwargs: dict | None = None):
+def make_expert_policy(
+    suite: str, task: str, seed: int, env_kwargs: dict | None = None, action_noise: float = 0.0
+):
     """The task's scripted expert as a TensorDictModule (built where the collector runs it).
 
     The expert reads observation keys only, so it is built from a camera-less env of the task
-    (no renderer, no images) and then drives the collector's own env(s).
+    (no renderer, no images) and then drives the collector's own env(s). With ``action_noise`` > 0
+    its actions pass through :class:`ActionNoise` (seeded from ``seed``).
     """
     from tclewm_rl.envs import make_env, make_expert
 
     env = make_env(suite, task, seed=seed, **{**(env_kwargs or {}), "cameras": ()})
     try:
-        return make_expert(env, seed=seed)
+        expert = make_expert(env, seed=seed)
     finally:
         env.close()
+    if action_noise <= 0:
+        return expert
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    noise = TensorDictModule(ActionNoise(action_noise, seed=seed), in_keys=[K.ACTION], out_keys=[K.ACTION])
+    return TensorDictSequential(expert, noise)
+
+
+class ActionNoise(torch.nn.Module):
+    """Adds N(0, std²) to the six motion dims of 7-D actions (the gripper command is kept) and
+    clips to [-1, 1]; draws from its own generator.
+
+    Examples:
+        >>> noise = ActionNoise(0.2, seed=0)
+        >>> a = noise(torch.zeros(7))
+        >>> bool(a[:6].abs().sum() > 0), float(a[6])
+        (True, 0.0)
+    """
+
+    def __init__(self, std: float, *, seed: int = 0) -> None:
+        super().__init__()
+        self.std = float(std)
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        eps = torch.randn(action.shape, generator=self.generator, dtype=torch.float32) * self.std
+        eps[..., 6:] = 0.0
+        return (action + eps.to(action.device, action.dtype)).clamp(-1.0, 1.0)
 
 
 class EvalLayoutGuard:
@@ -525,7 +567,9 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
             ]
             # one expert per env: each is stateful and draws its own "demonstrator style" per episode
             policy_factory = [
-                functools.partial(make_expert_policy, cfg.suite, task, seed + w, cfg.env_kwargs)
+                functools.partial(
+                    make_expert_policy, cfg.suite, task, seed + w, cfg.env_kwargs, cfg.action_noise
+                )
                 for w in range(cfg.workers)
             ]
             collector = make_collector(
@@ -615,7 +659,12 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
 
 def _new_record(cfg: CollectConfig, tasks: list[str]) -> dict:
     return {
-        "config": {k: v for k, v in asdict(cfg).items() if k not in ("out", "overwrite", "progress")},
+        # action_noise only when set: a clean collection's record is what it was before the option
+        "config": {
+            k: v
+            for k, v in asdict(cfg).items()
+            if k not in ("out", "overwrite", "progress") and not (k == "action_noise" and not v)
+        },
         "demos_per_task": cfg.demos_per_task,
         "seed": cfg.seed,
         "per_task": {},
