@@ -2,7 +2,7 @@
 
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --ks 20 40 --pairs-per-task 20
-    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --tasks pick_place_bowl \
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --tasks pick_block_next_to_can \
         --pairs-per-task 2 --iterations 5 --candidates 64 --top-k 8 --out runs/plan_quick
 
 Start/goal pairs come from replaying each task's scripted expert from the fixed evaluation init
