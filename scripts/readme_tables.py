@@ -3,6 +3,7 @@
     python scripts/readme_tables.py results/decisive-2026-12-17      # print its tables (marked)
     python scripts/readme_tables.py results/*/ --check README.md     # exit 1 if README differs
     python scripts/readme_tables.py results/*/ --write README.md     # replace the marked blocks
+    python scripts/readme_tables.py results/decisive-2026-12-17 --figure docs/images/results.png
 
 Each experiment's ``results.json`` (format ``tclewm-rl/results/1``) gives its arms, strata and
 per-seed counts; the tables (every arm's success with its 95 % CI, every difference with its 95 % CI
@@ -17,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from tclewm_rl.analysis.results_files import load_results, marked_block, replace_marked_block
+from tclewm_rl.analysis.results_files import figure_input, load_results, marked_block, replace_marked_block
 from tclewm_rl.cli import run
 
 
@@ -27,8 +28,13 @@ def main(argv: list[str] | None = None) -> int:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--check", metavar="README", help="compare each marked block of this file with the tables")
     g.add_argument("--write", metavar="README", help="replace each marked block of this file with the tables")
+    p.add_argument("--figure", metavar="PNG", help="also draw the (first) experiment's figure here")
     args = p.parse_args(argv)
     recs = [load_results(e) for e in args.experiments]
+    if args.figure:
+        from tclewm_rl.analysis.plots import plot_comparison
+
+        sys.stdout.write(f"wrote {plot_comparison(figure_input(recs[0]), args.figure)}\n")
     target = args.check or args.write
     if target is None:
         sys.stdout.write("\n\n".join(marked_block(r) for r in recs) + "\n")

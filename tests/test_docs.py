@@ -469,6 +469,28 @@ RETIRED = {
     "EPYC time measured end to end (issue 24)",
     "1.3 steps/s": "the rounded EPYC step rate behind that estimate; the measured rates (1.32 / 1.36 steps/s "
     "eager / fast) stay in docs/speed.md",
+    # 2026-12-19: the comparison's tables are generated from results/ (scripts/readme_tables.py),
+    # which writes each arm's success as "mean ± std %": the same means, no longer as a bare "x %".
+    **{
+        f: "an arm's mean success in the old hand-written headline table; the generated tables give "
+        "it as 'mean ± std %' (README and docs/experiments.md, checked against results/)"
+        for f in (
+            "27.3 %",
+            "29.0 %",
+            "34.0 %",
+            "38.8 %",
+            "43.3 %",
+            "45.3 %",
+            "50.2 %",
+            "56.7 %",
+            "57.7 %",
+            "75.0 %",
+            "83.7 %",
+            "92.3 %",
+        )  # fmt: skip
+    },
+    "7.6 points": "the stratified bootstrap's upper bound on TC − Raw, superseded by the seed-level "
+    "interval's +8.5 (issue 22); the format-5 table with +7.6 stays under docs/experiments.md History",
 }
 
 

@@ -45,6 +45,7 @@ __all__ = [
     "arms_from_results",
     "check_results",
     "export_comparison",
+    "figure_input",
     "load_results",
     "marked_block",
     "replace_marked_block",
@@ -158,6 +159,36 @@ def _arm_cell(e: dict, with_seeds: bool) -> str:
 def _delta_cell(e: dict) -> str:
     lo, hi = e["ci"]
     return f"{_signed(e['delta'])} [{_signed(lo)}, {_signed(hi)}], p = {_p(e['p'])}"
+
+
+def figure_input(rec: Mapping[str, Any]) -> dict[str, Any]:
+    """What :func:`tclewm_rl.analysis.plots.plot_comparison` draws, computed from a committed
+    results file with the same statistics as :func:`results_tables`, so that a figure can be
+    redrawn whenever the method changes (``scripts/readme_tables.py --figure``).
+
+    Examples:
+        >>> rec = load_results(Path(__file__).parents[2] / "results" / "decisive-2026-12-17")
+        >>> fig = figure_input(rec)
+        >>> fig["suites"], [c["a"] + "-" + c["b"] for c in fig["statistics"]["comparisons"]]
+        (['spatial', 'goal'], ['tc-raw', 'raw-random', 'tc-random'])
+        >>> round(fig["statistics"]["comparisons"][0]["avg"]["delta"], 3)
+        0.02
+    """
+    arms = arms_from_results(rec)
+    strata = list(rec["strata"])
+    out_arms = {}
+    for lab, arm in arms.items():
+        summ = arm_summary(arm)
+        out_arms[lab] = {**dict(zip(strata, summ["suites"])), "avg": summ["avg"]}
+    comps = []
+    for a, b in rec["comparisons"]:
+        d = compare_arms(arms[a], arms[b])
+        comps.append({"a": a, "b": b, **dict(zip(strata, d["suites"])), "avg": d["avg"]})
+    return {
+        "suites": strata,
+        "variants": [{"label": a["label"], "display": a.get("display", a["label"])} for a in rec["arms"]],
+        "statistics": {"arms": out_arms, "comparisons": comps},
+    }
 
 
 def results_tables(rec: Mapping[str, Any]) -> str:

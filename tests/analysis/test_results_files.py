@@ -103,10 +103,16 @@ def test_script_prints_checks_and_writes_the_marked_block(tmp_path, capsys):
 
 
 def test_readme_tables_match_the_results_files():
-    readme = (ROOT / "README.md").read_text()
-    if "<!-- results-tables: decisive-2026-12-17 -->" not in readme:
-        pytest.skip("README.md has no generated results block yet (scripts/readme_tables.py --write)")
-    assert _main()([str(DECISIVE), "--check", str(ROOT / "README.md")]) == 0
+    """The front page's and the manual's result tables are those the committed files give."""
+    for page in (ROOT / "README.md", ROOT / "docs" / "experiments.md"):
+        assert "<!-- results-tables: decisive-2026-12-17 -->" in page.read_text(), page
+        assert _main()([str(DECISIVE), "--check", str(page)]) == 0, page
+
+
+def test_the_figure_is_drawn_from_the_results_file(tmp_path):
+    png = tmp_path / "results.png"
+    assert _main()([str(DECISIVE), "--figure", str(png)]) == 0
+    assert png.stat().st_size > 10_000
 
 
 def test_every_committed_record_loads_and_renders():
