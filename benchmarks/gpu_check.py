@@ -123,37 +123,14 @@ def check_speed() -> bool:
 def _bn_worker(rank: int, port: int) -> None:
     import torch
     import torch.distributed as dist
-    from torch import nn
 
-    from tclewm_rl.modules.sync_batchnorm import GlobalBatchNorm1d
+    from tclewm_rl.modules.sync_batchnorm import check_against_batchnorm
 
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     dev = torch.device("cuda", rank)
     torch.cuda.set_device(dev)
     dist.init_process_group("nccl", rank=rank, world_size=2)
-    g = torch.Generator().manual_seed(2)
-    for shape, momentum in (((8, 3), 0.1), ((8, 3, 2), None)):
-        x_full = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 1).to(dev)
-        w = torch.randn(shape, generator=g, dtype=torch.float64).to(dev)
-        part = slice(0, 5) if rank == 0 else slice(5, 8)  # unequal shards
-        ref = nn.BatchNorm1d(3, momentum=momentum).double().to(dev)
-        x_ref = x_full.clone().requires_grad_()
-        for _ in range(2):
-            y_ref = ref(x_ref)
-        (y_ref * w).sum().backward()
-        bn = GlobalBatchNorm1d(3, momentum=momentum).double().to(dev)
-        x = x_full[part].clone().requires_grad_()
-        for _ in range(2):
-            y = bn(x)
-        (y * w[part]).sum().backward()
-        close = dict(rtol=1e-10, atol=1e-12)
-        torch.testing.assert_close(y, y_ref[part], **close)
-        torch.testing.assert_close(x.grad, x_ref.grad[part], **close)
-        for k, v in bn.state_dict().items():
-            torch.testing.assert_close(v, ref.state_dict()[k], **close, msg=lambda m, k=k: f"{k}: {m}")
-        grads = torch.cat([bn.weight.grad, bn.bias.grad])
-        dist.all_reduce(grads)
-        torch.testing.assert_close(grads, torch.cat([ref.weight.grad, ref.bias.grad]), **close)
+    check_against_batchnorm(rank, 2, dev)
     dist.destroy_process_group()
 
 

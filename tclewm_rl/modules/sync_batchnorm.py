@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from tclewm_rl.losses.distributed import all_reduce_sum, is_distributed
 
-__all__ = ["GlobalBatchNorm1d", "convert_sync_batchnorm"]
+__all__ = ["GlobalBatchNorm1d", "check_against_batchnorm", "convert_sync_batchnorm"]
 
 
 class GlobalBatchNorm1d(nn.BatchNorm1d):
@@ -129,3 +129,43 @@ def convert_sync_batchnorm(module: nn.Module, process_group=None) -> nn.Module:
         if new is not child:
             setattr(module, name, new)
     return module
+
+
+def check_against_batchnorm(rank: int, world_size: int = 2, device: torch.device | str = "cpu") -> None:
+    """Raise ``AssertionError`` unless, on this rank of an initialised ``world_size``-rank process
+    group, :class:`GlobalBatchNorm1d` over unequal shards equals ``nn.BatchNorm1d`` on the
+    concatenated batch: outputs, input gradients, running statistics (momentum 0.1 and None, [N, C]
+    and [N, C, L], two steps) and the weight gradients after DDP's sum over ranks, in float64.
+
+    The distributed check of ``tests/trainers/test_data_parallel.py`` (gloo, CPU) and of
+    ``scripts/gpu_check.sh`` (NCCL, one GPU per rank) in one place.
+    """
+    import torch.distributed as dist
+
+    device = torch.device(device)
+    g = torch.Generator().manual_seed(2)
+    n = 4 * world_size  # rank 0 takes 1 row more than an equal share, the last rank 1 fewer
+    bounds = [0, *(n // world_size * (r + 1) + (1 if r < world_size - 1 else 0) for r in range(world_size))]
+    bounds[-1] = n
+    part = slice(bounds[rank], bounds[rank + 1])
+    for shape, momentum in (((n, 3), 0.1), ((n, 3, 2), None)):
+        x_full = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 1).to(device)
+        w = torch.randn(shape, generator=g, dtype=torch.float64).to(device)  # a non-trivial upstream gradient
+        ref = nn.BatchNorm1d(3, momentum=momentum).double().to(device)
+        x_ref = x_full.clone().requires_grad_()
+        for _ in range(2):  # twice: the cumulative average (momentum None) counts steps
+            y_ref = ref(x_ref)
+        (y_ref * w).sum().backward()
+        bn = GlobalBatchNorm1d(3, momentum=momentum).double().to(device)
+        x = x_full[part].clone().requires_grad_()
+        for _ in range(2):
+            y = bn(x)
+        (y * w[part]).sum().backward()
+        close = dict(rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(y, y_ref[part], **close)
+        torch.testing.assert_close(x.grad, x_ref.grad[part], **close)  # the sum's backward is exact here
+        for k, v in bn.state_dict().items():
+            torch.testing.assert_close(v, ref.state_dict()[k], **close, msg=lambda m, k=k: f"{k}: {m}")
+        grads = torch.cat([bn.weight.grad, bn.bias.grad])
+        dist.all_reduce(grads)  # what DDP's reduction sums (then divides by the world size)
+        torch.testing.assert_close(grads, torch.cat([ref.weight.grad, ref.bias.grad]), **close)

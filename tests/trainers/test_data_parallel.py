@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tclewm_rl import keys
 from tclewm_rl.losses import LeWMLoss
 from tclewm_rl.modules import EncoderConfig, PredictorConfig, WorldModelConfig, make_world_model
-from tclewm_rl.modules.sync_batchnorm import GlobalBatchNorm1d
+from tclewm_rl.modules.sync_batchnorm import GlobalBatchNorm1d, check_against_batchnorm
 from tclewm_rl.trainers.common import shutdown_distributed, wrap_data_parallel
 
 WORLD, B, T = 2, 8, 4
@@ -117,38 +117,11 @@ def _check(method: str, rank: int, solo) -> None:
     assert err > 1e-2, f"{method}: per-rank BatchNorm changed the gradients by only {err:.1e}"
 
 
-def _check_batchnorm_alone(rank: int) -> None:
-    """Unequal shards (5 + 3 rows), [N, C] and [N, C, L], momentum 0.1 and None, float64."""
-    g = torch.Generator().manual_seed(2)
-    for shape, momentum in (((8, 3), 0.1), ((8, 3, 2), None)):
-        x_full = torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 1
-        w = torch.randn(shape, generator=g, dtype=torch.float64)  # a non-trivial upstream gradient
-        part = slice(0, 5) if rank == 0 else slice(5, 8)
-        ref = nn.BatchNorm1d(3, momentum=momentum).double()
-        x_ref = x_full.clone().requires_grad_()
-        for _ in range(2):  # twice: the cumulative average (momentum None) counts steps
-            y_ref = ref(x_ref)
-        (y_ref * w).sum().backward()
-        bn = GlobalBatchNorm1d(3, momentum=momentum).double()
-        x = x_full[part].clone().requires_grad_()
-        for _ in range(2):
-            y = bn(x)
-        (y * w[part]).sum().backward()
-        close = dict(rtol=1e-10, atol=1e-12)
-        torch.testing.assert_close(y, y_ref[part], **close)
-        torch.testing.assert_close(x.grad, x_ref.grad[part], **close)  # the sum's backward is exact here
-        for k, v in bn.state_dict().items():
-            torch.testing.assert_close(v, ref.state_dict()[k], **close, msg=lambda m, k=k: f"{k}: {m}")
-        grads = torch.cat([bn.weight.grad, bn.bias.grad])
-        dist.all_reduce(grads)  # what DDP's reduction sums (then divides by the world size)
-        torch.testing.assert_close(grads, torch.cat([ref.weight.grad, ref.bias.grad]), **close)
-
-
 def _worker(rank: int, port: int) -> None:
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=WORLD)
-    _check_batchnorm_alone(rank)
+    check_against_batchnorm(rank, WORLD)  # unequal shards (5 + 3 rows), float64
     solo = [dist.new_group([r]) for r in range(WORLD)][rank]  # for the single-process reference
     for method in ("raw", "tc"):
         _check(method, rank, solo)  # returns with its DDP models freed
