@@ -489,6 +489,8 @@ RETIRED = {
             "92.3 %",
         )  # fmt: skip
     },
+    "2/3": "the format-5 percentile bootstrap's seed part (the resampled mean of 3 seeds has 2/3 of its "
+    "variance), a property of a method the seed-level t test replaced (issue 22)",
     "7.6 points": "the stratified bootstrap's upper bound on TC − Raw, superseded by the seed-level "
     "interval's +8.5 (issue 22); the format-5 table with +7.6 stays under docs/experiments.md History",
 }
