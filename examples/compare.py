@@ -22,7 +22,10 @@ Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (
 finished one), so re-running the same command resumes a killed run and skips finished stages,
 and changing an option recomputes only the stages it affects. Writes --out/results.md and
 --out/results.json (success per arm with its rollouts, the random-encoder and oracle-state rows,
-Δ with a stratified-bootstrap 95 % CI and Fisher's exact p). Every option is a field of
+every difference with the 95 % CI and p of one seed-level t test, or with one training seed a
+rollouts-only bootstrap CI and Fisher's exact p). --archive DIR copies the finished stages' records and
+per-rollout results (no checkpoints) into a folder small enough to commit; --restore DIR on another
+machine resumes from it. Every option is a field of
 ``tclewm_rl.experiments.comparison.CompareConfig``.
 """
 
@@ -101,6 +104,23 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
     )
 
 
+def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
+    """What ``--archive`` prints last: what it wrote, what it left open, how to restore it."""
+    got = out["archive"]
+    rest = [a for i, a in enumerate(argv) if a != "--archive" and (i == 0 or argv[i - 1] != "--archive")]
+    open_n = len(out["stages"]) - len(out["closed"])
+    return dict(
+        done=f"archived {len(got['archived'])} closed stage(s) ({len(got['present'])} were in it already); "
+        f"{open_n} stage(s) are not closed (unfinished, or read by an unfinished stage) and stay out",
+        outputs={"archive": got["archive"]},
+        meaning="the archive holds stage records and result files, no datasets or checkpoints: commit it, "
+        "and a new machine resumes the comparison from it, rerunning only what is not closed",
+        next_steps=[
+            (command("compare.py", *rest, "--restore", cfg.archive), "resume on a machine without --out"),
+        ],
+    )
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
@@ -108,6 +128,9 @@ def main(argv: list[str] | None = None) -> dict:
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
     md = os.path.join(cfg.out, "results.md")
+    if out.get("archive") is not None:  # --archive: nothing ran, the closed stages were copied
+        finish(**archive_ending(cfg, out, argv))
+        return out
     if out.get("plan"):  # --plan: what would run, nothing ran
         sys.stdout.write(out["plan"])
     elif out["results"] is not None:

@@ -18,8 +18,14 @@ suite:
 
 and finally ``report``: ``out/results.md`` and ``out/results.json`` (success as mean ± std over
 training seeds per suite and on average, with the rollouts per arm; Δ(TC − Raw) and Δ(trained −
-random) with a stratified-bootstrap 95 % CI and Fisher's exact p (:mod:`tclewm_rl.analysis.stats`,
-``results.json["statistics"]``); the representation summary, figure links, compute per stage).
+random) with the 95 % CI and p of one seed-level t test, or with one training seed a rollouts-only
+bootstrap CI and Fisher's exact p (:mod:`tclewm_rl.analysis.stats`, ``results.json["statistics"]``);
+the representation summary, figure links, compute per stage).
+
+A run that outlives its machine: ``archive`` copies the records and result files of every finished
+stage that nothing unfinished reads (no datasets or checkpoints) into a folder to commit, and
+``restore`` writes them into a new ``out``, where the same command runs only what is left
+(:mod:`~tclewm_rl.experiments.archive`).
 
 Settings (``setting``, the paper's three task aggregations): ``suite`` (the default, above: one
 world model and one BC head per suite), ``single-task`` (per task of every suite its own collection,
@@ -76,7 +82,7 @@ from tclewm_rl.experiments.presets import (
 )
 from tclewm_rl.experiments.report import report_stage
 from tclewm_rl.experiments.scheduler import Job, plan_markdown, run_jobs
-from tclewm_rl.experiments.stage_cache import StageCache
+from tclewm_rl.experiments.stage_cache import RestoredInputError, StageCache
 from tclewm_rl.experiments.stages import (
     analyze_stage,
     bc_stage,
@@ -239,6 +245,18 @@ class CompareConfig:
     )
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     progress: bool = _f(True, "show progress bars")
+    archive: str | None = _f(
+        None,
+        "write the records and result files (per-rollout records, analysis reports; no datasets or "
+        "checkpoints) of every finished stage that nothing unfinished reads into this folder, small "
+        "enough to commit, and exit without running anything (experiments.archive); adds to an earlier "
+        "archive of the same comparison",
+    )
+    restore: str | None = _f(
+        None,
+        "before running, restore the stages of an --archive folder into --out (a lost machine's "
+        "finished stages): the command then runs only what is left, and reports on everything",
+    )
 
     def __post_init__(self):
         self.suite = [self.suite] if isinstance(self.suite, str) else list(self.suite or [])
@@ -297,6 +315,15 @@ class CompareConfig:
             self.budget = str(DECISIVE_BUDGET)  # the budget the project's pilot chose (README)
         if self.budget:
             self._budget_snapshot()  # fail early on a missing or malformed file
+        if self.archive and self.restore:
+            raise ValueError("archive and restore are two commands: --archive writes one, --restore reads it")
+        for name in ("archive", "restore"):
+            where = getattr(self, name)
+            if where and Path(where).resolve().is_relative_to(Path(self.out).resolve() / "stages"):
+                raise ValueError(
+                    f"{name}={where!r} lies inside --out's stages/ ({self.out}/stages); give a folder "
+                    "outside it, e.g. results/<experiment>/stages"
+                )
         if self.stage not in (*STAGES, "all"):
             raise ValueError(f"stage={self.stage!r} must be one of {[*STAGES, 'all']}")
         for name in ("seeds", "collect_workers", "eval_workers"):
@@ -483,9 +510,43 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     """
     import torch
 
+    from tclewm_rl.experiments.archive import archive_stages, closed_stages, reopen, restore_stages
+
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
+    if cfg.restore:
+        got = restore_stages(cfg.restore, cfg.out)
+        log.info(
+            "restored %d stage(s) from %s into %s (%d were there already)",
+            len(got["restored"]), cfg.restore, cfg.out, len(got["present"]),
+        )  # fmt: skip
+    if cfg.archive:  # a plan (nothing runs), then the closed stages into the archive
+        cache = StageCache(cfg.out, device=cfg.device, plan=True)
+        out = _run_recipe(cfg, cache)
+        names = closed_stages(cache.graph)
+        got = archive_stages(cfg.out, names, cfg.archive, config=cfg.to_dict())
+        log.info(
+            "archived %d stage(s) into %s (%d already there); %d of the command's %d stages are not closed",
+            len(got["archived"]), cfg.archive, len(got["present"]), len(cache.graph) - len(names),
+            len(cache.graph),
+        )  # fmt: skip
+        return {**out, "archive": got, "closed": names}
+    # A stage that must run may read a restored stage's files, which an archive does not keep: move
+    # that stage aside and compute it anew (each pass reopens at least one, so this ends).
+    while True:
+        cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
+        try:
+            return _run_recipe(cfg, cache)
+        except RestoredInputError as e:
+            for d in e.dirs:
+                log.warning(
+                    "stage %s reads %s, restored from an archive without its files: recomputing it (the "
+                    "restored copy is kept in %s)", e.stage, d.name, reopen(d),
+                )  # fmt: skip
+
+
+def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
+    """The comparison's stages on ``cache`` (:func:`run_comparison`'s body)."""
     variants = make_variants(cfg)
     baselines = make_baselines(cfg)
     if cfg.budget and not cfg.budget_record.get("significant"):
@@ -579,7 +640,7 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     report = None
     if last >= STAGES.index("report"):
         report = report_stage(cache, cfg, [*variants, *baselines], per_suite)
-    if cfg.plan:
+    if cache.plan:
         return {
             "stages": cache.events, "results": None, "plan": plan_markdown(cache.events),
             "records": _records(per_suite),  # with each stage's config and input keys

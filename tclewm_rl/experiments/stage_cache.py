@@ -18,6 +18,11 @@ One process runs a stage at a time: an exclusive ``flock`` on ``<stage dir>/.loc
 A cached record is checked before it is used (:func:`read_record`): the paths of its outputs must lie
 under ``out``, so a ``done.json`` edited or copied from elsewhere cannot point the comparison at a
 dataset or checkpoint outside it.
+
+A stage restored from an archive (:mod:`tclewm_rl.experiments.archive`) has its record and small
+result files but not its datasets or checkpoints, and a ``restored.json`` beside them: a stage that
+would read such an input's files raises :class:`RestoredInputError` instead of failing on a missing
+file, and the comparison recomputes that input (:func:`tclewm_rl.experiments.archive.reopen`).
 """
 
 from __future__ import annotations
@@ -43,6 +48,9 @@ __all__ = [
     "DONE_NAME",
     "EVENTS_NAME",
     "LOCK_NAME",
+    "RECORD_ONLY_READERS",
+    "RESTORED_NAME",
+    "RestoredInputError",
     "STAGE_VERSION",
     "StageBusy",
     "StageCache",
@@ -59,6 +67,8 @@ DONE_NAME = "done.json"
 EVENTS_NAME = "stages.jsonl"
 ATTEMPTS_NAME = ".attempts.json"  # seconds of every attempt at a stage, kept up while it runs
 HEARTBEAT_S = 30.0
+RESTORED_NAME = "restored.json"  # marks a stage directory restored from an archive (records, no checkpoints)
+RECORD_ONLY_READERS = frozenset({"report"})  # stages that read their inputs' records, never their files
 
 
 def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str]) -> str:
@@ -143,6 +153,24 @@ def read_record(done: Path, root: Path) -> dict:
 
 class StageBusy(RuntimeError):
     """A stage another process is running, raised instead of waiting (``StageCache(wait=False)``)."""
+
+
+class RestoredInputError(RuntimeError):
+    """A stage would read the files of inputs restored from an archive, which has only their records.
+
+    ``dirs`` are those inputs' stage directories: recompute them (the comparison does, through
+    :func:`tclewm_rl.experiments.archive.reopen`) and run the stage again.
+    """
+
+    def __init__(self, stage: str, dirs: list[Path]):
+        self.stage, self.dirs = stage, list(dirs)
+        names = ", ".join(repr(d.name) for d in self.dirs)
+        super().__init__(
+            f"stage {stage} reads the datasets or checkpoints of {names}, which were restored from an "
+            "archive (stage records and result files, no checkpoints); compare.py recomputes them by "
+            "itself. Elsewhere, move each of those directories out of stages/ (nothing is lost: the "
+            "archive holds their records) and run again to recompute them"
+        )
 
 
 class StageLock:
@@ -269,6 +297,9 @@ class StageCache:
         self.wait = wait  # False: a stage another process runs raises StageBusy instead of waiting
         self.stages = self.root / "stages"
         self.events: list[dict] = []
+        # every stage this cache was asked for, by directory name: its kind, key, label, input keys
+        # and status (the graph an archive closes over, tclewm_rl.experiments.archive)
+        self.graph: dict[str, dict] = {}
 
     def path(self, stage: str, key: str) -> Path:
         return self.stages / f"{stage}-{key}"
@@ -307,7 +338,24 @@ class StageCache:
             rec = self._cached(done, key, d, label)
             if rec is not None:
                 return rec
+            self._check_restored_inputs(f"{stage}-{key} ({label or '-'})", stage, inputs)
             return self._run_locked(stage, key, config, in_keys, work, d, done, label)
+
+    def _check_restored_inputs(self, what: str, stage: str, inputs: Mapping[str, Any]) -> None:
+        """Raise :class:`RestoredInputError` if ``stage`` would read the files of a restored input."""
+        if stage in RECORD_ONLY_READERS:
+            return
+        restored = []
+        for v in inputs.values():
+            if isinstance(v, Mapping) and v.get("dir"):
+                d = Path(v["dir"])
+            else:
+                k = v if isinstance(v, str) else v["key"]
+                d = next(iter(self.stages.glob(f"*-{k}")), None) if self.stages.is_dir() else None
+            if d is not None and (d / RESTORED_NAME).is_file():
+                restored.append(d)
+        if restored:
+            raise RestoredInputError(what, restored)
 
     def _cached(self, done: Path, key: str, d: Path, label: str, *, warn: bool = True) -> dict | None:
         if not done.exists():
@@ -356,6 +404,13 @@ class StageCache:
             "seconds": rec.get("seconds"),
         }
         self.events.append(ev)
+        self.graph[f"{rec['stage']}-{rec['key']}"] = {
+            "stage": rec["stage"],
+            "key": rec["key"],
+            "label": label,
+            "inputs": dict(rec.get("inputs") or {}),
+            "status": rec["status"],
+        }
         if self.plan:  # a plan writes nothing
             return rec
         self.root.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,276 @@
+"""Stage archives: a comparison's finished stages as records and result files, without checkpoints.
+
+A long comparison outlives machines: its stage cache (``--out/stages/``) holds datasets and
+checkpoints that stay on the machine, and a machine that is lost takes every finished stage with it.
+An archive keeps what a later run needs from the stages that are *closed* — finished, and read by
+nothing unfinished but the report — in a folder small enough to commit:
+
+- every closed stage's ``done.json`` and ``config.json``, and its small result files (JSON,
+  Markdown, CSV, text: an evaluation's per-rollout ``results.json``, an analysis's ``report.json``),
+  never a dataset, checkpoint, video or figure;
+- ``archive.json``: the format, the comparison's config, every stage with its files' sizes and
+  SHA-256.
+
+Restoring it into a new ``--out`` (:func:`restore_stages`, ``compare.py --restore DIR``) writes those
+directories back with a ``restored.json`` marker, so that the same command finds them done and runs
+only what is left; its report covers every stage, restored or not. A stage the command would run
+that reads a restored stage's files (a changed option, say) raises
+:class:`~tclewm_rl.experiments.stage_cache.RestoredInputError`, and the comparison moves that
+restored directory aside (:func:`reopen`: nothing is deleted) and recomputes it.
+
+Reading an archive runs no code: its records are JSON, checked as every cached record is
+(:func:`~tclewm_rl.experiments.stage_cache.read_record`: output paths stay in their stage
+directory), its file names are checked against the manifest, and only regular files with the
+suffixes above are copied.
+
+    python examples/compare.py ... --out ~/runs/long --archive results/long/stages   # the closed stages
+    python examples/compare.py ... --out ~/runs/long2 --restore results/long/stages  # on another machine
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import os
+import re
+import shutil
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.experiments.stage_cache import (
+    DONE_NAME,
+    LOCK_NAME,
+    RECORD_ONLY_READERS,
+    RESTORED_NAME,
+    StageLock,
+    read_record,
+    write_json_atomic,
+)
+
+__all__ = [
+    "ARCHIVE_FORMAT",
+    "ARCHIVE_NAME",
+    "KEPT_SUFFIXES",
+    "MAX_FILE_BYTES",
+    "archive_stages",
+    "closed_stages",
+    "reopen",
+    "restore_stages",
+]
+
+ARCHIVE_FORMAT = "tclewm-rl/stage-archive/1"
+ARCHIVE_NAME = "archive.json"
+KEPT_SUFFIXES = (".json", ".jsonl", ".md", ".csv", ".txt")
+MAX_FILE_BYTES = 8 * 2**20  # a larger "result file" is not one: it stays behind (and is listed)
+ASIDE_NAME = "restored-aside"  # where reopen() moves a restored stage directory, under --out
+_STAGE_DIR = re.compile(r"^[a-z][a-z0-9_]*-[0-9a-f]{16}$")
+
+
+def closed_stages(graph: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The stage directories of ``graph`` (a :class:`StageCache`'s ``graph`` after a plan) that are done
+    and whose every reader, the report excepted, is done too: a run that finds them done never opens
+    their datasets or checkpoints.
+
+    Examples:
+        >>> g = {"collect-a": {"stage": "collect", "key": "a", "inputs": {}, "status": "cached"},
+        ...      "wm-b": {"stage": "wm", "key": "b", "inputs": {"data": "a"}, "status": "cached"},
+        ...      "bc-c": {"stage": "bc", "key": "c", "inputs": {"wm": "b"}, "status": "to do"},
+        ...      "report-d": {"stage": "report", "key": "d", "inputs": {"x": "a"}, "status": "to do"}}
+        >>> closed_stages(g)  # the BC that reads the world model is not done: the world model stays open
+        ['collect-a']
+        >>> g["bc-c"]["status"] = "cached"
+        >>> closed_stages(g)
+        ['bc-c', 'collect-a', 'wm-b']
+    """
+    name_of = {g["key"]: name for name, g in graph.items()}
+    readers: dict[str, list[str]] = collections.defaultdict(list)
+    for name, g in graph.items():
+        for k in g.get("inputs", {}).values():
+            if k in name_of:
+                readers[name_of[k]].append(name)
+    done = {n for n, g in graph.items() if g["status"] in ("cached", "ran", "resumed")}
+    return sorted(
+        n for n in done if all(r in done for r in readers[n] if graph[r]["stage"] not in RECORD_ONLY_READERS)
+    )
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _kept_files(d: Path) -> tuple[list[Path], list[str]]:
+    """The files of stage directory ``d`` an archive keeps (relative paths), and those it leaves."""
+    kept, left = [], []
+    for p in sorted(d.rglob("*")):
+        if p.is_symlink() or not p.is_file():
+            continue
+        rel = p.relative_to(d)
+        if rel.name == LOCK_NAME or rel.name.endswith(".tmp"):
+            continue
+        if rel.suffix not in KEPT_SUFFIXES and not rel.name.startswith(".attempts"):
+            left.append(str(rel))
+        elif p.stat().st_size > MAX_FILE_BYTES:
+            left.append(f"{rel} ({p.stat().st_size} bytes)")
+        else:
+            kept.append(rel)
+    return kept, left
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".copy.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _read_manifest(root: Path) -> dict:
+    path = root / ARCHIVE_NAME
+    try:
+        man = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UnreadableFileError(
+            f"{str(root)!r} is not a stage archive: it has no {ARCHIVE_NAME} (write one with compare.py "
+            "... --archive DIR)"
+        ) from None
+    except (OSError, ValueError) as e:
+        raise UnreadableFileError(f"stage archive {str(path)!r} is not readable JSON ({e})") from None
+    if (
+        not isinstance(man, dict)
+        or man.get("format") != ARCHIVE_FORMAT
+        or not isinstance(man.get("stages"), dict)
+    ):
+        raise UnreadableFileError(
+            f"{str(path)!r} is not a stage archive of format {ARCHIVE_FORMAT!r} (got format "
+            f"{man.get('format') if isinstance(man, dict) else type(man).__name__!r})"
+        )
+    return man
+
+
+def archive_stages(
+    out: str | os.PathLike, names: list[str], dest: str | os.PathLike, *, config: Mapping | None = None
+) -> dict[str, Any]:
+    """Copy the records and small result files of ``out``'s stage directories ``names`` into ``dest``.
+
+    ``dest`` may hold an earlier archive of the same comparison: stages already in it are kept as
+    they are (the same key is the same computation), new ones are added and ``archive.json`` is
+    rewritten last. Returns ``{"archived": [...], "present": [...], "left": {stage: [files]}}``.
+    """
+    out, dest = Path(out), Path(dest)
+    stages_dir = out / "stages"
+    man = _read_manifest(dest) if (dest / ARCHIVE_NAME).exists() else {"format": ARCHIVE_FORMAT, "stages": {}}
+    archived, present, left = [], [], {}
+    for name in names:
+        src = stages_dir / name
+        if not _STAGE_DIR.match(name) or not (src / DONE_NAME).is_file():
+            raise ValueError(f"{str(src)!r} is not a finished stage directory (no {DONE_NAME})")
+        if name in man["stages"] and (dest / "stages" / name / DONE_NAME).is_file():
+            present.append(name)
+            continue
+        read_record(src / DONE_NAME, out)  # a record this library wrote (paths inside --out)
+        kept, left_here = _kept_files(src)
+        files = {}
+        for rel in [r for r in kept if r.name != DONE_NAME]:  # done.json last: it marks the copy whole
+            _copy_atomic(src / rel, dest / "stages" / name / rel)
+            files[str(rel)] = {"bytes": (src / rel).stat().st_size, "sha256": _sha256(src / rel)}
+        _copy_atomic(src / DONE_NAME, dest / "stages" / name / DONE_NAME)
+        files[DONE_NAME] = {"bytes": (src / DONE_NAME).stat().st_size, "sha256": _sha256(src / DONE_NAME)}
+        man["stages"][name] = {"files": files, "left": left_here}
+        archived.append(name)
+        if left_here:
+            left[name] = left_here
+    man.update(
+        updated=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        source=str(out),
+        **({"config": dict(config)} if config is not None else {}),
+    )
+    write_json_atomic(dest / ARCHIVE_NAME, man)
+    return {"archived": archived, "present": present, "left": left, "archive": str(dest / ARCHIVE_NAME)}
+
+
+def _check_archived_stage(root: Path, name: str, entry: Any) -> dict[str, dict]:
+    """The files of archived stage ``name``, checked: a stage directory name, plain files with the
+    kept suffixes inside it, sizes and digests as the manifest says, and a record of that stage."""
+    where = f"stage archive {str(root)!r}: stage {name!r}"
+    files = entry.get("files") if isinstance(entry, Mapping) else None
+    if not (_STAGE_DIR.match(name) and isinstance(files, Mapping)):
+        raise UnsafeFileError(f"{where} is not a stage entry ('<stage>-<16 hex digits>' with its files)")
+    files = dict(files)
+    if DONE_NAME not in files:
+        raise UnreadableFileError(f"{where} has no {DONE_NAME}")
+    d = root / "stages" / name
+    for rel, meta in files.items():
+        parts = Path(rel).parts
+        if Path(rel).is_absolute() or ".." in parts or not parts:
+            raise UnsafeFileError(f"{where}: file {rel!r} leads out of its stage directory")
+        if Path(rel).suffix not in KEPT_SUFFIXES and not Path(rel).name.startswith(".attempts"):
+            raise UnsafeFileError(f"{where}: file {rel!r} is not a result file ({', '.join(KEPT_SUFFIXES)})")
+        p = d / rel
+        if p.is_symlink() or not p.is_file():
+            raise UnreadableFileError(f"{where}: {rel!r} is missing or not a regular file")
+        size = p.stat().st_size
+        if not isinstance(meta, Mapping) or size != meta.get("bytes") or size > MAX_FILE_BYTES:
+            raise UnreadableFileError(f"{where}: {rel!r} is not the size its manifest gives (a damaged copy)")
+        if _sha256(p) != meta.get("sha256"):
+            raise UnreadableFileError(f"{where}: {rel!r} does not match its SHA-256 in the manifest")
+    rec = read_record(d / DONE_NAME, root)
+    if f"{rec.get('stage')}-{rec.get('key')}" != name:
+        raise UnreadableFileError(
+            f"{where}: its {DONE_NAME} is the record of {rec.get('stage')}-{rec.get('key')}, not of {name}"
+        )
+    return files
+
+
+def restore_stages(src: str | os.PathLike, out: str | os.PathLike) -> dict[str, Any]:
+    """Write the stages of archive ``src`` into ``out/stages/``, each with a ``restored.json`` marker.
+
+    Every archived stage is checked before anything is written (a damaged or crafted archive writes
+    nothing); a stage ``out`` already has finished is left as it is. Returns ``{"restored": [...],
+    "present": [...]}``.
+
+    Raises:
+        UnreadableFileError / UnsafeFileError: ``src`` is not an intact stage archive.
+        RuntimeError: another process is running one of the stages to restore.
+    """
+    src, out = Path(src), Path(out)
+    man = _read_manifest(src)
+    checked = {name: _check_archived_stage(src, name, entry) for name, entry in man["stages"].items()}
+    restored, present = [], []
+    for name, files in checked.items():
+        d = out / "stages" / name
+        if (d / DONE_NAME).is_file():
+            present.append(name)
+            continue
+        if StageLock.held_elsewhere(d / LOCK_NAME):
+            raise RuntimeError(
+                f"stage {name} is running in another process on {str(out)!r}; restore before starting the "
+                "comparison's processes (or let it finish)"
+            )
+        for rel in [r for r in files if r != DONE_NAME]:
+            _copy_atomic(src / "stages" / name / rel, d / rel)
+        write_json_atomic(
+            d / RESTORED_NAME,
+            {"from": str(src), "restored": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+        )
+        _copy_atomic(src / "stages" / name / DONE_NAME, d / DONE_NAME)  # last: the stage is done
+        restored.append(name)
+    return {"restored": restored, "present": present}
+
+
+def reopen(d: str | os.PathLike) -> Path:
+    """Move restored stage directory ``d`` aside (to ``--out/restored-aside/``), so that the stage is
+    computed anew in its place; nothing is deleted. Returns where it went."""
+    d = Path(d)
+    if not (d / RESTORED_NAME).is_file():
+        raise ValueError(f"{str(d)!r} was not restored from an archive (no {RESTORED_NAME}); not moving it")
+    aside = d.parent.parent / ASIDE_NAME / f"{d.name}.{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+    aside.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(d, aside)
+    return aside
