@@ -12,9 +12,15 @@ context, 300 candidates x 30 iterations x 5 blocks unless changed):
    window at every step), its FLOPs against the incremental path's, and the speed-up;
 4. the predictor forward's achieved FLOP/s in a planning call as a share of a 2048^2 fp32 matmul
    timed in the same run;
-5. the machine's load average before and after (other processes share the cores).
+5. the start's context computed once per call (``ARPredictor.share_prefix``, the default) against
+   the per-row path of every candidate (``share_prefix = False``, the path before it): both
+   planners' calls/s ratio, interleaved calls, and the FLOPs of both;
+6. the CPU kind, and the machine's load average before and after each thread count (other
+   processes share the cores).
 
-    python benchmarks/planning.py                        # cpu preset, 2 threads
+Every timing is repeated for each ``--threads`` value (default 1 and 2) in the same run.
+
+    python benchmarks/planning.py                        # cpu preset, 1 and 2 threads
     python benchmarks/planning.py --wm-checkpoint runs/wm --threads 1
     python benchmarks/planning.py --quick                # a smoke run (used by the tests)
 """
@@ -111,6 +117,51 @@ def _cpu_name() -> str:
     return "unknown CPU"
 
 
+def _no_share(env):
+    """A context manager: the predictor's per-row path (no shared prefix) while it is open."""
+    import contextlib
+
+    pred = getattr(env.predictor, "predictor", env.predictor)
+
+    @contextlib.contextmanager
+    def ctx():
+        before = pred.share_prefix
+        pred.share_prefix = False
+        try:
+            yield
+        finally:
+            pred.share_prefix = before
+
+    return ctx()
+
+
+def _time_at(threads: int, calls: dict, args) -> dict:
+    """Every timing at ``threads`` torch threads: interleaved calls of each planner, then the naive."""
+    threads = configure_threads(threads)
+    load_before = _loadavg()
+    for fn in calls.values():  # warm-up at this thread count
+        fn()
+    names = [n for n in calls if n != "naive"]
+    wall = {n: [] for n in names}
+    cpu = {n: [] for n in names}
+    for _ in range(args.calls):  # interleaved, so a load change hits all
+        for n in names:
+            wall[n].append(_timed(calls[n], cpu[n]))
+    wall["naive"] = [_timed(calls["naive"]) for _ in range(args.naive_calls)]
+    peak = matmul_flops()
+    return {
+        "threads": threads,
+        "load_before": load_before,
+        "load_after": _loadavg(),
+        "seconds_per_call": {n: statistics.median(t) for n, t in wall.items()},
+        "seconds_per_call_all": wall,
+        # CPU seconds of the process (all its threads): less sensitive to other processes than wall
+        # time; with one thread it approximates the wall time on an idle core
+        "cpu_seconds_per_call": {n: statistics.median(c) for n, c in cpu.items()},
+        "matmul_gflops": peak / 1e9,
+    }
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--wm-checkpoint", help="a trained world model (default: the cpu preset, random weights)")
@@ -120,13 +171,16 @@ def main(argv=None) -> dict:
     p.add_argument("--horizon", type=int, default=5, help="action blocks per plan")
     p.add_argument("--calls", type=int, default=5, help="timed calls of each planner (after one warm-up)")
     p.add_argument("--naive-calls", type=int, default=1, help="timed calls of the naive-predictor loop")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (0: the library's thread policy)")
+    p.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2],
+        help="torch threads, one measurement each (0: the library's thread policy)",
+    )  # fmt: skip
     p.add_argument("--json", help="also write the numbers to this file")
     p.add_argument("--quick", action="store_true", help="tiny settings: a smoke run")
     args = p.parse_args(argv)
     if args.quick:
         args.candidates, args.top_k, args.iterations, args.calls = 20, 4, 2, 1
-    threads = configure_threads(args.threads)
+    configure_threads(args.threads[0])
     torch.manual_seed(0)
 
     if args.wm_checkpoint:
@@ -167,29 +221,63 @@ def main(argv=None) -> dict:
     def naive_call():
         naive_cem_plan(env, start, past_actions=past, **kw)
 
-    load_before = _loadavg()
-    print(f"machine: {_cpu_name()}, {os.cpu_count()} CPUs, torch threads {threads}, load {load_before}")
+    def torchrl_per_row_call():
+        with _no_share(env):
+            torchrl_call()
+
+    def bare_per_row_call():
+        with _no_share(env):
+            bare_call()
+
+    calls = {"torchrl": torchrl_call, "bare": bare_call, "torchrl_env_rollout": torchrl_rollout_call,
+             "torchrl_per_row": torchrl_per_row_call, "bare_per_row": bare_per_row_call,
+             "naive": naive_call}  # fmt: skip
+    cpu_name = _cpu_name()
+    print(f"machine: {cpu_name}, {os.cpu_count()} CPUs, load {_loadavg()}")
     print(f"model: {source}; h={h}, D={D}, A={A}; CEM {args.candidates} x {args.iterations} x {args.horizon}")
     flops_inc = _count_flops(bare_call)
+    flops_per_row = _count_flops(bare_per_row_call)
     flops_naive = _count_flops(naive_call)
-    print(f"FLOPs per call: incremental {flops_inc / 1e9:.1f} GFLOP, naive {flops_naive / 1e9:.1f} GFLOP "
-          f"({flops_naive / flops_inc:.2f}x)")  # fmt: skip
-    torchrl_call(), torchrl_rollout_call(), bare_call()  # warm-up
-    t_torchrl, t_rollout, t_bare, c_torchrl, c_bare = [], [], [], [], []
-    for _ in range(args.calls):  # interleaved, so a load change hits all
-        t_torchrl.append(_timed(torchrl_call, c_torchrl))
-        t_bare.append(_timed(bare_call, c_bare))
-        t_rollout.append(_timed(torchrl_rollout_call))
-    t_naive = [_timed(naive_call) for _ in range(args.naive_calls)]
-    peak = matmul_flops()
-    load_after = _loadavg()
-    s_torchrl, s_bare, s_naive = (statistics.median(t) for t in (t_torchrl, t_bare, t_naive))
-    s_rollout = statistics.median(t_rollout)
+    print(f"FLOPs per call: incremental {flops_inc / 1e9:.1f} GFLOP (per-row path without the shared "
+          f"context {flops_per_row / 1e9:.1f}, {1 - flops_inc / flops_per_row:.1%} fewer), naive "
+          f"{flops_naive / 1e9:.1f} GFLOP ({flops_naive / flops_inc:.2f}x)")  # fmt: skip
+    runs = [_time_at(t, calls, args) for t in args.threads]
+    for r in runs:
+        s, peak = r["seconds_per_call"], r["matmul_gflops"] * 1e9
+        r["torchrl_over_bare_calls_per_s"] = s["bare"] / s["torchrl"]
+        r["torchrl_env_rollout_over_bare_calls_per_s"] = s["bare"] / s["torchrl_env_rollout"]
+        r["naive_over_incremental_seconds"] = s["naive"] / s["bare"]
+        # > 1: computing the start's context once is faster than every candidate's own copy of it
+        r["shared_over_per_row_calls_per_s"] = {
+            "torchrl": s["torchrl_per_row"] / s["torchrl"],
+            "bare": s["bare_per_row"] / s["bare"],
+        }
+        r["share_of_matmul"] = {
+            "torchrl": flops_inc / s["torchrl"] / peak,
+            "bare": flops_inc / s["bare"] / peak,
+            "naive": flops_naive / s["naive"] / peak,
+        }
+        cs = r["cpu_seconds_per_call"]
+        print(f"\n{r['threads']} thread(s), load average before {r['load_before']}, after {r['load_after']}:")
+        print(f"  seconds per planning call (median of {args.calls}): TorchRL planner {s['torchrl']:.3f} s "
+              f"(goal <= 1.5 s on 2 cores), with env.rollout {s['torchrl_env_rollout']:.3f} s, bare loop "
+              f"{s['bare']:.3f} s; naive predictor {s['naive']:.3f} s")  # fmt: skip
+        print(f"  CPU seconds per call (all threads): TorchRL planner {cs['torchrl']:.3f} s, "
+              f"bare loop {cs['bare']:.3f} s")  # fmt: skip
+        print(f"  TorchRL/bare calls/s ratio: {r['torchrl_over_bare_calls_per_s']:.3f} (goal >= 0.8; with "
+              f"env.rollout {r['torchrl_env_rollout_over_bare_calls_per_s']:.3f}); "
+              f"incremental speed-up over naive: {r['naive_over_incremental_seconds']:.2f}x")  # fmt: skip
+        sp = r["shared_over_per_row_calls_per_s"]
+        print(f"  shared context / per-row calls/s ratio: TorchRL {sp['torchrl']:.3f}, bare {sp['bare']:.3f} "
+              f"(per-row: TorchRL {s['torchrl_per_row']:.3f} s, bare {s['bare_per_row']:.3f} s)")  # fmt: skip
+        sh = r["share_of_matmul"]
+        print(f"  achieved FLOP/s as a share of a 2048^2 fp32 matmul ({r['matmul_gflops']:.0f} GFLOP/s): "
+              f"TorchRL {100 * sh['torchrl']:.1f} %, bare {100 * sh['bare']:.1f} %, "
+              f"naive {100 * sh['naive']:.1f} %")  # fmt: skip
+    first = runs[0]
     res = {
-        "machine": _cpu_name(),
-        "threads": threads,
-        "load_before": load_before,
-        "load_after": load_after,
+        "machine": cpu_name,
+        "cpus": os.cpu_count(),
         "settings": {
             "candidates": args.candidates,
             "top_k": args.top_k,
@@ -197,48 +285,15 @@ def main(argv=None) -> dict:
             "horizon": args.horizon,
             "source": source,
         },  # fmt: skip
-        "seconds_per_call": {
-            "torchrl": s_torchrl,
-            "torchrl_env_rollout": s_rollout,
-            "bare": s_bare,
-            "naive": s_naive,
+        "gflop_per_call": {
+            "incremental": flops_inc / 1e9,
+            "per_row": flops_per_row / 1e9,
+            "naive": flops_naive / 1e9,
         },  # fmt: skip
-        "seconds_per_call_all": {
-            "torchrl": t_torchrl,
-            "torchrl_env_rollout": t_rollout,
-            "bare": t_bare,
-            "naive": t_naive,
-        },  # fmt: skip
-        # CPU seconds of the process (all its threads): less sensitive to other processes than wall
-        # time; with one thread it approximates the wall time on an idle core
-        "cpu_seconds_per_call": {"torchrl": statistics.median(c_torchrl), "bare": statistics.median(c_bare)},
-        "torchrl_over_bare_calls_per_s": s_bare / s_torchrl,
-        "torchrl_env_rollout_over_bare_calls_per_s": s_bare / s_rollout,
-        "naive_over_incremental_seconds": s_naive / s_bare,
-        "gflop_per_call": {"incremental": flops_inc / 1e9, "naive": flops_naive / 1e9},
-        "matmul_gflops": peak / 1e9,
-        "share_of_matmul": {
-            "torchrl": flops_inc / s_torchrl / peak,
-            "bare": flops_inc / s_bare / peak,
-            "naive": flops_naive / s_naive / peak,
-        },  # fmt: skip
+        "by_threads": runs,
+        # the first --threads value's numbers at the top level, as before several thread counts
+        **{k: v for k, v in first.items()},
     }
-    print(f"seconds per planning call (median of {args.calls}): TorchRL planner {s_torchrl:.3f} s "
-          f"(goal <= 1.5 s), with env.rollout {s_rollout:.3f} s, bare loop {s_bare:.3f} s; naive predictor "
-          f"{s_naive:.3f} s")  # fmt: skip
-    cs = res["cpu_seconds_per_call"]
-    print(
-        f"CPU seconds per call (all threads): TorchRL planner {cs['torchrl']:.3f} s, "
-        f"bare loop {cs['bare']:.3f} s"
-    )
-    print(f"TorchRL/bare calls/s ratio: {res['torchrl_over_bare_calls_per_s']:.3f} (goal >= 0.8; with "
-          f"env.rollout {res['torchrl_env_rollout_over_bare_calls_per_s']:.3f}); "
-          f"incremental speed-up over naive: {res['naive_over_incremental_seconds']:.2f}x")  # fmt: skip
-    sh = res["share_of_matmul"]
-    print(f"achieved FLOP/s as a share of a 2048^2 fp32 matmul ({peak / 1e9:.0f} GFLOP/s): TorchRL "
-          f"{100 * sh['torchrl']:.1f} %, bare {100 * sh['bare']:.1f} %, "
-          f"naive {100 * sh['naive']:.1f} %")  # fmt: skip
-    print(f"load average before {load_before}, after {load_after}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=2)

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from tclewm_rl.modules.encoder import ProjectorMLP
 from tclewm_rl.modules.vit import Attention, FeedForward
 
-__all__ = ["ActionConditionedPredictor", "AdaLNZeroBlock", "ARPredictor"]
+__all__ = ["ActionConditionedPredictor", "AdaLNZeroBlock", "ARPredictor", "shared_prefix"]
 
 
 class AdaLNZeroBlock(nn.Module):
@@ -71,6 +71,14 @@ class ARPredictor(nn.Module):
     the last output needs from the last block (keys and values of the earlier tokens, the query,
     MLP, final norm and projector of the last one).
 
+    Two more exact savings of :meth:`predict_next`, both about planning's batches: rows that all
+    hold the same number of frames n < h (an episode's first plans, the start expanded over every
+    candidate) are computed on their last n frames alone, without the padding slots; and leading
+    tokens that are the same in every row (the start's context, which every CEM candidate shares at
+    the first h − 1 steps of a rollout; :func:`shared_prefix` finds them) are computed once and
+    their keys and values broadcast to the rows (``shared``; ``share_prefix = False`` turns it
+    off). Causal attention makes both exact: no token reads a later one.
+
     Args:
         latent_dim: D (model width; the action embedding must have the same width).
         num_frames: h, the context length (length of the positional embedding).
@@ -117,6 +125,9 @@ class ARPredictor(nn.Module):
         )
         self.norm = nn.LayerNorm(latent_dim)
         self.projector = ProjectorMLP(latent_dim, proj_hidden, latent_dim)
+        # predict_next(shared=P) computes the leading tokens every row shares once (exact; False: the
+        # per-row path, benchmarks/planning.py's same-run baseline). A setting, not a parameter.
+        self.share_prefix = True
 
     def _body(self, z: Tensor, c: Tensor) -> Tensor:
         """Transformer over T <= h tokens: [*, T, D] → [*, T, D] (before the projector)."""
@@ -133,14 +144,25 @@ class ARPredictor(nn.Module):
         """
         return torch.stack([block.modulation(c) for block in self.blocks], dim=-2)
 
-    def predict_next(self, z: Tensor, mod: Tensor, num_valid: Tensor | None = None) -> Tensor:
+    def predict_next(
+        self, z: Tensor, mod: Tensor, num_valid: Tensor | None = None, *, shared: int = 0
+    ) -> Tensor:
         """ẑ for the frame after a window: z [*, T, D], mod [*, T, depth, 6·D] → [*, D] (T <= h).
 
         Equal to ``forward(z, c)[..., -1, :]`` with ``mod = modulations(c)`` (eval mode). With
         ``num_valid`` [*] or [*, 1] (ints in 1..T) row b holds only its last ``num_valid[b]`` frames:
         the slots before them are padding (any finite values) that no valid token attends to, and
         the valid frames get positions 0..n-1, as in :meth:`forward` on the n frames alone. That
-        is how a batch whose rows have different context lengths (episode starts) is stepped.
+        is how a batch whose rows have different context lengths (episode starts) is stepped;
+        where every row holds the same n, the last n frames alone are computed.
+
+        ``shared`` = P: the caller vouches that the first P of the T tokens (latent and modulation)
+        are the same in every row (:func:`shared_prefix` counts them from the latents and the
+        actions). They are computed once, as row 0's, and only their keys and values reach the
+        other rows' tokens; the result is the same to float rounding (tested). A CEM call saves the
+        share of its work that the start's context is (about 11 % of the FLOPs at the ``cpu``
+        preset). Ignored where the rows hold different numbers of frames, or with the module's
+        ``share_prefix`` set to False.
 
         Examples:
             >>> pred = ARPredictor(latent_dim=16, num_frames=3, depth=2, heads=2, dim_head=8,
@@ -176,8 +198,16 @@ class ARPredictor(nn.Module):
                     f"num_valid must hold one int in 1..T={T} per row of the batch {tuple(batch)}, got "
                     f"{num_valid.reshape(-1).tolist()[:8]}"
                 )
-            if bool((n == T).all()):
-                num_valid = None  # no padding anywhere: the unmasked path (same result, no gathers)
+            if bool((n == n[0]).all()):
+                # every row holds the same n frames: compute those alone (positions 0..n-1, no padding
+                # slots, no mask), as forward on the n frames does
+                shared -= T - int(n[0])  # the padding slots dropped from the front
+                T = int(n[0])
+                z, mod, num_valid = z[:, -T:], mod[:, -T:], None
+        P = min(max(int(shared), 0), T - 1) if num_valid is None and self.share_prefix else 0
+        if P and z.shape[0] > 1:
+            out = self._predict_next_shared(z, mod, P)  # [B', D]
+            return out.reshape(*batch, D)
         if num_valid is None:
             x = z + self.pos_embed[:T].to(z.dtype)
         else:
@@ -202,6 +232,43 @@ class ARPredictor(nn.Module):
         out = self.projector(self.norm(x))  # [B', 1, D]
         return out.reshape(*batch, D)
 
+    def _predict_next_shared(self, z: Tensor, mod: Tensor, P: int) -> Tensor:
+        """:meth:`predict_next` of full windows z [B', T, D] whose first ``P`` tokens (1 <= P < T)
+        are the same in every row: those as one row [1, P, D], the other S = T − P tokens per row,
+        attending to the prefix's keys and values broadcast to every row. Returns [B', D]."""
+        B, T, D = z.shape
+        depth = len(self.blocks)
+        pos = self.pos_embed[:T].to(z.dtype)
+        xp = z[:1, :P] + pos[:P]  # [1, P, D]: the shared prefix, once
+        xs = z[:, P:] + pos[P:]  # [B', S, D]
+        S = T - P
+        # suffix query j (position P + j) sees the whole prefix and suffix tokens 0..j
+        mask = torch.ones(S, T, dtype=torch.bool, device=z.device).tril(P)  # [S, T]
+        for i, block in enumerate(self.blocks):
+            mp, ms = mod[:1, :P, i], mod[:, P:, i]
+            shift1p, scale1p, gate1p, shift2p, scale2p, gate2p = mp.chunk(6, dim=-1)
+            shift1, scale1, gate1, shift2, scale2, gate2 = ms.chunk(6, dim=-1)
+            hp = block.attn_norm(block.norm1(xp) * (1 + scale1p) + shift1p)  # [1, P, D]
+            hs = block.attn_norm(block.norm1(xs) * (1 + scale1) + shift1)  # [B', S, D]
+            last = i == depth - 1
+            qp, kp, vp = _qkv(block.attn, hp, need_q=not last)  # [1, heads, P, dh]
+            if last:  # the last block: only the last token's query, MLP and output are needed
+                qs, ks, vs = _qkv(block.attn, hs, q_rows=slice(S - 1, S))
+                gate1, shift2, scale2, gate2 = (t[:, -1:] for t in (gate1, shift2, scale2, gate2))
+                xs, m = xs[:, -1:], None  # the last query sees every key
+            else:
+                qs, ks, vs = _qkv(block.attn, hs)
+                m = mask if S > 1 else None  # one suffix token sees every key
+            k = torch.cat([kp.expand(B, -1, -1, -1), ks], dim=2)  # [B', heads, T, dh]
+            v = torch.cat([vp.expand(B, -1, -1, -1), vs], dim=2)
+            xs = xs + gate1 * _attn_out(block.attn, F.scaled_dot_product_attention(qs, k, v, attn_mask=m))
+            xs = xs + gate2 * block.mlp(block.norm2(xs) * (1 + scale2) + shift2)
+            if not last:  # the prefix's own tokens, for the next block's keys and values
+                op = F.scaled_dot_product_attention(qp, kp, vp, is_causal=P > 1)
+                xp = xp + gate1p * _attn_out(block.attn, op)
+                xp = xp + gate2p * block.mlp(block.norm2(xp) * (1 + scale2p) + shift2p)
+        return self.projector(self.norm(xs))[:, -1]  # [B', D]
+
     def forward(self, z: Tensor, c: Tensor) -> Tensor:
         *batch, T, D = z.shape
         if D != self.latent_dim or c.shape != z.shape:
@@ -218,6 +285,62 @@ class ARPredictor(nn.Module):
             xw = self._body(zw, cw)
             x = torch.cat([xw[..., 0, :, :], xw[..., 1:, -1, :]], dim=-2)  # [*, T, D]
         return self.projector(x)
+
+
+def shared_prefix(latents: Tensor, actions: Tensor) -> int:
+    """How many leading tokens of a batch of windows are the same in every row: latents [*, T, D]
+    and the (z-scored) action blocks [*, T, A] whose modulations the tokens carry (the same action
+    gives the same modulation). At most T − 1 (the last token's output is what is computed); 0 for
+    a single row. What :meth:`ARPredictor.predict_next` takes as ``shared``.
+
+    Planning's rollouts start from one context expanded over every candidate, so at step t the
+    first h − 1 − t tokens are the start's own. The actions are compared first (A values per token,
+    the fewest), then the latents.
+
+    Examples:
+        >>> z, a = torch.randn(1, 3, 4).repeat(5, 1, 1), torch.randn(5, 3, 2)
+        >>> a[:, :2] = a[:1, :2]  # the first two actions are every row's
+        >>> shared_prefix(z, a)
+        2
+    """
+    z = latents.reshape(-1, *latents.shape[-2:])
+    a = actions.reshape(-1, *actions.shape[-2:])
+    B, T = z.shape[:2]
+    if a.shape[:2] != (B, T):
+        raise ValueError(
+            f"latents {tuple(latents.shape)} and actions {tuple(actions.shape)} must be [*, T, .]"
+        )
+    P = 0
+    while B > 1 and P < T - 1:
+        if not bool((a[:, P] == a[:1, P]).all()) or not bool((z[:, P] == z[:1, P]).all()):
+            break
+        P += 1
+    return P
+
+
+def _qkv(attn: nn.Module, h: Tensor, *, need_q: bool = True, q_rows: slice | None = None):
+    """``attn``'s queries, keys and values of h [B', T, D], each [B', heads, T, dh] (queries of the
+    tokens ``q_rows`` only, or None with ``need_q=False``)."""
+    B, T, _ = h.shape
+    inner = attn.heads * attn.dim_head
+    w, b = attn.qkv.weight, attn.qkv.bias  # rows: q, k, v (see Attention.forward)
+    if need_q and q_rows is None:  # every token's query: one product
+        qkv = F.linear(h, w, b).view(B, T, 3, attn.heads, attn.dim_head).permute(2, 0, 3, 1, 4)
+        return qkv.unbind(0)
+    q = None
+    if need_q:
+        hq = h[:, q_rows]
+        q = F.linear(hq, w[:inner], None if b is None else b[:inner])
+        q = q.view(B, hq.shape[1], attn.heads, attn.dim_head).transpose(1, 2)
+    kv = F.linear(h, w[inner:], None if b is None else b[inner:])
+    k, v = kv.view(B, T, 2, attn.heads, attn.dim_head).permute(2, 0, 3, 1, 4).unbind(0)
+    return q, k, v
+
+
+def _attn_out(attn: nn.Module, out: Tensor) -> Tensor:
+    """Heads [B', heads, Tq, dh] → ``attn``'s output projection [B', Tq, D]."""
+    B, _, Tq, _ = out.shape
+    return attn.proj_drop(attn.proj(out.transpose(1, 2).reshape(B, Tq, attn.heads * attn.dim_head)))
 
 
 def _attend(attn: nn.Module, hq: Tensor, hkv: Tensor, mask: Tensor | None) -> Tensor:
@@ -293,11 +416,13 @@ class ActionConditionedPredictor(nn.Module):
         """Raw stacked actions [*, T, k·7] → AdaLN modulations [*, T, depth, 6·D] (planning)."""
         return self.predictor.modulations(self.action_embedder(action))
 
-    def predict_next(self, latent: Tensor, modulation: Tensor, num_valid: Tensor | None = None) -> Tensor:
+    def predict_next(
+        self, latent: Tensor, modulation: Tensor, num_valid: Tensor | None = None, *, shared: int = 0
+    ) -> Tensor:
         """ẑ after a window of latents [*, T, D] with its actions' modulations: see
-        :meth:`ARPredictor.predict_next`. Equal to ``self(latent, action)[..., -1, :]`` in eval
-        mode with ``modulation = action_modulations(action)``."""
-        return self.predictor.predict_next(latent, modulation, num_valid)
+        :meth:`ARPredictor.predict_next` (``shared``: :func:`shared_prefix`). Equal to
+        ``self(latent, action)[..., -1, :]`` in eval mode with ``modulation = action_modulations(action)``."""
+        return self.predictor.predict_next(latent, modulation, num_valid, shared=shared)
 
     def forward(self, latent: Tensor, action: Tensor, *, targets_only: bool = False) -> Tensor:
         if targets_only:

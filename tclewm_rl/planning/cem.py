@@ -37,7 +37,9 @@ from torchrl.modules.planners.cem import _PrecomputedActionsSequentialSetter
 from torchrl.modules.planners.common import _mask_post_done_reward, _planning_done_keys
 
 from tclewm_rl import keys
+from tclewm_rl.modules.predictor import shared_prefix
 from tclewm_rl.planning.latent_env import (
+    CTX_ACTION,
     CTX_LATENT,
     CTX_MODULATION,
     CTX_VALID,
@@ -254,6 +256,7 @@ def bare_cem_plan(
     low, high = env.action_spec.space.low, env.action_spec.space.high
     z0 = start.get(CTX_LATENT).expand(N, h, env.latent_dim)
     m0 = start.get(CTX_MODULATION).expand(N, *start.get(CTX_MODULATION).shape)
+    a0 = start.get(CTX_ACTION).expand(N, h - 1, A)  # the context's blocks, for shared_prefix
     n0 = start.get(CTX_VALID).expand(N, 1)
     goal = start.get(GOAL_LATENT)
     mean = torch.zeros(1, H, A) if init_mean is None else init_mean.reshape(1, H, A).float()
@@ -264,11 +267,17 @@ def bare_cem_plan(
             actions[:1] = mean
         actions = torch.maximum(torch.minimum(actions, high), low)
         mods = net.action_modulations(actions)  # [N, H, depth, 6D]: every new action at once
-        z, m, n = z0, m0, n0
+        z, m, a, n = z0, m0, a0, n0
         for t in range(H):
             m = torch.cat([m, mods[:, t : t + 1]], dim=1)  # [N, h, depth, 6D]
-            z_next = net.predict_next(z, m, n)  # [N, D]
-            z, m, n = torch.cat([z[:, 1:], z_next[:, None]], dim=1), m[:, 1:], (n + 1).clamp(max=h)
+            a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
+            z_next = net.predict_next(z, m, n, shared=shared_prefix(z, a))  # [N, D]
+            z, m, a, n = (
+                torch.cat([z[:, 1:], z_next[:, None]], dim=1),
+                m[:, 1:],
+                a[:, 1:],
+                (n + 1).clamp(max=h),
+            )
         cost = (z_next - goal).square().sum(-1)  # [N]
         top = cost.topk(K, largest=False).indices
         best = actions[top]

@@ -18,7 +18,10 @@ window. The reward is −‖ẑ − z_goal‖² at the step that reaches ``horiz
 terminates. The predictor runs in eval mode (:meth:`train` keeps it there), so no BatchNorm pools
 statistics over candidates and dropout does not randomise their ranking, and through its
 incremental path (:meth:`~tclewm_rl.modules.ARPredictor.predict_next`): each step embeds and
-modulates only the new action, and the modulations of the older ones travel in the state.
+modulates only the new action, and the modulations of the older ones travel in the state. The
+leading tokens of the window that are the same in every row (a planner's candidates all start
+from one context) are computed once per step (``predict_next``'s ``shared``, counted by
+:func:`~tclewm_rl.modules.predictor.shared_prefix` from the latents and the actions).
 
 ``reset`` needs the start in its input (``ctx_latent``, ``ctx_action``, ``ctx_valid``,
 ``goal_latent``; :func:`make_start` builds it from latents and actions); it computes the cache
@@ -27,6 +30,8 @@ and zeroes ``plan_step``.
 
 from __future__ import annotations
 
+import inspect
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -34,6 +39,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from tclewm_rl import keys
+from tclewm_rl.modules.predictor import shared_prefix
 
 __all__ = [
     "CTX_ACTION",
@@ -80,7 +86,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             module with its planning interface: ``history``, ``latent_dim``, ``action_dim``,
             ``modulation_shape``, ``action_modulations(action [*, T, A]) -> [*, T, *modulation_shape]``
             and ``predict_next(latents [*, h, D], modulations [*, h, ...], num_valid [*, 1]) -> [*, D]``
-            (a toy dynamics in the tests).
+            (a toy dynamics in the tests); a ``shared`` keyword of ``predict_next`` is passed the
+            leading tokens every row shares.
         action_low, action_high: bounds [A] of an action block in the predictor's (z-scored) action
             space (:func:`normalized_action_bounds`).
         horizon: the planning step that gets the reward (and is truncated).
@@ -128,6 +135,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
                 f"{tuple(low.shape)} and {tuple(high.shape)}"
             )
         self.horizon = horizon
+        # whether predict_next takes the leading tokens every row shares (ARPredictor does)
+        self._takes_shared = "shared" in inspect.signature(predictor.predict_next).parameters
         self.history = h = int(predictor.history)
         self.latent_dim = D = int(predictor.latent_dim)
         self.action_dim = A
@@ -196,11 +205,15 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         with torch.no_grad():
             new_mod = self.predictor.action_modulations(action.unsqueeze(-2))  # [*, 1, depth, 6D]
             mod = torch.cat([tensordict.get(CTX_MODULATION), new_mod], dim=z.dim() - 2)  # [*, h, ...]
-            z_next = self.predictor.predict_next(z, mod, n)  # [*, D]
+            ctx_action = tensordict.get(CTX_ACTION)
+            if self._takes_shared:  # the window's leading tokens that every row shares
+                window = torch.cat([ctx_action, action.unsqueeze(-2)], dim=-2)  # [*, h, A]
+                z_next = self.predictor.predict_next(z, mod, n, shared=shared_prefix(z, window))  # [*, D]
+            else:
+                z_next = self.predictor.predict_next(z, mod, n)
         last = step >= self.horizon  # [*, 1]
         cost = (z_next - goal).square().sum(-1, keepdim=True)
         reward = torch.where(last, -cost, torch.zeros_like(cost))
-        ctx_action = tensordict.get(CTX_ACTION)
         return TensorDict(
             {
                 CTX_LATENT: torch.cat([z[..., 1:, :], z_next.unsqueeze(-2)], dim=-2),

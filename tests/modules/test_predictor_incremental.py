@@ -114,3 +114,71 @@ def test_training_forward_is_unchanged_by_the_planning_path():
     b.train()
     torch.manual_seed(0)
     torch.testing.assert_close(b(z, c), out_a, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("depth", [1, 2, 3])
+@pytest.mark.parametrize("P", [1, 2])
+def test_a_prefix_every_row_shares_is_computed_once_with_the_same_result(depth, P):
+    """Planning's case: the start's context is the same in every candidate's row. Computed once
+    (shared=P), the result equals the per-row path and the full forward to float rounding."""
+    from tclewm_rl.modules.predictor import shared_prefix
+
+    pred = _perturbed(depth)
+    B, h = 7, 3
+    z, c = torch.randn(B, h, 16), torch.randn(B, h, 16)
+    z[:, :P], c[:, :P] = z[:1, :P], c[:1, :P]  # the shared leading tokens
+    assert shared_prefix(z, c) == P  # c stands in for the actions here
+    mod = pred.modulations(c)
+    shared = pred.predict_next(z, mod, shared=P)
+    per_row = pred.predict_next(z, mod)
+    torch.testing.assert_close(shared, per_row, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(shared, pred(z, c)[:, -1], rtol=1e-5, atol=1e-5)
+    assert not torch.equal(shared[0], shared[1])  # the rows still differ where their tokens do
+    pred.share_prefix = False  # the module's switch: the per-row path, whatever shared says
+    assert torch.equal(pred.predict_next(z, mod, shared=P), per_row)
+    # a promise the rows break shows: row 0's prefix is taken for every row
+    z2 = z.clone()
+    z2[1:, 0] += torch.randn(B - 1, 16)  # (a constant shift would vanish in the LayerNorm)
+    pred.share_prefix = True
+    assert shared_prefix(z2, c) == 0
+    wrong = pred.predict_next(z2, mod, shared=P)
+    assert torch.allclose(wrong, shared, atol=1e-6) and not torch.allclose(
+        wrong, pred(z2, c)[:, -1], atol=1e-3
+    )
+
+
+def test_shared_prefix_counts_the_leading_tokens_every_row_shares():
+    from tclewm_rl.modules.predictor import shared_prefix
+
+    z, a = torch.randn(1, 3, 8).repeat(4, 1, 1), torch.randn(1, 3, 5).repeat(4, 1, 1)
+    assert shared_prefix(z, a) == 2  # at most T - 1: the last token is what is computed
+    assert shared_prefix(z[:1], a[:1]) == 0  # one row: nothing to share
+    a2 = a.clone()
+    a2[3, 1] += 1e-6  # the same latent with another action (a candidate's first block)
+    assert shared_prefix(z, a2) == 1
+    z2 = z.clone()
+    z2[2, 0, 5] = 0.0
+    assert shared_prefix(z2, a) == 0
+    assert shared_prefix(z.reshape(2, 2, 3, 8), a.reshape(2, 2, 3, 5)) == 2  # any leading batch dims
+    with pytest.raises(ValueError, match="must be"):
+        shared_prefix(z, a[:, :2])
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_rows_with_the_same_number_of_frames_skip_the_padding_with_the_same_result(n):
+    """Every row holding n < h frames (an episode's first plan, expanded over the candidates):
+    computed on the n frames alone, equal to the masked path the same rows take in a mixed batch;
+    a shared prefix counted over the padded window loses the padding slots."""
+    pred = _perturbed()
+    B, h = 5, 3
+    z, c = torch.randn(B, h, 16), torch.randn(B, h, 16)
+    z[:, :2], c[:, :2] = z[:1, :2], c[:1, :2]  # padding and (for n = 2) the first frame: shared
+    mod = pred.modulations(c)
+    uniform = pred.predict_next(z, mod, torch.full((B, 1), n))
+    mixed_n = torch.tensor([[n]] * B + [[3]])  # one full row forces the masked path for all
+    mixed = pred.predict_next(torch.cat([z, z[:1]]), torch.cat([mod, mod[:1]]), mixed_n)[:B]
+    torch.testing.assert_close(uniform, mixed, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(uniform, pred(z[:, h - n :], c[:, h - n :])[:, -1], rtol=1e-5, atol=1e-5)
+    shared = pred.predict_next(z, mod, torch.full((B, 1), n), shared=2)
+    torch.testing.assert_close(shared, uniform, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(pred.predict_next(z, mod, mixed_n[:B].clone(), shared=2), uniform)

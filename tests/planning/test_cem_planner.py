@@ -84,6 +84,27 @@ def test_torchrl_planner_and_bare_loop_give_the_same_plan(small_predictor, rollo
     assert bool((a.abs() <= 2).all())
 
 
+@pytest.mark.parametrize("n", [3, 1])
+def test_computing_the_shared_context_once_gives_the_same_plan(small_predictor, n):
+    """The start's context, shared by every candidate, is computed once per step (shared_prefix);
+    the plans equal those of the per-row path, for a full context and an episode's first frame."""
+    env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5)
+    z, a = torch.randn(n, 16), torch.randn(n - 1, 28)
+    start = env.reset(make_start(z, a, torch.randn(16), history=3))
+    planner = LatentCEMPlanner(env, 5, optim_steps=4, num_candidates=40, top_k=6)
+    plans = {}
+    for share in (True, False):
+        small_predictor.predictor.share_prefix = share
+        try:
+            torch.manual_seed(5)
+            plans[share] = (planner(start.clone())["plan"], bare_cem_plan(env, start, optim_steps=4,
+                            num_candidates=40, top_k=6))  # fmt: skip
+        finally:
+            small_predictor.predictor.share_prefix = True
+    for a, b in zip(plans[True], plans[False]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_bad_settings_are_refused(toy):
     env = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=5)
     with pytest.raises(ValueError, match="horizon=3"):

@@ -18,6 +18,7 @@ def test_planning_benchmark_quick(tmp_path):
             "--quick",
             "--threads",
             "1",
+            "2",
             "--json",
             str(out),
         ],
@@ -30,3 +31,8 @@ def test_planning_benchmark_quick(tmp_path):
     r = json.loads(out.read_text())
     assert r["gflop_per_call"]["naive"] > 1.5 * r["gflop_per_call"]["incremental"]
     assert r["torchrl_over_bare_calls_per_s"] > 0 and r["load_before"]
+    # one measurement per thread count, each with its load; the CPU kind; the shared context's FLOPs
+    assert [x["threads"] for x in r["by_threads"]] == [1, 2] and all(x["load_after"] for x in r["by_threads"])
+    assert r["machine"] and "2 thread(s), load average before" in res.stdout
+    assert r["gflop_per_call"]["per_row"] > r["gflop_per_call"]["incremental"]
+    assert set(r["by_threads"][1]["shared_over_per_row_calls_per_s"]) == {"torchrl", "bare"}
