@@ -4,6 +4,10 @@
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --ks 20 40 --pairs-per-task 20
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --tasks pick_block_next_to_can \
         --pairs-per-task 2 --iterations 5 --candidates 64 --top-k 8 --out runs/plan_quick
+    python examples/plan.py --suite spatial --methods noop random replay --out runs/plan_baselines
+        # the baselines alone need no world model
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan --resume
+        # a killed run: only the pairs records.jsonl lacks
 
 Start/goal pairs come from replaying each task's scripted expert from the fixed evaluation init
 states (never training demonstrations): the start at a seeded step t0 of the replay, the goal k
@@ -34,9 +38,13 @@ def parse(argv: list[str] | None = None):
 
     parser = config_parser(PlanConfig, description=__doc__)
     args = parser.parse_args(argv)
-    if not args.wm_checkpoint or not args.suite:
-        parser.error("--wm-checkpoint and --suite are required")
-    return config_from_args(PlanConfig(wm_checkpoint=args.wm_checkpoint, suite=args.suite), args)
+    if not args.suite:
+        parser.error("--suite is required (e.g. --suite spatial)")
+    methods = list(args.methods or PlanConfig.methods)
+    if not args.wm_checkpoint and "mpc" in methods:
+        parser.error("--wm-checkpoint is required to plan (or --methods noop random replay: the baselines)")
+    base = PlanConfig(wm_checkpoint=args.wm_checkpoint or "", suite=args.suite, methods=methods)
+    return config_from_args(base, args)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -45,9 +53,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     cfg = parse(argv)
     setup_logging()
-    resolve_checkpoint(
-        cfg.wm_checkpoint, hint="train one with examples/train_wm.py or pass the right --wm-checkpoint"
-    )
+    if cfg.wm_checkpoint:
+        resolve_checkpoint(
+            cfg.wm_checkpoint, hint="train one with examples/train_wm.py or pass the right --wm-checkpoint"
+        )
     # Plan: pairs per task and k, MPC and baselines on each, results in --out.
     results = evaluate_goals(cfg)
     out = Path(cfg.out)

@@ -4,8 +4,14 @@
 Outputs (``out/``): ``results.json`` (config, machine, protocol, the counts of pairs, too-short
 replays and pairs solved at the start, per offset k and method the success over the remaining
 pairs with a Wilson 95 % interval, per-pair records, wall times), ``results.md`` (the same as a
-table) and ``videos/*.mp4`` (the MPC rollouts of the first pairs: both views, with the goal's
-views beside them).
+table), ``videos/*.mp4`` (the MPC rollouts of the first pairs: both views, with the goal's
+views beside them) and ``records.jsonl`` (each pair's record as soon as it is run: ``resume``
+runs only the pairs it lacks; each pair's outcome depends on nothing run before it, its planner
+and random baseline being seeded per pair).
+
+The baselines alone (``methods`` without ``mpc``) need no world model: without
+``wm_checkpoint`` the env renders ``image_size`` pixels of the default cameras (the pixels only
+make the goal images; success is tested on the scene).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import statistics
 import time
 from dataclasses import dataclass
@@ -36,7 +43,9 @@ METHODS = ("mpc", "noop", "random", "replay")
 class PlanConfig:
     """Goal-protocol evaluation (every field is a ``--flag`` of ``examples/plan.py``)."""
 
-    wm_checkpoint: str = _f("", "world-model checkpoint (file or run dir) to plan with")
+    wm_checkpoint: str = _f(
+        "", "world-model checkpoint (file or run dir) to plan with (not needed without --methods mpc)"
+    )
     suite: str = _f("", "suite whose tasks give the pairs")
     tasks: list[str] | None = _f(None, "task names (default: every task of the suite)")
     ks: list[int] = _f((20,), "goal offsets k in control steps (the protocol uses 20 and 40)")
@@ -55,12 +64,20 @@ class PlanConfig:
     videos: int = _f(2, "MPC rollout videos per task and k")
     video_scale: int = _f(3, "upscaling of the video frames")
     threads: int = _f(0, "torch threads (0: the library's thread policy)")
-    out: str = _f("runs/plan", "output directory: results.json, results.md, videos/")
+    image_size: int = _f(64, "camera image size without a world model (baselines only; else the model's)")
+    out: str = _f("runs/plan", "output directory: results.json, results.md, records.jsonl, videos/")
     overwrite: bool = _f(False, "replace existing results in --out")
+    resume: bool = _f(
+        False,
+        "keep the per-pair records of an unfinished run of the same settings in --out (records.jsonl) "
+        "and run only the pairs they lack",
+    )
 
     def __post_init__(self):
-        if not self.wm_checkpoint:
-            raise ValueError("wm_checkpoint is required: a world model from examples/train_wm.py")
+        if not self.wm_checkpoint and "mpc" in self.methods:
+            raise ValueError(
+                "wm_checkpoint is required to plan (--methods mpc): a world model from examples/train_wm.py"
+            )
         if not self.suite:
             raise ValueError("suite is required (e.g. --suite spatial)")
         self.ks = [int(k) for k in self.ks]
@@ -73,7 +90,7 @@ class PlanConfig:
             raise ValueError(f"methods={self.methods}: choose among {list(METHODS)}")
         if not 1 <= self.pairs_per_task <= 50:
             raise ValueError(f"pairs_per_task={self.pairs_per_task} must be in 1..50 (the fixed init states)")
-        for name in ("iterations", "candidates", "top_k", "video_scale"):
+        for name in ("iterations", "candidates", "top_k", "video_scale", "image_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("horizon", "execute_blocks", "videos", "threads"):
@@ -116,8 +133,9 @@ def _markdown(results: dict) -> str:
     lines = [f"# Goal protocol: {results['config']['suite']} ({results['config']['wm_checkpoint']})", ""]
     for k, block in results["by_k"].items():
         c, d = block["counts"], block["start_distance_median"]
+        plan = f", horizon {block['horizon']} blocks" if block["horizon"] else ""
         lines += [
-            f"## k = {k} (budget {2 * int(k)} steps, horizon {block['horizon']} blocks)",
+            f"## k = {k} (budget {2 * int(k)} steps{plan})",
             "",
             f"{c['pairs']} pairs from {c['replays']} expert replays "
             f"({c['too_short']} replays shorter than k); "
@@ -140,34 +158,51 @@ def _markdown(results: dict) -> str:
 def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     """Run the goal protocol for ``cfg``; writes ``results.json``, ``results.md``, videos."""
     from tclewm_rl.checkpoints import load_world_model
-    from tclewm_rl.collectors.evaluate import write_video
-    from tclewm_rl.config import machine_info
     from tclewm_rl.envs import list_tasks
-    from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
-    from tclewm_rl.planning.mpc import make_mpc_actor
     from tclewm_rl.threads import configure_threads
 
     configure_threads(cfg.threads)
     out = Path(cfg.out)
-    if (out / "results.json").exists() and not cfg.overwrite:
+    if (out / "results.json").exists() and not (cfg.overwrite or cfg.resume):
         raise FileExistsError(
-            f"{out} already holds results (results.json); pass --overwrite or another --out"
+            f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
     suite_tasks = list_tasks(cfg.suite)
     tasks = cfg.tasks or suite_tasks
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:
         raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
-    wm, meta = load_world_model(cfg.wm_checkpoint)
-    enc_cfg = meta["model_config"]["encoder"]
-    image_size, cameras = int(enc_cfg["image_size"]), tuple(enc_cfg["views"])
-    frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    if cfg.wm_checkpoint:
+        wm, meta = load_world_model(cfg.wm_checkpoint)
+        enc_cfg = meta["model_config"]["encoder"]
+        image_size, cameras = int(enc_cfg["image_size"]), tuple(enc_cfg["views"])
+        frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    else:  # the baselines alone: no model, the default cameras
+        wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(keys.CAMERAS), None
     out.mkdir(parents=True, exist_ok=True)
+    settings = _record_settings(cfg)
+    done = _read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
+    # records.jsonl anew: these settings, the records kept, then each new pair's as it finishes
+    tmp = out / f".{RECORDS_NAME}.tmp"
+    kept = [{"settings": settings}, *done.values()]
+    tmp.write_text("".join(json.dumps(r, default=str) + "\n" for r in kept))
+    os.replace(tmp, out / RECORDS_NAME)
+    with (out / RECORDS_NAME).open("a") as log_file:
+        return _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file)
+
+
+def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file) -> dict[str, Any]:
+    """:func:`evaluate_goals`' loop over k, tasks, pairs and methods (``done``: the kept records)."""
+    from tclewm_rl.collectors.evaluate import write_video
+    from tclewm_rl.config import machine_info
+    from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
+    from tclewm_rl.planning.mpc import make_mpc_actor
+
     t_start = time.perf_counter()
     results: dict[str, Any] = {"config": cfg.to_dict(), "machine": machine_info("cpu"), "by_k": {}}
     videos: list[str] = []
     for k in cfg.ks:
-        H = cfg.horizon or max(1, math.ceil(k / frame_skip))
+        H = cfg.horizon or (max(1, math.ceil(k / frame_skip)) if frame_skip else 0)
         actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
                                optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
                                cameras=cameras) if "mpc" in cfg.methods else None  # fmt: skip
@@ -184,12 +219,19 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
                 counts["pairs"] += len(pairs)
                 for j, pair in enumerate(pairs):
                     goal_latent = None
-                    if actor is not None:
+                    kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
+                    if actor is not None and kept["mpc"] is None:
                         with torch.no_grad():
                             goal_latent = actor.encoder(*(pair.goal_pixels[v][None] for v in cameras),
                                                         return_tokens=False)[0]  # fmt: skip
                     solved0 = None
                     for m in cfg.methods:
+                        if kept[m] is not None:  # run before this resumed attempt: the same outcome
+                            records.append(kept[m])
+                            solved0 = kept[m]["solved_at_start"]
+                            if m == "mpc" and j < cfg.videos and kept[m].get("video"):
+                                videos.append(kept[m]["video"])
+                            continue
                         noise = cfg.seed * 1_000_003 + pair.init_state
                         if m == "mpc":
                             torch.manual_seed(noise)  # the planner draws from torch's global stream
@@ -198,16 +240,21 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
                             policy = make_baseline(m, pair, seed=noise)
                         want_video = m == "mpc" and j < cfg.videos
                         t0 = time.perf_counter()
+                        plans0 = actor.num_plans if m == "mpc" else 0
                         res = run_pair(env, pair, policy, goal_latent=goal_latent, keep_frames=want_video)
                         rec = {**pair.record(), "method": m, "success": res["success"], "steps": res["steps"],
                                "solved_at_start": res["solved_at_start"],
-                               **{k: round(res[k], 4) for k in ("start_ee_dist", "start_object_dist",
+                               **{d: round(res[d], 4) for d in ("start_ee_dist", "start_object_dist",
                                                                 "start_joint_dist")},
-                               "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
-                        records.append(rec)
+                               "wall_s": round(time.perf_counter() - t0, 3),
+                               "plans": actor.num_plans - plans0 if m == "mpc" else 0}  # fmt: skip
                         solved0 = res["solved_at_start"]
                         if want_video:
-                            videos.append(_video(out, write_video, pair, res, cameras, cfg.video_scale))
+                            rec["video"] = _video(out, write_video, pair, res, cameras, cfg.video_scale)
+                            videos.append(rec["video"])
+                        records.append(rec)
+                        log_file.write(json.dumps(rec, default=str) + "\n")
+                        log_file.flush()
                     counts["solved_at_start"] += int(bool(solved0))
             finally:
                 env.close()
@@ -225,14 +272,56 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
             "counts": counts,
             "summary": _summary(records, cfg.methods),
             "records": records,
-            "wall_s": round(time.perf_counter() - t_k, 2),
-            "planning_calls": actor.num_plans if actor is not None else 0,
+            "wall_s": round(time.perf_counter() - t_k, 2),  # this attempt's (resumed pairs cost nothing)
+            "planning_calls": sum(r.get("plans", 0) for r in records),
+            "pair_seconds": round(sum(r["wall_s"] for r in records), 2),  # every pair, resumed or run
         }
     results["videos"] = videos
     results["wall_s"] = round(time.perf_counter() - t_start, 2)
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     (out / "results.md").write_text(_markdown(results))
     return results
+
+
+RECORDS_NAME = "records.jsonl"
+_RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations",
+                    "candidates", "top_k", "seed")  # fmt: skip
+
+
+def _record_settings(cfg: PlanConfig) -> dict[str, Any]:
+    """What a pair's outcome depends on: the settings, and the world model by its bytes (a resumed
+    run may find the same checkpoint under another path)."""
+    from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
+
+    out = {f: getattr(cfg, f) for f in _RECORD_SETTINGS}
+    out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint)) if cfg.wm_checkpoint else None
+    out["image_size"] = None if cfg.wm_checkpoint else cfg.image_size
+    return json.loads(json.dumps(out))
+
+
+def _read_records(path: Path, settings: dict) -> dict[tuple, dict]:
+    """The per-pair records of an unfinished run in ``path``, by (k, task, init state, method); the
+    file's first line holds that run's settings, and records of other settings are refused. A line
+    cut short by a kill is dropped (its pair runs again)."""
+    if not path.is_file():
+        return {}
+    lines = []
+    for x in path.read_text().splitlines():
+        try:
+            lines.append(json.loads(x))
+        except json.JSONDecodeError:
+            continue
+    out = {}
+    for rec in lines:
+        if "settings" in rec:
+            if rec["settings"] != settings:
+                raise ValueError(
+                    f"{path} holds the records of a run with other settings ({rec['settings']}); pass "
+                    "--overwrite to start over, or the same settings to resume it"
+                )
+            continue
+        out[(int(rec["k"]), rec["task"], int(rec["init_state"]), rec["method"])] = rec
+    return out
 
 
 def _video(out: Path, write_video, pair, res, cameras, scale) -> str:

@@ -1,0 +1,43 @@
+"""The goal protocol's per-pair records: a killed run resumes with the pairs it lacks, and the
+baselines alone need no world model."""
+
+import json
+
+import pytest
+
+from tclewm_rl.planning.protocol import RECORDS_NAME, PlanConfig, evaluate_goals
+
+BASE = dict(
+    suite="smoke", tasks=["pick_place_bowl"], ks=[8], pairs_per_task=1, methods=["noop", "random", "replay"]
+)
+
+
+def test_the_baselines_need_no_world_model_and_a_resumed_run_keeps_its_records(tmp_path):
+    out = tmp_path / "plan"
+    full = evaluate_goals(PlanConfig(**BASE, out=str(out)))
+    block = full["by_k"]["8"]
+    assert block["counts"]["pairs"] == 1 and block["horizon"] == 0  # no planner, no horizon
+    assert set(block["summary"]) == {"noop", "random", "replay"}
+    lines = (out / RECORDS_NAME).read_text().splitlines()
+    assert json.loads(lines[0])["settings"]["wm_sha256"] is None and len(lines) == 1 + 3
+    # a run killed after its first record (and half a line): resumed, the first record is kept as it
+    # was (its wall time too), the others run again and come out the same
+    (out / RECORDS_NAME).write_text("\n".join(lines[:2]) + '\n{"k": 8, "ta')
+    (out / "results.json").unlink()
+    again = evaluate_goals(PlanConfig(**BASE, out=str(out), resume=True))
+    first = json.loads(lines[1])
+    recs = again["by_k"]["8"]["records"]
+    assert recs[0] == first
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    assert strip(recs) == strip(block["records"])
+    assert len((out / RECORDS_NAME).read_text().splitlines()) == 1 + 3
+    # records of other settings are refused, not mixed in
+    with pytest.raises(ValueError, match="other settings"):
+        evaluate_goals(PlanConfig(**{**BASE, "seed": 1}, out=str(out), resume=True))
+    with pytest.raises(FileExistsError, match="--resume"):
+        evaluate_goals(PlanConfig(**BASE, out=str(out)))
+
+
+def test_planning_needs_a_world_model():
+    with pytest.raises(ValueError, match="wm_checkpoint is required"):
+        PlanConfig(suite="smoke")
