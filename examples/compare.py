@@ -17,6 +17,8 @@
         --demos-per-task 50 --precision fp32 --out ~/runs/single_long   # one WM + BC head per task
     python examples/compare.py --setting all-suites --suite spatial --suite object --suite goal \
         --suite long --out ~/runs/all_suites   # one WM on the 40 tasks, then one BC head per suite
+    python examples/compare.py --suite spatial --seeds 3 --precision fp32 --planning-ks 20 40 \
+        --planning-only --out ~/runs/planning   # Raw vs TC planning: collect, WMs, MPC, report (no BC)
 
 Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
 finished one), so re-running the same command resumes a killed run and skips finished stages,
@@ -90,6 +92,16 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
             f"separate the arms. {meaning}"
         )
     except (KeyError, IndexError, TypeError, ValueError):
+        pass
+    try:  # --planning-ks: the planning headline, TC vs Raw at each k averaged over the groups
+        parts = []
+        for k, b in res["planning"]["by_k"].items():
+            avg = b["comparisons"][0]["avg"]
+            lo, hi = avg["ci"]
+            parts.append(f"k={k}: {_pct(avg['delta'])} [{_pct(lo)}, {_pct(hi)}], p = {avg['p']:.2g}")
+        c = res["planning"]["by_k"][next(iter(res["planning"]["by_k"]))]["comparisons"][0]
+        meaning += f" Planning success Δ({c['a']} − {c['b']}), points (95 % CI): " + "; ".join(parts) + "."
+    except (KeyError, IndexError, TypeError, ValueError, StopIteration):
         pass
     return dict(
         done=f"compared the arms on {', '.join(cfg.suite)} ({ran} stages run, the rest cached)",

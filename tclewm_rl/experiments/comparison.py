@@ -72,6 +72,7 @@ from tclewm_rl.experiments.arms import (
     make_baselines,
     make_variants,
 )
+from tclewm_rl.experiments.latentplan import LATENTPLAN, baselines_stage, latentplan_stage
 from tclewm_rl.experiments.presets import (
     BUDGET_KEYS,
     COMPARE_PRESETS,
@@ -223,8 +224,33 @@ class CompareConfig:
     n_boot: int = _f(10_000, "bootstrap resamples of the confidence intervals in the results")
     analysis_max_frames: int | None = _f(None, "frames analysed per report (default: the whole dataset)")
     attention_episodes: int = _f(3, "episodes shown in the attention-rollout figures")
+    planning_ks: list[int] = _f(
+        None,
+        "goal offsets k (control steps) of the planning stages (latentplan; docs/planning.md): per group, "
+        "method arm and training seed, latent CEM-MPC with that world model on the goal protocol's pairs, "
+        "and per group the baselines on the same pairs; the report adds their success per arm and k with "
+        "the BC comparison's statistics (default: none, no planning stage). E.g. --planning-ks 20 40",
+    )
+    planning_pairs_per_task: int = _f(
+        20, "start/goal pairs per task and k of the planning stages: fixed evaluation init states 0..N-1"
+    )
+    planning_baselines: list[str] = _f(
+        None,
+        "baselines of the planning stages on the same pairs, any of noop random replay; none for no "
+        "baseline stage (default: noop random replay)",
+    )
+    planning_iterations: int = _f(30, "CEM iterations per planning call of the planning stages (LeWM: 30)")
+    planning_candidates: int = _f(300, "CEM candidates of the planning stages (LeWM: 300)")
+    planning_top_k: int = _f(30, "CEM elites of the planning stages (LeWM: 30)")
+    planning_only: bool = _f(
+        False,
+        "run the collection, the world models, the planning stages and the report only: no BC, "
+        "evaluation or analysis (needs --planning-ks; --stage still stops earlier)",
+    )
     stage: Literal["collect", "wm", "bc", "eval", "analyze", "report", "all"] = _f(
-        "all", "run the stages up to and including this one"
+        "all",
+        "run the stages up to and including this one (the planning stages, after wm, run with bc and "
+        "every later stage, or with --planning-only)",
     )
     precision: Literal["auto", "fp32", "bf16"] | None = _f(
         None,
@@ -358,6 +384,51 @@ class CompareConfig:
                 "non-overlapping blocks of W frames within the clip); pass --num-frames a common multiple "
                 f"of the windows (e.g. {math.lcm(*self.window)}) or windows that divide T"
             )
+        self._check_planning()
+
+    def _check_planning(self) -> None:
+        """The planning options (``planning_*``): off unless ``planning_ks`` names an offset."""
+        from tclewm_rl.experiments.latentplan import PLANNING_BASELINES
+
+        self.planning_ks = [int(k) for k in (self.planning_ks or [])]
+        if any(k < 1 for k in self.planning_ks) or len(set(self.planning_ks)) != len(self.planning_ks):
+            raise ValueError(f"planning_ks={self.planning_ks} must be distinct positive control-step offsets")
+        pb = list(PLANNING_BASELINES if self.planning_baselines is None else self.planning_baselines)
+        self.planning_baselines = [] if pb == ["none"] else pb
+        bad = [b for b in self.planning_baselines if b not in PLANNING_BASELINES]
+        if bad or len(set(self.planning_baselines)) != len(self.planning_baselines):
+            raise ValueError(
+                f"planning_baselines={self.planning_baselines}: choose distinct entries of "
+                f"{list(PLANNING_BASELINES)}, or 'none'"
+            )
+        if not 1 <= self.planning_pairs_per_task <= 50:
+            raise ValueError(
+                f"planning_pairs_per_task={self.planning_pairs_per_task} must be in 1..50 (the fixed "
+                "evaluation init states)"
+            )
+        for name in ("planning_iterations", "planning_candidates"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not 2 <= self.planning_top_k <= self.planning_candidates:
+            raise ValueError(
+                f"planning_top_k={self.planning_top_k} must be in [2, planning_candidates="
+                f"{self.planning_candidates}] (the CEM std needs 2 elites)"
+            )
+        if self.planning_only and not self.planning_ks:
+            raise ValueError(
+                "planning_only runs the planning stages without BC, but planning_ks is empty; pass "
+                "--planning-ks (e.g. --planning-ks 20 40)"
+            )
+
+    def runs(self, stage: str) -> bool:
+        """Whether this command runs ``stage`` (a name of :data:`STAGES`, or ``"latentplan"``, which
+        comes after ``wm``): up to ``--stage``, without BC, evaluation and analysis under
+        ``--planning-only``, and the planning stages only with ``--planning-ks``."""
+        if stage == "latentplan":
+            return bool(self.planning_ks) and (self.planning_only or self.last_stage >= STAGES.index("bc"))
+        if self.planning_only and stage in ("bc", "eval", "analyze"):
+            return False
+        return self.last_stage >= STAGES.index(stage)
 
     @property
     def clip_frames(self) -> int:
@@ -446,6 +517,16 @@ def _eval_job(cache, cfg, s, suite, tasks, group, lab, seed) -> None:
     s["eval"][(lab, seed)] = eval_stage(cache, cfg, suite, tasks, bc, f"{group}/{lab}/seed{seed}")
 
 
+def _latentplan_job(cache, cfg, s, data, group, lab, seed) -> None:
+    wm = s["wm"][(lab, seed)]
+    rec = latentplan_stage(cache, cfg, data, wm, f"{group}/{lab}/seed{seed}")
+    s.setdefault("latentplan", {})[(lab, seed)] = rec
+
+
+def _planning_baselines_job(cache, cfg, s, data, group) -> None:
+    s["latentplan_baselines"] = baselines_stage(cache, cfg, data, f"{group}/baselines")
+
+
 def _analyze_job(cache, cfg, s, data, variants, group, seed) -> None:
     wms = {v.label: s["wm"][(v.label, seed)] for v in variants}
     s["analyze"][seed] = analyze_stage(
@@ -471,6 +552,11 @@ def _canonical_order(per_suite: dict, cfg: CompareConfig, variants, baselines) -
             "analyze": {k: s["analyze"][k] for k in range(cfg.seeds) if k in s["analyze"]},
             **({"union": s["union"]} if s.get("union") else {}),
         }
+        if s.get("latentplan") or s.get("latentplan_baselines"):  # --planning-ks: the planning stages
+            plans = s.get("latentplan", {})
+            out[g.name]["latentplan"] = {k: plans[k] for k in wm_keys if k in plans}
+            if s.get("latentplan_baselines"):
+                out[g.name]["latentplan_baselines"] = s["latentplan_baselines"]
     return out
 
 
@@ -480,6 +566,8 @@ def _records(per_suite: dict) -> list[dict]:
     for s in per_suite.values():
         recs = [s["collect"], *([s["union"]] if s.get("union") else [])]
         recs += [r for k in ("wm", "bc", "eval", "analyze") for r in s[k].values()]
+        recs += list(s.get("latentplan", {}).values())
+        recs += [s["latentplan_baselines"]] if s.get("latentplan_baselines") else []
         for r in recs:
             out.setdefault(f"{r['stage']}-{r['key']}", r)
     return list(out.values())
@@ -602,7 +690,7 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
         bc_jobs = [
             Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, g.name, lab, sd, union))
             for lab, sd in ordered(base_jobs)
-        ] if last >= STAGES.index("bc") else []  # fmt: skip
+        ] if cfg.runs("bc") else []  # fmt: skip
         jobs += bc_jobs if rev else []  # first: the other process starts with the world models
         if last >= STAGES.index("wm") and shared is None:
             jobs += [
@@ -610,7 +698,7 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
                                                  f"{g.name}/{lab}/seed{sd}"))
                 for lab, sd in ordered(method_jobs)
             ]  # fmt: skip
-        if last >= STAGES.index("bc"):
+        if cfg.runs("bc"):
             jobs += [
                 Job(
                     ("bc", lab, sd),
@@ -620,7 +708,7 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
                 for lab, sd in ordered(method_jobs)
             ]
             jobs += [] if rev else bc_jobs
-        if last >= STAGES.index("eval"):
+        if cfg.runs("eval"):
             jobs += [
                 Job(
                     ("eval", lab, sd),
@@ -629,12 +717,22 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
                 )
                 for lab, sd in ordered([*method_jobs, *base_jobs])
             ]
-        if last >= STAGES.index("analyze"):
+        if cfg.runs("analyze"):
             jobs += [
                 Job(("analyze", sd), tuple(("wm", v.label, sd) for v in variants),
                      partial(_analyze_job, cache, cfg, s, data, variants, g.name, sd))
                 for sd in ordered(range(cfg.seeds))
             ]  # fmt: skip
+        if cfg.runs(LATENTPLAN):  # --planning-ks: MPC per world model, the baselines once per group
+            plan_jobs = [
+                Job((LATENTPLAN, lab, sd), (("wm", lab, sd),),
+                    partial(_latentplan_job, cache, cfg, s, data, g.name, lab, sd))
+                for lab, sd in method_jobs
+            ]  # fmt: skip
+            if cfg.planning_baselines:
+                run = partial(_planning_baselines_job, cache, cfg, s, data, g.name)
+                plan_jobs.append(Job((LATENTPLAN, "baselines"), (), run))
+            jobs += ordered(plan_jobs)
         run_jobs(cache, jobs)
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
     report = None
@@ -648,6 +746,9 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
     results = None
     if report is not None:  # this command's report (its keyed copy: another command may publish next)
         results = json.loads((Path(report["dir"]) / "results.json").read_text())
-    counts = {st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st) for st in STAGES}
+    counts = {
+        st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st)
+        for st in (*STAGES, LATENTPLAN)
+    }
     log.info("comparison done in %.1f s; stages computed this run: %s", time.perf_counter() - t0, counts)
     return {"stages": cache.events, "results": results, "wall_s": round(time.perf_counter() - t0, 2)}

@@ -1,7 +1,11 @@
 """The report stage of a comparison: ``out/results.json``, ``out/results.md`` and ``out/results.png``.
 
 Its key holds the results format and the keys of every upstream stage, so it reruns whenever any
-stage does; the numbers and tables come from :mod:`tclewm_rl.experiments.results`.
+stage does; the numbers and tables come from :mod:`tclewm_rl.experiments.results`. With the planning
+stages (``--planning-ks``) the key also holds their results format and their keys, and the results
+add a ``"planning"`` section (:mod:`tclewm_rl.experiments.latentplan`); without them the key is what
+it was before planning stages existed. A comparison without BC stages (``--planning-only``) reports
+its planning alone, and its figure is the planning's.
 
 The three files are written into the report stage's own (keyed) directory, and copied from there to
 the root of ``--out`` by every command that reaches the report, whether it ran or was cached: one
@@ -19,6 +23,13 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tclewm_rl.experiments.latentplan import (
+    PLANNING_FORMAT,
+    planning_figure_input,
+    planning_markdown,
+    planning_only_head,
+    planning_results,
+)
 from tclewm_rl.experiments.presets import BUDGET_KEYS, COMPARE_PRESETS
 from tclewm_rl.experiments.results import RESULTS_FIGURE, aggregate, machines_md, markdown, stage_times_md
 from tclewm_rl.experiments.stage_cache import StageCache, stage_machines, write_json_atomic
@@ -55,6 +66,10 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
             upstream[f"{suite}/analyze/{seed}"] = r
         if s.get("union"):  # the all-suites setting's dataset of every suite
             upstream["union"] = s["union"]
+        for (lab, seed), r in s.get("latentplan", {}).items():  # --planning-ks only
+            upstream[f"{suite}/latentplan/{lab}/{seed}"] = r
+        if s.get("latentplan_baselines"):
+            upstream[f"{suite}/latentplan/baselines"] = s["latentplan_baselines"]
     conf = {
         "format": RESULTS_FORMAT,
         "variants": [dataclasses.asdict(v) for v in variants],
@@ -63,6 +78,9 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
     }
     if cfg.setting != "suite":  # the setting's tables; the suite setting's key is as before settings
         conf["setting"] = cfg.setting
+    planned = any(s.get("latentplan") or s.get("latentplan_baselines") for s in per_suite.values())
+    if planned:  # the planning section's format; without planning stages the key is as before them
+        conf["planning"] = PLANNING_FORMAT
     root = Path(cfg.out)
 
     def work(d: Path, resumed: bool) -> dict:
@@ -127,9 +145,22 @@ def report_stage(cache: StageCache, cfg: CompareConfig, variants, per_suite: dic
             "stage_seconds": stage_times,  # the wall time of every stage, as recorded when it ran
             "machines": machines,
         }
+        planning = planning_results(cfg, variants, per_suite) if planned else None
+        if planning is not None:
+            results["planning"] = planning
         write_json_atomic(d / "results.json", results)
-        results_figure(results, d)
-        md = markdown(cfg, variants, agg, per_suite, timings) + stage_times_md(stage_times)
+        bc = any(s["eval"] for s in per_suite.values())
+        if bc or planning is None:
+            results_figure(results, d)
+            md = markdown(cfg, variants, agg, per_suite, timings)
+        else:  # --planning-only: no BC stage, the planning's figure and tables alone
+            from tclewm_rl.analysis.plots import plot_comparison
+
+            plot_comparison(planning_figure_input(planning, results["variants"]), d / RESULTS_FIGURE)
+            md = planning_only_head(cfg, list(per_suite), timings)
+        if planning is not None:
+            md += planning_markdown(planning, {v.label: v.display for v in variants})
+        md += stage_times_md(stage_times)
         md += machines_md(machines)
         tmp = d / "results.md.tmp"
         tmp.write_text(md)

@@ -1,0 +1,145 @@
+"""The comparison's planning stages (``--planning-ks``): off, every stage key is the golden one; on, the
+``latentplan`` stages join the plan beside unchanged keys; ``--planning-only`` runs collect, wm,
+latentplan and the report, end to end on the smoke env, with the seed-level statistics."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from tclewm_rl.experiments.comparison import CompareConfig, run_comparison
+from tclewm_rl.experiments.latentplan import LATENTPLAN
+from tclewm_rl.experiments.stage_cache import DONE_NAME
+
+ROOT = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("golden_keys", Path(__file__).with_name("test_stage_keys.py"))
+golden_keys = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(golden_keys)
+
+
+def _plan(tmp_path, **over) -> dict[tuple[str, str], str]:
+    cfg = CompareConfig(out=str(tmp_path / "cmp"), plan=True, **{**golden_keys.BASE, **over})
+    res = run_comparison(cfg)
+    assert not (tmp_path / "cmp").exists()  # the plan wrote nothing
+    return {(e["stage"], e["label"]): e["key"] for e in res["stages"]}
+
+
+@pytest.mark.parametrize("case", ["decisive-fp32", "cpu-fp32"])
+def test_planning_stages_join_the_plan_and_every_other_key_stays_golden(case, tmp_path):
+    golden = golden_keys.GOLDEN[case]
+    report = ("report", "report")
+    keys = _plan(tmp_path, **golden_keys.CASES[case], planning_ks=[20, 40], planning_pairs_per_task=20)
+    plans = {lab: k for (st, lab), k in keys.items() if st == LATENTPLAN}
+    assert sorted(plans) == sorted(
+        ["spatial/baselines", *(f"spatial/{m}/seed{s}" for s in range(2) for m in ("raw", "tc"))]
+    )
+    assert len(set(plans.values())) == 5
+    rest = {k: v for k, v in keys.items() if k[0] != LATENTPLAN}
+    assert {k: v for k, v in rest.items() if k != report} == {k: v for k, v in golden.items() if k != report}
+    assert keys[report] != golden[report]  # the report reads the planning stages too
+    # --planning-only: the collection, the world models, the planning stages and the report; the
+    # planning stages' keys are the same as in the full comparison (BC is not their input)
+    only = _plan(tmp_path, **golden_keys.CASES[case], planning_ks=[20, 40], planning_pairs_per_task=20,
+                 planning_only=True)  # fmt: skip
+    assert {st for st, _ in only} == {"collect", "wm", LATENTPLAN, "report"}
+    assert {k: v for k, v in only.items() if k[0] != "report"} == {
+        k: v for k, v in keys.items() if k[0] in ("collect", "wm", LATENTPLAN)
+    }
+    # --stage wm stops before them; the planning settings reach the MPC stages' keys, not the baselines'
+    assert {st for st, _ in _plan(tmp_path, **golden_keys.CASES[case], planning_ks=[20], stage="wm")} == {
+        "collect", "wm",
+    }  # fmt: skip
+    fewer = _plan(tmp_path, **golden_keys.CASES[case], planning_ks=[20, 40], planning_pairs_per_task=20,
+                  planning_iterations=10)  # fmt: skip
+    assert fewer[(LATENTPLAN, "spatial/baselines")] == plans["spatial/baselines"]
+    assert fewer[(LATENTPLAN, "spatial/tc/seed0")] != plans["spatial/tc/seed0"]
+
+
+def test_planning_options_are_validated():
+    with pytest.raises(ValueError, match="planning_ks is empty"):
+        CompareConfig(suite=["smoke"], planning_only=True)
+    with pytest.raises(ValueError, match="planning_ks"):
+        CompareConfig(suite=["smoke"], planning_ks=[20, 20])
+    with pytest.raises(ValueError, match="planning_baselines"):
+        CompareConfig(suite=["smoke"], planning_ks=[20], planning_baselines=["mpc"])
+    with pytest.raises(ValueError, match="planning_top_k"):
+        CompareConfig(suite=["smoke"], planning_ks=[20], planning_candidates=8, planning_top_k=9)
+    with pytest.raises(ValueError, match="1..50"):
+        CompareConfig(suite=["smoke"], planning_ks=[20], planning_pairs_per_task=51)
+    assert (
+        CompareConfig(suite=["smoke"], planning_ks=[20], planning_baselines=["none"]).planning_baselines == []
+    )
+    off = CompareConfig(suite=["smoke"])
+    assert off.planning_ks == [] and not off.runs(LATENTPLAN) and off.runs("bc")
+    on = CompareConfig(suite=["smoke"], planning_ks=[20], planning_only=True)
+    assert (
+        on.runs(LATENTPLAN) and on.runs("report") and not any(on.runs(s) for s in ("bc", "eval", "analyze"))
+    )
+
+
+# 1 task, 2 demos, 2 WM steps, 2 training seeds; 2 pairs at k = 8 (init state 0's is solved at the start,
+# 1's is not) with a tiny CEM
+TINY = dict(
+    suite=["smoke"], tasks=["pick_place_bowl"], seeds=2, demos_per_task=2, wm_steps=2, wm_batch_size=4,
+    num_directions=32, threads=1, progress=False, n_boot=200, preset="cpu", precision="fp32", videos=0,
+    planning_ks=[8], planning_pairs_per_task=2, planning_iterations=2, planning_candidates=8,
+    planning_top_k=2, planning_only=True,
+)  # fmt: skip
+
+
+def test_planning_only_comparison_end_to_end_then_cached(tmp_path, cli_args, capsys):
+    import runpy
+
+    out = tmp_path / "cmp"
+    main = runpy.run_path(str(ROOT / "examples" / "compare.py"))["main"]
+    main(cli_args(TINY, out))  # compare.py in this process (the CLI's parsing and its tables)
+    stdout = capsys.readouterr().out
+    assert "## Planning: latent MPC" in stdout
+    names = sorted(p.parent.name.split("-")[0] for p in (out / "stages").glob(f"*/{DONE_NAME}"))
+    assert names == ["collect", *[LATENTPLAN] * 5, "report", "wm", "wm", "wm", "wm"]  # no BC, eval, analysis
+    res = json.loads((out / "results.json").read_text())
+    pl = res["planning"]
+    assert pl["ks"] == [8] and pl["groups"] == ["smoke"]
+    b = pl["by_k"]["8"]
+    counts = b["counts"]["smoke"]
+    assert (counts["pairs"], counts["solved_at_start"], counts["too_short"]) == (2, 1, 0) and counts[
+        "stages_agree"
+    ]
+    # the pair solved at the start is left out of every rate: one pair per seed is counted
+    bl = b["baselines"]["smoke"]
+    assert set(bl) == {"noop", "random", "replay"} and bl["replay"]["pairs"] == 1
+    assert bl["replay"]["successes"] == 1 and bl["noop"]["successes"] == 0  # replay reaches it, noop not
+    for lab in ("raw", "tc"):
+        arm = b["arms"][lab]["smoke"]
+        assert arm["method"] == "seed level" and arm["n_seeds"] == 2 and arm["rollouts"] == 2
+        assert arm["ci"][0] <= arm["mean"] <= arm["ci"][1]
+    (c,) = b["comparisons"]
+    assert (c["a"], c["b"]) == ("tc", "raw") and c["method"] == "seed level"
+    e = c["smoke"]
+    assert e["ci"][0] <= e["delta"] <= e["ci"][1] and 0 <= e["p"] <= 1 and e["rollouts"] == [2, 2]
+    assert (e["p"] < 0.05) == (not e["ci"][0] <= 0 <= e["ci"][1])  # the CI inverts the test
+    units = [u for u in pl["units"] if u["k"] == 8]
+    assert sorted((u["arm"], u["seed"]) for u in units) == [("raw", 0), ("raw", 1), ("tc", 0), ("tc", 1)]
+    assert arm["per_seed"] == [u["successes"] / u["pairs"] for u in units if u["arm"] == "tc"]
+    assert "| TC-LeWM − Raw LeWM |" in stdout
+    # the open-loop R² of every world model on the held-out episode, next to the copy baseline
+    for lab in ("raw", "tc"):
+        r2 = pl["r2"][lab]["smoke"]
+        assert r2["k"] == [1, 2, 3, 4, 5] and len(r2["r2"]) == 5 and r2["r2"][0]["n"] == 2
+    # every MPC stage's per-pair records in its directory, and the stage dirs in the results
+    for lab, rel in pl["runs"]["smoke"].items():
+        d = out / rel
+        recs = json.loads((d / "results.json").read_text())["by_k"]["8"]["records"]
+        assert len(recs) == (6 if lab == "baselines" else 2) and (d / "records.jsonl").is_file()
+        done = json.loads((d / DONE_NAME).read_text())
+        assert ("wm" in done["inputs"]) == (lab != "baselines")
+    md = (out / "results.md").read_text()
+    assert md.startswith("# Raw LeWM vs TC-LeWM: planning with the world models")
+    assert "### k = 8" in md and "| solved at the start (left out) |" in md and "| replay |" in md
+    assert "Open-loop R²" in md and (out / "results.png").stat().st_size > 5_000
+
+    # Again: every stage cached, the same results
+    again = run_comparison(CompareConfig(out=str(out), **TINY))
+    assert {e["status"] for e in again["stages"]} == {"cached"}
+    assert again["results"]["planning"]["by_k"] == pl["by_k"]
