@@ -633,6 +633,64 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
                 )  # fmt: skip
 
 
+def _group_jobs(
+    cache, cfg, g, s, data, *, rev, ordered, method_jobs, base_jobs, by_label, variants, union, shared
+) -> list[Job]:
+    """The stages of group ``g`` as jobs in this process's order of preference, the first its
+    collection (``data``, when the all-suites setting has collected it already); every other job
+    waits on it and reads it from ``s["collect"]`` when it runs. Job ids carry the group's name."""
+    last = cfg.last_stage
+    G = g.name
+
+    def collect() -> None:
+        s["collect"] = data or collect_stage(cache, cfg, g.suite, tasks=g.tasks, label=G)
+
+    def later(fn, *args):  # fn(cache, cfg, s, <the group's collection>, *args), once it is collected
+        return lambda: fn(cache, cfg, s, s["collect"], *args)
+
+    def tasks_of_collection(lab, sd):
+        return lambda: _eval_job(cache, cfg, s, g.suite, s["collect"]["config"]["tasks"], G, lab, sd)
+
+    c = (G, "collect")
+    jobs = [Job(c, (), collect)]
+    bc_jobs = [
+        Job((G, "bc", lab, sd), (c,), later(_baseline_bc, G, lab, sd, union))
+        for lab, sd in ordered(base_jobs)
+    ] if cfg.runs("bc") else []  # fmt: skip
+    jobs += bc_jobs if rev else []  # first: the other process starts with the world models
+    if last >= STAGES.index("wm") and shared is None:
+        jobs += [
+            Job((G, "wm", lab, sd), (c,), later(_method_wm, by_label[lab], sd, f"{G}/{lab}/seed{sd}"))
+            for lab, sd in ordered(method_jobs)
+        ]  # fmt: skip
+    if cfg.runs("bc"):
+        jobs += [
+            Job((G, "bc", lab, sd), (c, (G, "wm", lab, sd)), later(_method_bc, G, lab, sd, union))
+            for lab, sd in ordered(method_jobs)
+        ]
+        jobs += [] if rev else bc_jobs
+    if cfg.runs("eval"):
+        jobs += [
+            Job((G, "eval", lab, sd), (c, (G, "bc", lab, sd)), tasks_of_collection(lab, sd))
+            for lab, sd in ordered([*method_jobs, *base_jobs])
+        ]
+    if cfg.runs("analyze"):
+        jobs += [
+            Job((G, "analyze", sd), (c, *((G, "wm", v.label, sd) for v in variants)),
+                later(_analyze_job, variants, G, sd))
+            for sd in ordered(range(cfg.seeds))
+        ]  # fmt: skip
+    if cfg.runs(LATENTPLAN):  # --planning-ks: MPC per world model, the baselines once per group
+        plan_jobs = [
+            Job((G, LATENTPLAN, lab, sd), (c, (G, "wm", lab, sd)), later(_latentplan_job, G, lab, sd))
+            for lab, sd in method_jobs
+        ]
+        if cfg.planning_baselines:
+            plan_jobs.append(Job((G, LATENTPLAN, "baselines"), (c,), later(_planning_baselines_job, G)))
+        jobs += ordered(plan_jobs)
+    return jobs
+
+
 def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
     """The comparison's stages on ``cache`` (:func:`run_comparison`'s body)."""
     variants = make_variants(cfg)
@@ -678,62 +736,21 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
                                                  f"{UNION_LABEL}/{lab}/seed{sd}"))
                 for lab, sd in ordered(method_jobs)
             ])  # fmt: skip
+    # One list of every group's stages, group after group in this process's order of preference,
+    # each group's collection a job its stages wait on: a process that finds every ready stage of a
+    # group held by the other one goes on with the next group (its collection, its world models)
+    # instead of waiting for the group's last stage (run_jobs takes the first ready job each time).
+    jobs: list[Job] = []
     for g in ordered(groups):
         s = per_suite[g.name] = {"collect": None, "wm": {}, "bc": {}, "eval": {}, "analyze": {}}
-        data = datas.get(g.name) or collect_stage(cache, cfg, g.suite, tasks=g.tasks, label=g.name)
-        s["collect"] = data
-        tasks = data["config"]["tasks"]
         if shared is not None:
             s["wm"] = shared["wm"]  # the world models of the union, shared by every suite
             s["union"] = union
-        jobs: list[Job] = []  # in this process's order of preference
-        bc_jobs = [
-            Job(("bc", lab, sd), (), partial(_baseline_bc, cache, cfg, s, data, g.name, lab, sd, union))
-            for lab, sd in ordered(base_jobs)
-        ] if cfg.runs("bc") else []  # fmt: skip
-        jobs += bc_jobs if rev else []  # first: the other process starts with the world models
-        if last >= STAGES.index("wm") and shared is None:
-            jobs += [
-                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, s, data, by_label[lab], sd,
-                                                 f"{g.name}/{lab}/seed{sd}"))
-                for lab, sd in ordered(method_jobs)
-            ]  # fmt: skip
-        if cfg.runs("bc"):
-            jobs += [
-                Job(
-                    ("bc", lab, sd),
-                    (("wm", lab, sd),),
-                    partial(_method_bc, cache, cfg, s, data, g.name, lab, sd, union),
-                )
-                for lab, sd in ordered(method_jobs)
-            ]
-            jobs += [] if rev else bc_jobs
-        if cfg.runs("eval"):
-            jobs += [
-                Job(
-                    ("eval", lab, sd),
-                    (("bc", lab, sd),),
-                    partial(_eval_job, cache, cfg, s, g.suite, tasks, g.name, lab, sd),
-                )
-                for lab, sd in ordered([*method_jobs, *base_jobs])
-            ]
-        if cfg.runs("analyze"):
-            jobs += [
-                Job(("analyze", sd), tuple(("wm", v.label, sd) for v in variants),
-                     partial(_analyze_job, cache, cfg, s, data, variants, g.name, sd))
-                for sd in ordered(range(cfg.seeds))
-            ]  # fmt: skip
-        if cfg.runs(LATENTPLAN):  # --planning-ks: MPC per world model, the baselines once per group
-            plan_jobs = [
-                Job((LATENTPLAN, lab, sd), (("wm", lab, sd),),
-                    partial(_latentplan_job, cache, cfg, s, data, g.name, lab, sd))
-                for lab, sd in method_jobs
-            ]  # fmt: skip
-            if cfg.planning_baselines:
-                run = partial(_planning_baselines_job, cache, cfg, s, data, g.name)
-                plan_jobs.append(Job((LATENTPLAN, "baselines"), (), run))
-            jobs += ordered(plan_jobs)
-        run_jobs(cache, jobs)
+        jobs += _group_jobs(
+            cache, cfg, g, s, datas.get(g.name), rev=rev, ordered=ordered, method_jobs=method_jobs,
+            base_jobs=base_jobs, by_label=by_label, variants=variants, union=union, shared=shared,
+        )  # fmt: skip
+    run_jobs(cache, jobs)
     per_suite = _canonical_order(per_suite, cfg, variants, baselines)  # as --order forward builds it
     report = None
     if last >= STAGES.index("report"):
