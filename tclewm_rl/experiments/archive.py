@@ -5,9 +5,10 @@ checkpoints that stay on the machine, and a machine that is lost takes every fin
 An archive keeps what a later run needs from the stages that are *closed* — finished, and read by
 nothing unfinished but the report — in a folder small enough to commit:
 
-- every closed stage's ``done.json`` and ``config.json``, and its small result files (JSON,
-  Markdown, CSV, text: an evaluation's per-rollout ``results.json``, an analysis's ``report.json``),
-  never a dataset, checkpoint, video or figure;
+- every closed stage's ``done.json`` and ``config.json``, and the small result files at its top
+  level (JSON, Markdown, CSV, text: an evaluation's per-rollout ``results.json``, an analysis's
+  ``report.json``, a trainer's ``summary.json``), never a dataset, checkpoint, training log, video
+  or figure (its sub-folders stay behind);
 - ``archive.json``: the format, the comparison's config, every stage with its files' sizes and
   SHA-256.
 
@@ -107,9 +108,13 @@ def _sha256(path: Path) -> str:
 
 
 def _kept_files(d: Path) -> tuple[list[Path], list[str]]:
-    """The files of stage directory ``d`` an archive keeps (relative paths), and those it leaves."""
+    """The files of stage directory ``d`` an archive keeps (relative paths), and those it leaves:
+    its own top-level result files; its sub-folders (a dataset, training logs, videos, figures) stay."""
     kept, left = [], []
-    for p in sorted(d.rglob("*")):
+    for p in sorted(d.iterdir()):
+        if p.is_dir() and not p.is_symlink():
+            left.append(f"{p.name}/")
+            continue
         if p.is_symlink() or not p.is_file():
             continue
         rel = p.relative_to(d)
