@@ -67,6 +67,7 @@ ARCHIVE_FORMAT = "tclewm-rl/stage-archive/1"
 ARCHIVE_NAME = "archive.json"
 KEPT_SUFFIXES = (".json", ".jsonl", ".md", ".csv", ".txt")
 MAX_FILE_BYTES = 8 * 2**20  # a larger "result file" is not one: it stays behind (and is listed)
+RESTORE_LOCK_NAME = ".restore.lock"
 ASIDE_NAME = "restored-aside"  # where reopen() moves a restored stage directory, under --out
 _STAGE_DIR = re.compile(r"^[a-z][a-z0-9_]*-[0-9a-f]{16}$")
 
@@ -247,6 +248,14 @@ def restore_stages(src: str | os.PathLike, out: str | os.PathLike) -> dict[str, 
     src, out = Path(src), Path(out)
     man = _read_manifest(src)
     checked = {name: _check_archived_stage(src, name, entry) for name, entry in man["stages"].items()}
+    out.mkdir(parents=True, exist_ok=True)
+    # one restore at a time per --out: a second process started with the same --restore waits, then
+    # finds every stage there
+    with StageLock(out / RESTORE_LOCK_NAME, f"restore into {out}"):
+        return _restore_checked(src, out, checked)
+
+
+def _restore_checked(src: Path, out: Path, checked: dict[str, dict]) -> dict[str, Any]:
     restored, present = [], []
     for name, files in checked.items():
         d = out / "stages" / name

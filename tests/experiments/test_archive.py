@@ -180,3 +180,28 @@ def test_archive_options_are_checked(tmp_path):
         CompareConfig(suite=["smoke"], out=str(tmp_path), archive=str(tmp_path / "stages" / "x"))
     with pytest.raises(UnreadableFileError, match="not a stage archive"):
         restore_stages(tmp_path / "nothing", tmp_path / "new")
+
+
+def test_a_second_restore_into_the_same_out_waits_for_the_first(tmp_path):
+    """Both processes of a comparison may start with the same --restore: one restores, the other
+    waits on the lock and then finds every stage there."""
+    import fcntl
+    import threading
+
+    from tclewm_rl.experiments.archive import RESTORE_LOCK_NAME
+
+    arch = _demo_archive(tmp_path)
+    new = tmp_path / "new"
+    new.mkdir()
+    fd = os.open(new / RESTORE_LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # the first process is restoring
+    got = {}
+    t = threading.Thread(target=lambda: got.update(restore_stages(arch, new)))
+    t.start()
+    t.join(1.0)
+    assert t.is_alive() and not (new / "stages").exists()  # it waits, and writes nothing meanwhile
+    os.close(fd)
+    t.join(30)
+    assert len(got["restored"]) == 2 and not got["present"]
+    again = restore_stages(arch, new)
+    assert not again["restored"] and sorted(again["present"]) == sorted(got["restored"])
