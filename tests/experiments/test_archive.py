@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny_comparison import SINGLE_TASK as CFG
 
 from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
 from tclewm_rl.experiments.archive import (
@@ -21,12 +22,6 @@ from tclewm_rl.experiments.comparison import CompareConfig, run_comparison
 from tclewm_rl.experiments.stage_cache import DONE_NAME, RESTORED_NAME, RestoredInputError, StageCache
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(
-    seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32, bc_steps=2, bc_batch_size=8,
-    rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0, attention_episodes=0, threads=1,
-    progress=False, n_boot=200, preset="cpu", precision="fp32", baselines=["none"],
-)  # fmt: skip
-CFG = dict(suite=["smoke"], tasks=["pick_place_bowl", "open_drawer"], setting="single-task", **TINY)
 
 
 def _statuses(res: dict) -> dict[tuple[str, str], str]:

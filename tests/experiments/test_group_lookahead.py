@@ -9,16 +9,12 @@ import sys
 import time
 from pathlib import Path
 
+from tiny_comparison import SINGLE_TASK as CFG
+
 from tclewm_rl.experiments.comparison import CompareConfig, run_comparison
 from tclewm_rl.experiments.stage_cache import DONE_NAME, LOCK_NAME
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(
-    seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32, bc_steps=2, bc_batch_size=8,
-    rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0, attention_episodes=0, threads=1,
-    progress=False, n_boot=200, preset="cpu", precision="fp32", baselines=["none"],
-)  # fmt: skip
-CFG = dict(suite=["smoke"], tasks=["pick_place_bowl", "open_drawer"], setting="single-task", **TINY)
 
 
 def test_a_process_goes_on_with_the_next_group_while_another_holds_a_stage(tmp_path, cli_args):  # ~60 s

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_comparison import SINGLE_TASK, SMOKE_TASKS, TINY
 
 from tclewm_rl.experiments.comparison import (
     SINGLE_TASK_BC_STEPS,
@@ -19,13 +20,6 @@ from tclewm_rl.experiments.comparison import (
 from tclewm_rl.experiments.stage_cache import DONE_NAME
 
 ROOT = Path(__file__).resolve().parents[2]
-# 2 demos, 2 WM / 2 BC steps, 1 seed, 1 rollout of 16 steps, no baselines: every stage runs for real.
-TINY = dict(
-    seeds=1, demos_per_task=2, wm_steps=2, wm_batch_size=4, num_directions=32, bc_steps=2, bc_batch_size=8,
-    rollouts_per_task=1, eval_seeds=1, eval_max_steps=16, videos=0, attention_episodes=0, threads=1,
-    progress=False, n_boot=200, preset="cpu", precision="fp32", baselines=["none"],
-)  # fmt: skip
-SMOKE_TASKS = ["pick_place_bowl", "open_drawer"]
 
 
 def _done(out: Path, stage: str) -> list[dict]:
@@ -114,7 +108,7 @@ def test_single_task_setting_end_to_end(tmp_path, cli_args):  # ~55 s on the 2-c
     """examples/compare.py --setting single-task: per task a collection, a world model per method, a BC
     head and an evaluation, each task's results in its own column, and one unit per (task, seed)."""
     out = tmp_path / "single"
-    cfg = dict(suite=["smoke"], tasks=SMOKE_TASKS, setting="single-task", **TINY)
+    cfg = SINGLE_TASK
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "compare.py"), *cli_args(cfg, out)],
         capture_output=True, text=True, timeout=600, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"},
