@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tclewm_rl.experiments.arms import Variant, partner
+from tclewm_rl.experiments.results import _mean_std, _pct
 from tclewm_rl.experiments.stage_cache import StageCache
 from tclewm_rl.experiments.stages import data_dir
 
@@ -195,12 +196,6 @@ def _wilson(successes: int, n: int) -> dict:
     return {"successes": successes, "pairs": n, "success": successes / n if n else math.nan, "ci95": [lo, hi]}
 
 
-def _mean_std(xs: list[float]) -> dict:
-    from tclewm_rl.experiments.results import _mean_std as ms
-
-    return ms(xs)
-
-
 def planning_results(cfg: CompareConfig, arms, per_suite: dict) -> dict | None:
     """``results.json["planning"]``: per k the arms' success with the seed-level statistics, Δ(TC −
     Raw), the pair counts and the baselines; the open-loop R² per arm; the units; the stage dirs.
@@ -305,12 +300,6 @@ def planning_results(cfg: CompareConfig, arms, per_suite: dict) -> dict | None:
         "units": units,
         "runs": runs,
     }  # fmt: skip
-
-
-def _pct(e: dict | None) -> str:
-    if not e or e.get("mean") is None:
-        return "–"
-    return f"{100 * e['mean']:.1f} ± {100 * e['std']:.1f}"
 
 
 def _wilson_cell(e: dict | None) -> str:
