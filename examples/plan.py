@@ -8,13 +8,18 @@
         # the baselines alone need no world model
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan --resume
         # a killed run: only the pairs records.jsonl lacks
+    python examples/plan.py --protocol task --wm-checkpoint runs/wm --suite spatial --ks 20 \
+        --rollouts-per-task 10 --out runs/plan_task
+        # whole tasks: follow the expert's subgoal images every k steps, the task's own success
 
 Start/goal pairs come from replaying each task's scripted expert from the fixed evaluation init
 states (never training demonstrations): the start at a seeded step t0 of the replay, the goal k
 control steps later. Success is checked every step on the privileged scene (EE and every object
 within 3 cm, fixture joints within 10 % of their range, the gripper as at the goal); pairs already
 solved at the start are counted and left out. Baselines on the same pairs: noop, random, and the
-expert's own actions replayed open loop (which must reach >= 95 %). Writes results.json,
+expert's own actions replayed open loop (which must reach >= 95 %). ``--protocol task`` runs whole
+tasks instead (the evaluation collectors, the fixed init states, the tasks' own predicates), the
+MPC following the expert's subgoal images every k steps. Writes results.json,
 results.md and videos (the goal's views beside the rollout). Every option is a field of
 ``tclewm_rl.planning.protocol.PlanConfig``; docs/planning.md fixes the protocol.
 """
@@ -34,13 +39,16 @@ from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 
 def parse(argv: list[str] | None = None):
     """The validated config of this command line; runs nothing."""
-    from tclewm_rl.planning.protocol import PlanConfig
+    from tclewm_rl.planning.protocol import METHODS, PlanConfig
 
     parser = config_parser(PlanConfig, description=__doc__)
     args = parser.parse_args(argv)
     if not args.suite:
         parser.error("--suite is required (e.g. --suite spatial)")
-    methods = list(args.methods or PlanConfig.methods)
+    task = args.protocol == "task"
+    methods = list(args.methods or (["mpc"] if task else METHODS))
+    if task and not args.wm_checkpoint:
+        parser.error("--protocol task plans with a world model: pass --wm-checkpoint")
     if not args.wm_checkpoint and "mpc" in methods:
         parser.error("--wm-checkpoint is required to plan (or --methods noop random replay: the baselines)")
     base = PlanConfig(wm_checkpoint=args.wm_checkpoint or "", suite=args.suite, methods=methods)
@@ -57,9 +65,11 @@ def main(argv: list[str] | None = None) -> dict:
         resolve_checkpoint(
             cfg.wm_checkpoint, hint="train one with examples/train_wm.py or pass the right --wm-checkpoint"
         )
+    out = Path(cfg.out)
+    if cfg.protocol == "task":
+        return _task_protocol(cfg, out, list(sys.argv[1:] if argv is None else argv))
     # Plan: pairs per task and k, MPC and baselines on each, results in --out.
     results = evaluate_goals(cfg)
-    out = Path(cfg.out)
     sys.stdout.write((out / "results.md").read_text())
     parts = []
     for k, block in results["by_k"].items():
@@ -75,6 +85,34 @@ def main(argv: list[str] | None = None) -> dict:
                      "both offsets, more pairs")],
     )  # fmt: skip
     return results
+
+
+def _task_protocol(cfg, out: Path, argv: list[str]) -> dict:
+    from tclewm_rl.planning.task_protocol import run_task_protocol
+
+    # Plan: every rollout follows the expert's subgoals every k steps; the task's predicate decides.
+    results = run_task_protocol(cfg)
+    sys.stdout.write((out / "results.md").read_text())
+    o = results["overall"]
+    finish(
+        done=f"planned whole {cfg.suite} tasks with {cfg.wm_checkpoint} "
+        f"(subgoals every k={results['k']} steps)",
+        outputs={"results": f"{out / 'results.md'}, {out / 'results.json'}",
+                 "rollouts": str(out / "task_records.jsonl"), "videos": str(out / "videos")},
+        meaning=f"success {100 * o['success']:.0f} % of {o['rollouts']} rollouts by the tasks' own "
+        "predicates "
+        f"(the expert's replays: {100 * o['expert_success']:.0f} %); one world model, rollouts only.",
+        next_steps=[(command("plan.py", *_more_rollouts(argv, 2 * cfg.rollouts_per_task)),
+                     "more init states: the rollouts run so far are kept")],
+    )  # fmt: skip
+    return results
+
+
+def _more_rollouts(argv: list[str], n: int) -> list[str]:
+    """This command line with ``--rollouts-per-task n --resume`` (and without ``--overwrite``)."""
+    flag = "--rollouts-per-task"
+    kept = [a for i, a in enumerate(argv) if a != flag and (i == 0 or argv[i - 1] != flag)]
+    return [a for a in kept if a not in ("--overwrite", "--resume")] + [flag, str(n), "--resume"]
 
 
 if __name__ == "__main__":

@@ -68,6 +68,8 @@ R2_MAX_K = 5  # open-loop R² for k = 1..5 action blocks (issue 23, item 7)
 PLANNING_SEED = 0  # the pairs' replays and t0 draws, the planner's and the random baseline's noise
 # PlanConfig fields that never change a result (paths, I/O, resumption, threads)
 _PLAN_NON_KEY = {"wm_checkpoint", "out", "overwrite", "resume", "threads", "videos", "video_scale"}
+# the whole-task protocol's fields (plan.py --protocol task): the goal protocol's stages never use them
+_PLAN_NON_KEY |= {"protocol", "rollouts_per_task", "max_steps", "workers"}
 _CEM_FIELDS = ("horizon", "execute_blocks", "iterations", "candidates", "top_k")  # MPC's alone
 _PLAN_BOOT_SEED = 2000  # the arms' bootstrap streams (rollouts only), apart from the BC report's
 

@@ -25,7 +25,7 @@ import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -46,11 +46,23 @@ class PlanConfig:
     wm_checkpoint: str = _f(
         "", "world-model checkpoint (file or run dir) to plan with (not needed without --methods mpc)"
     )
+    protocol: Literal["goal", "task"] = _f(
+        "goal",
+        "goal: start/goal pairs k steps apart (docs/planning.md); task: the whole task, following the "
+        "expert's subgoal images every k steps, success by the task's own predicate",
+    )
     suite: str = _f("", "suite whose tasks give the pairs")
     tasks: list[str] | None = _f(None, "task names (default: every task of the suite)")
     ks: list[int] = _f((20,), "goal offsets k in control steps (the protocol uses 20 and 40)")
     pairs_per_task: int = _f(10, "pairs per task and k: fixed evaluation init states 0..N-1 (at most 50)")
-    methods: list[str] = _f(METHODS, f"what runs on the pairs: any of {list(METHODS)}")
+    rollouts_per_task: int = _f(
+        10, "--protocol task: rollouts per task, from the fixed evaluation init states 0..N-1 (at most 50)"
+    )
+    max_steps: int = _f(0, "--protocol task: episode limit in control steps (0: the task's own)")
+    workers: int = _f(1, "--protocol task: evaluation collector workers (processes when > 1)")
+    methods: list[str] | None = _f(
+        None, f"what runs on the pairs: any of {list(METHODS)} (default: all; --protocol task: mpc)"
+    )
     horizon: int = _f(
         0, "planning horizon in action blocks (0: k / frame skip, i.e. 5 for k=20, 10 for k=40)"
     )
@@ -74,12 +86,16 @@ class PlanConfig:
     )
 
     def __post_init__(self):
+        if self.methods is None:
+            self.methods = ["mpc"] if self.protocol == "task" else list(METHODS)
         if not self.wm_checkpoint and "mpc" in self.methods:
             raise ValueError(
                 "wm_checkpoint is required to plan (--methods mpc): a world model from examples/train_wm.py"
             )
         if not self.suite:
             raise ValueError("suite is required (e.g. --suite spatial)")
+        if self.protocol not in ("goal", "task"):
+            raise ValueError(f"protocol={self.protocol!r}: choose 'goal' or 'task'")
         self.ks = [int(k) for k in self.ks]
         self.methods = list(self.methods)
         self.tasks = None if self.tasks is None else list(self.tasks)
@@ -90,10 +106,25 @@ class PlanConfig:
             raise ValueError(f"methods={self.methods}: choose among {list(METHODS)}")
         if not 1 <= self.pairs_per_task <= 50:
             raise ValueError(f"pairs_per_task={self.pairs_per_task} must be in 1..50 (the fixed init states)")
-        for name in ("iterations", "candidates", "top_k", "video_scale", "image_size"):
+        if self.protocol == "task":
+            if self.methods != ["mpc"]:
+                raise ValueError(
+                    f"methods={self.methods}: the whole-task protocol runs mpc alone; its baseline is the "
+                    "BC policy's evaluation on the same init states (examples/evaluate.py, or a comparison's "
+                    "eval stage)"
+                )
+            if len(self.ks) != 1:
+                raise ValueError(
+                    f"ks={self.ks}: the whole-task protocol takes one subgoal spacing k (e.g. --ks 20)"
+                )
+            if not 1 <= self.rollouts_per_task <= 50:
+                raise ValueError(
+                    f"rollouts_per_task={self.rollouts_per_task} must be in 1..50 (the fixed init states)"
+                )
+        for name in ("iterations", "candidates", "top_k", "video_scale", "image_size", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("horizon", "execute_blocks", "videos", "threads"):
+        for name in ("horizon", "execute_blocks", "videos", "threads", "max_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
 

@@ -190,6 +190,64 @@ def test_whole_task_protocol_runs_through_the_evaluation_collector(tiny_wm):
     assert res["tasks"]["pick_place_bowl"]["rollouts"] == 1
 
 
+def test_plan_example_whole_task_protocol_end_to_end_and_resumed(tiny_wm, tmp_path):
+    """examples/plan.py --protocol task: per-rollout records, results, a video with the subgoal beside
+    the views; a resumed run with more init states runs only the new ones and keeps the old records."""
+    import importlib.util
+
+    out = tmp_path / "task"
+    cmd = [sys.executable, str(ROOT / "examples" / "plan.py"), "--protocol", "task", "--wm-checkpoint",
+           str(tiny_wm), "--suite", "smoke", "--tasks", "pick_place_bowl", "--ks", "8", "--rollouts-per-task",
+           "1", "--max-steps", "20", "--iterations", "1", "--candidates", "8", "--top-k", "2",
+           "--videos", "1",
+           "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    first = json.loads((out / "results.json").read_text())
+    (rec,) = first["rollouts"]
+    assert rec["task"] == "pick_place_bowl" and rec["init_state"] == 0
+    assert rec["steps"] == 20 or rec["success"]
+    assert rec["expert_steps"] <= 20 and rec["subgoals"] == len(range(8, rec["expert_steps"] + 1, 8)) + (
+        rec["expert_steps"] % 8 != 0
+    )
+    assert first["videos"] == [rec["video"]] and (out / rec["video"]).stat().st_size > 0
+    assert (out / "results.md").read_text().startswith("# Whole-task protocol")
+    lines = (out / "task_records.jsonl").read_text().splitlines()
+    assert json.loads(lines[0])["settings"]["protocol"] == "task" and json.loads(lines[1]) == rec
+
+    spec = importlib.util.spec_from_file_location("plan_example", ROOT / "examples" / "plan.py")
+    plan = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plan)
+    again = plan.main([*cmd[2:], "--rollouts-per-task", "2", "--resume"])
+    assert again["resumed_rollouts"] == 1 and [r["init_state"] for r in again["rollouts"]] == [0, 1]
+    assert again["rollouts"][0] == rec  # kept as it was, not run again
+    with pytest.raises(FileExistsError, match="--resume"):
+        plan.main(cmd[2:])
+    # other settings in the same --out are refused, and nothing on disk changes
+    before = (out / "task_records.jsonl").read_bytes()
+    with pytest.raises(ValueError, match="other settings"):
+        plan.main([*cmd[2:], "--candidates", "16", "--resume"])
+    assert (out / "task_records.jsonl").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--methods", "mpc", "noop"], "runs mpc alone"),
+        (["--ks", "20", "40"], "one subgoal spacing"),
+        (["--rollouts-per-task", "51"], "1..50"),
+    ],
+)
+def test_whole_task_protocol_refuses_what_it_cannot_run(extra, message):
+    from tclewm_rl.planning.protocol import PlanConfig
+
+    kw = {"--methods": "methods", "--ks": "ks", "--rollouts-per-task": "rollouts_per_task"}
+    name, values = kw[extra[0]], extra[1:]
+    value = int(values[0]) if name == "rollouts_per_task" else [int(v) if v.isdigit() else v for v in values]
+    with pytest.raises(ValueError, match=message):
+        PlanConfig(wm_checkpoint="runs/wm", suite="spatial", protocol="task", **{name: value})
+
+
 def test_mpc_state_survives_a_torchrl_collector(tiny_wm):
     """The collectors hand a policy its in_keys only and carry what the env's specs name: with the
     actor's primer on the env, its history and queue reach the next step (no re-plan every step)."""
