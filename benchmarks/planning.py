@@ -15,7 +15,11 @@ context, 300 candidates x 30 iterations x 5 blocks unless changed):
 5. the start's context computed once per call (``ARPredictor.share_prefix``, the default) against
    the per-row path of every candidate (``share_prefix = False``, the path before it): both
    planners' calls/s ratio, interleaved calls, and the FLOPs of both;
-6. the CPU kind, and the machine's load average before and after each thread count (other
+6. the planner with its predictor's planning path compiled (``compile_planning``, torch.compile):
+   at the round's torch threads, and with the candidates split over ``--workers`` Python threads
+   of one torch thread each (``LatentCEMPlanner(workers=...)``, which uses ``--workers`` cores
+   whatever the round's thread count), and the bare loop compiled; ``--no-compile`` leaves them out;
+7. the CPU kind, and the machine's load average before and after each thread count (other
    processes share the cores).
 
 Every timing is repeated for each ``--threads`` value (default 1 and 2) in the same run.
@@ -117,6 +121,12 @@ def _cpu_name() -> str:
     return "unknown CPU"
 
 
+def _env_copy(env, predictor):
+    """The same latent env over another predictor (a copy, to compile without touching ``env``)."""
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    return LatentPlanningEnv(predictor, low, high, horizon=env.horizon)
+
+
 def _no_share(env):
     """A context manager: the predictor's per-row path (no shared prefix) while it is open."""
     import contextlib
@@ -135,9 +145,12 @@ def _no_share(env):
     return ctx()
 
 
-def _time_at(threads: int, calls: dict, args) -> dict:
-    """Every timing at ``threads`` torch threads: interleaved calls of each planner, then the naive."""
+def _time_at(threads: int, calls: dict, args, prepare=None) -> dict:
+    """Every timing at ``threads`` torch threads: interleaved calls of each planner, then the naive
+    (``prepare(threads)`` first: the compiled kernels' thread count is fixed when they compile)."""
     threads = configure_threads(threads)
+    if prepare is not None:
+        prepare(threads)
     load_before = _loadavg()
     for fn in calls.values():  # warm-up at this thread count
         fn()
@@ -175,6 +188,8 @@ def main(argv=None) -> dict:
         "--threads", type=int, nargs="+", default=[1, 2],
         help="torch threads, one measurement each (0: the library's thread policy)",
     )  # fmt: skip
+    p.add_argument("--workers", type=int, default=2, help="Python threads of the split-candidates rows")
+    p.add_argument("--no-compile", action="store_true", help="leave out the compiled rows (no C++ compiler)")
     p.add_argument("--json", help="also write the numbers to this file")
     p.add_argument("--quick", action="store_true", help="tiny settings: a smoke run")
     args = p.parse_args(argv)
@@ -232,6 +247,24 @@ def main(argv=None) -> dict:
     calls = {"torchrl": torchrl_call, "bare": bare_call, "torchrl_env_rollout": torchrl_rollout_call,
              "torchrl_per_row": torchrl_per_row_call, "bare_per_row": bare_per_row_call,
              "naive": naive_call}  # fmt: skip
+    prepare = None
+    if not args.no_compile:
+        import copy
+
+        # each compiled variant on its own copy of the predictor (the eager rows stay eager)
+        env_c, env_w = (_env_copy(env, copy.deepcopy(env.predictor)) for _ in range(2))
+        planner_c = LatentCEMPlanner(env_c, args.horizon, args.iterations, args.candidates, args.top_k)
+        planner_w = LatentCEMPlanner(
+            env_w, args.horizon, args.iterations, args.candidates, args.top_k, workers=args.workers
+        )
+        env_w.predictor.compile_planning(threads=1)
+
+        def prepare(threads):  # the round's thread count in the compiled kernels of env_c
+            env_c.predictor.compile_planning(threads=threads)
+
+        calls["torchrl_compiled"] = lambda: planner_c(start.clone(False))
+        calls["torchrl_compiled_workers"] = lambda: planner_w(start.clone(False))
+        calls["bare_compiled"] = lambda: bare_cem_plan(env_c, start, **kw)
     cpu_name = _cpu_name()
     print(f"machine: {cpu_name}, {os.cpu_count()} CPUs, load {_loadavg()}")
     print(f"model: {source}; h={h}, D={D}, A={A}; CEM {args.candidates} x {args.iterations} x {args.horizon}")
@@ -241,7 +274,7 @@ def main(argv=None) -> dict:
     print(f"FLOPs per call: incremental {flops_inc / 1e9:.1f} GFLOP (per-row path without the shared "
           f"context {flops_per_row / 1e9:.1f}, {1 - flops_inc / flops_per_row:.1%} fewer), naive "
           f"{flops_naive / 1e9:.1f} GFLOP ({flops_naive / flops_inc:.2f}x)")  # fmt: skip
-    runs = [_time_at(t, calls, args) for t in args.threads]
+    runs = [_time_at(t, calls, args, prepare) for t in args.threads]
     for r in runs:
         s, peak = r["seconds_per_call"], r["matmul_gflops"] * 1e9
         r["torchrl_over_bare_calls_per_s"] = s["bare"] / s["torchrl"]
@@ -270,6 +303,17 @@ def main(argv=None) -> dict:
         sp = r["shared_over_per_row_calls_per_s"]
         print(f"  shared context / per-row calls/s ratio: TorchRL {sp['torchrl']:.3f}, bare {sp['bare']:.3f} "
               f"(per-row: TorchRL {s['torchrl_per_row']:.3f} s, bare {s['bare_per_row']:.3f} s)")  # fmt: skip
+        if "torchrl_compiled" in s:
+            r["compiled_over_eager_calls_per_s"] = {
+                "torchrl": s["torchrl"] / s["torchrl_compiled"],
+                "torchrl_workers": s["torchrl"] / s["torchrl_compiled_workers"],
+                "bare": s["bare"] / s["bare_compiled"],
+            }
+            print(f"  compiled planning path: TorchRL planner {s['torchrl_compiled']:.3f} s; with the "
+                  "candidates "
+                  f"split over {args.workers} worker threads (1 torch thread each, {args.workers} cores) "
+                  f"{s['torchrl_compiled_workers']:.3f} s (goal <= 1.5 s on 2 cores); bare loop "
+                  f"{s['bare_compiled']:.3f} s")  # fmt: skip
         sh = r["share_of_matmul"]
         print(f"  achieved FLOP/s as a share of a 2048^2 fp32 matmul ({r['matmul_gflops']:.0f} GFLOP/s): "
               f"TorchRL {100 * sh['torchrl']:.1f} %, bare {100 * sh['bare']:.1f} %, "

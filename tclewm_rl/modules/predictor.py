@@ -206,19 +206,29 @@ class ARPredictor(nn.Module):
                 z, mod, num_valid = z[:, -T:], mod[:, -T:], None
         P = min(max(int(shared), 0), T - 1) if num_valid is None and self.share_prefix else 0
         if P and z.shape[0] > 1:
-            out = self._predict_next_shared(z, mod, P)  # [B', D]
+            out = self._compiled_call("shared", self._predict_next_shared, z, mod, P)  # [B', D]
             return out.reshape(*batch, D)
         if num_valid is None:
-            x = z + self.pos_embed[:T].to(z.dtype)
-        else:
-            pos = torch.arange(T, device=z.device) - (T - n)  # [B', T]; < 0: padding
-            valid = pos >= 0
-            x = z + self.pos_embed[pos.clamp(min=0)].to(z.dtype)
-            causal = torch.ones(T, T, dtype=torch.bool, device=z.device).tril()
-            eye = torch.eye(T, dtype=torch.bool, device=z.device)
-            # a padding slot attends to itself only: its outputs stay finite (0 · NaN would leak)
-            mask = ((causal & valid[:, None, :]) | eye)[:, None]  # [B', 1, Tq, Tk]
-            mask_last = valid[:, None, None, :]  # [B', 1, 1, Tk]
+            out = self._compiled_call("full", self._predict_next_full, z, mod)
+            return out.reshape(*batch, D)
+        pos = torch.arange(T, device=z.device) - (T - n)  # [B', T]; < 0: padding
+        valid = pos >= 0
+        x = z + self.pos_embed[pos.clamp(min=0)].to(z.dtype)
+        causal = torch.ones(T, T, dtype=torch.bool, device=z.device).tril()
+        eye = torch.eye(T, dtype=torch.bool, device=z.device)
+        # a padding slot attends to itself only: its outputs stay finite (0 · NaN would leak)
+        mask = ((causal & valid[:, None, :]) | eye)[:, None]  # [B', 1, Tq, Tk]
+        mask_last = valid[:, None, None, :]  # [B', 1, 1, Tk]
+        return self._next_from(x, mod, mask, mask_last).reshape(*batch, D)
+
+    def _predict_next_full(self, z: Tensor, mod: Tensor) -> Tensor:
+        """:meth:`predict_next` of full windows z [B', T, D] (every slot a frame): [B', D]."""
+        return self._next_from(z + self.pos_embed[: z.shape[1]].to(z.dtype), mod, None, None)
+
+    def _next_from(self, x: Tensor, mod: Tensor, mask: Tensor | None, mask_last: Tensor | None) -> Tensor:
+        """The blocks over x [B', T, D] (positions added), the last block for the last token only;
+        ``mask`` None: causal attention over every slot. Returns ẑ [B', D]."""
+        depth = len(self.blocks)
         for i, block in enumerate(self.blocks):
             shift1, scale1, gate1, shift2, scale2, gate2 = mod[:, :, i].chunk(6, dim=-1)
             h = block.attn_norm(block.norm1(x) * (1 + scale1) + shift1)  # [B', T, D]
@@ -229,8 +239,46 @@ class ARPredictor(nn.Module):
             else:  # last block: keys/values of every token, the rest for the last one only
                 x = x[:, -1:] + gate1[:, -1:] * _attend(attn, h[:, -1:], h, mask_last)
                 x = x + gate2[:, -1:] * block.mlp(block.norm2(x) * (1 + scale2[:, -1:]) + shift2[:, -1:])
-        out = self.projector(self.norm(x))  # [B', 1, D]
-        return out.reshape(*batch, D)
+        return self.projector(self.norm(x))[:, -1]  # [B', D]
+
+    def compile_planning(self, enable: bool = True, *, threads: int = 0) -> ARPredictor:
+        """Run :meth:`predict_next`'s unmasked paths (full windows, and the shared prefix) through
+        ``torch.compile(dynamic=False)``: fewer, fused operations per planning step (outputs equal
+        the eager ones to float rounding, tested). Masked batches (rows of different context
+        lengths) stay eager. Eval mode only, as :meth:`predict_next` is.
+
+        Each new shape compiles once (seconds; inductor's on-disk cache keeps it across
+        processes), so it pays where the same shapes repeat: CEM's candidates. ``threads`` > 0 fixes
+        the OpenMP threads of the generated kernels (1 where the caller splits the candidates over
+        Python threads, :class:`~tclewm_rl.planning.LatentCEMPlanner`'s ``workers``); 0 uses torch's
+        thread count when a shape compiles. ``enable=False`` returns to eager. Needs a C++ compiler
+        (inductor's CPU backend); without one the first call says so.
+        """
+        self._compiled = {} if enable else None
+        self._compile_threads = int(threads)
+        return self
+
+    def _compiled_call(self, name: str, fn, *args):
+        compiled = getattr(self, "_compiled", None)
+        if compiled is None:
+            return fn(*args)
+        if name not in compiled:
+            import torch._dynamo
+
+            # one compiled graph per (shape, prefix length): more than the default 8 in a run that plans
+            # with full and short contexts, split and unsplit candidates
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+            options = {"cpp.threads": self._compile_threads} if self._compile_threads > 0 else None
+            compiled[name] = torch.compile(fn, dynamic=False, options=options)
+        try:
+            return compiled[name](*args)
+        except (ValueError, TypeError, KeyError):  # the caller's bad input, as in eager mode
+            raise
+        except Exception as e:  # an inductor failure: no C++ compiler, an unsupported op
+            raise RuntimeError(
+                f"torch.compile of ARPredictor.predict_next failed ({type(e).__name__}: {str(e)[:300]}); "
+                "plan without compiling (compile_planning(False), or leave out --compile-planner)"
+            ) from e
 
     def _predict_next_shared(self, z: Tensor, mod: Tensor, P: int) -> Tensor:
         """:meth:`predict_next` of full windows z [B', T, D] whose first ``P`` tokens (1 <= P < T)
@@ -414,7 +462,16 @@ class ActionConditionedPredictor(nn.Module):
 
     def action_modulations(self, action: Tensor) -> Tensor:
         """Raw stacked actions [*, T, k·7] → AdaLN modulations [*, T, depth, 6·D] (planning)."""
+        return self.predictor._compiled_call("modulations", self._action_modulations, action)
+
+    def _action_modulations(self, action: Tensor) -> Tensor:
         return self.predictor.modulations(self.action_embedder(action))
+
+    def compile_planning(self, enable: bool = True, *, threads: int = 0) -> ActionConditionedPredictor:
+        """Compile the planning path, :meth:`action_modulations` and :meth:`predict_next`'s
+        unmasked paths (:meth:`ARPredictor.compile_planning`)."""
+        self.predictor.compile_planning(enable, threads=threads)
+        return self
 
     def predict_next(
         self, latent: Tensor, modulation: Tensor, num_valid: Tensor | None = None, *, shared: int = 0

@@ -29,6 +29,8 @@ and which cost about a quarter of a planning call here (``benchmarks/planning.py
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.envs.utils import step_mdp
@@ -72,6 +74,11 @@ class LatentCEMPlanner(CEMPlanner):
         init_std: the std of the first iteration (1 = the dataset's action spread, z-scored).
         rollout: ``"step"`` (env.step + step_mdp, keeping rewards and done flags) or ``"rollout"``
             (``env.rollout``, as ``CEMPlanner``); the same plan either way.
+        workers: Python threads that step the candidates (``rollout="step"``), each its share of
+            them with one torch thread (the plan is the same to float rounding). Where the
+            predictor's planning path is compiled (``compile_planning(threads=1)``), a thread holds
+            the GIL only between fused graphs, and 2 workers beat 2 torch threads (the Speed section
+            of docs/planning.md); eager, the Python between the many small operations holds it.
         plan_key, prev_plan_key, is_init_key: where the plan is written, the previous plan read,
             and the reset flag read.
 
@@ -104,6 +111,7 @@ class LatentCEMPlanner(CEMPlanner):
         warm_start: bool = True,
         init_std: float = 1.0,
         rollout: str = "step",
+        workers: int = 1,
         plan_key: NestedKey = PLAN,
         prev_plan_key: NestedKey = PREV_PLAN,
         is_init_key: NestedKey = keys.IS_INIT,
@@ -127,12 +135,17 @@ class LatentCEMPlanner(CEMPlanner):
             raise ValueError(f"{init_std=} must be > 0")
         if rollout not in ("step", "rollout"):
             raise ValueError(f"{rollout=} must be 'step' (env.step loop) or 'rollout' (env.rollout)")
+        if not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"{workers=} must be a positive int (Python threads stepping the candidates)")
+        if workers > 1 and rollout != "step":
+            raise ValueError(f"{workers=} splits the env.step loop: use rollout='step'")
         super().__init__(env, planning_horizon, optim_steps, num_candidates, top_k)
         self.execute_blocks = R
         self.keep_mean = keep_mean
         self.warm_start = warm_start
         self.init_std = float(init_std)
         self.rollout = rollout
+        self.workers = workers
         self.plan_key = plan_key
         self.prev_plan_key = prev_plan_key
         self.next_prev_plan_key = (
@@ -203,9 +216,20 @@ class LatentCEMPlanner(CEMPlanner):
                 tensordict=start.clone(False),
                 break_when_any_done=False,
             )
+        N = actions.shape[-3]
+        W = min(self.workers, N)
+        if W == 1:
+            return self._step_loop(start, actions, done_keys)
+        bounds = [N * w // W for w in range(W + 1)]
+        chunks = [(start[..., a:b], actions[..., a:b, :, :]) for a, b in zip(bounds, bounds[1:])]
+        parts = list(_pool(W).map(lambda c: self._step_loop(*c, done_keys), chunks))
+        return torch.cat(parts, dim=start.batch_dims - 1)  # along the candidates: [*, N, H]
+
+    @torch.no_grad()  # grad mode is per thread: the workers' too
+    def _step_loop(self, start: TensorDictBase, actions: torch.Tensor, done_keys) -> TensorDictBase:
         td, steps = start.clone(False), []
         keep = [self.reward_key, *done_keys]
-        for t in range(H):
+        for t in range(actions.shape[-2]):
             td.set(self.action_key, actions[..., t, :])
             td = self.env.step(td)
             steps.append(td.select(*keep))
@@ -221,6 +245,20 @@ class LatentCEMPlanner(CEMPlanner):
         out.set(self.plan_key, plan)
         out.set(self.next_prev_plan_key, plan)
         return out
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _one_torch_thread() -> None:
+    torch.set_num_threads(1)  # this thread's own OpenMP setting: the caller's stays as it is
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``workers`` threads, each running torch on one thread."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(workers, "cem", initializer=_one_torch_thread)
+    return _POOLS[workers]
 
 
 @torch.no_grad()

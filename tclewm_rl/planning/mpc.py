@@ -196,13 +196,23 @@ def make_mpc_actor(
     top_k: int = 30,
     cameras=keys.CAMERAS,
     device="cpu",
+    compile: bool = False,
+    workers: int = 1,
 ) -> MPCActor:
-    """The MPC actor of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`)."""
+    """The MPC actor of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`).
+
+    ``compile``: the predictor's planning path through ``torch.compile``
+    (:meth:`~tclewm_rl.modules.predictor.ActionConditionedPredictor.compile_planning`);
+    ``workers``: Python threads stepping the candidates (:class:`LatentCEMPlanner`). Both leave
+    each prediction as it is to float rounding; CEM's iterations can amplify that rounding, so a
+    plan is reproducible under the same settings, not across them."""
     from tclewm_rl.planning.latent_env import make_latent_env
 
+    if compile:
+        world_model["predictor"].module.compile_planning(threads=1 if workers > 1 else 0)
     env = make_latent_env(world_model, horizon=horizon, device=device)
     planner = LatentCEMPlanner(
-        env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks
+        env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks, workers=workers
     )
     return MPCActor(
         world_model["encoder"].module, world_model["action_norm"].module, planner, cameras=cameras

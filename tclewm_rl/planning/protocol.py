@@ -70,6 +70,14 @@ class PlanConfig:
     iterations: int = _f(30, "CEM iterations")
     candidates: int = _f(300, "CEM candidates")
     top_k: int = _f(30, "CEM elites")
+    compile_planner: bool = _f(
+        False, "run the predictor's planning path through torch.compile (fused graphs; needs a C++ compiler)"
+    )
+    planner_workers: int = _f(
+        1,
+        "Python threads stepping the CEM candidates, one torch thread each (2 with --compile-planner: "
+        "the fastest call on 2 cores)",
+    )
     seed: int = _f(
         0, "seed of the pairs' replays and t0 draws, the planner's and the random baseline's noise"
     )
@@ -121,7 +129,16 @@ class PlanConfig:
                 raise ValueError(
                     f"rollouts_per_task={self.rollouts_per_task} must be in 1..50 (the fixed init states)"
                 )
-        for name in ("iterations", "candidates", "top_k", "video_scale", "image_size", "workers"):
+        positive = (
+            "iterations",
+            "candidates",
+            "top_k",
+            "video_scale",
+            "image_size",
+            "workers",
+            "planner_workers",
+        )
+        for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("horizon", "execute_blocks", "videos", "threads", "max_steps"):
@@ -236,7 +253,8 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
         H = cfg.horizon or (max(1, math.ceil(k / frame_skip)) if frame_skip else 0)
         actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
                                optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
-                               cameras=cameras) if "mpc" in cfg.methods else None  # fmt: skip
+                               cameras=cameras, compile=cfg.compile_planner, workers=cfg.planner_workers,
+                               ) if "mpc" in cfg.methods else None  # fmt: skip
         records: list[dict] = []
         counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0}
         t_k = time.perf_counter()
@@ -316,7 +334,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
 
 RECORDS_NAME = "records.jsonl"
 _RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations",
-                    "candidates", "top_k", "seed")  # fmt: skip
+                    "candidates", "top_k", "seed", "compile_planner", "planner_workers")  # fmt: skip
 
 
 def _record_settings(cfg: PlanConfig) -> dict[str, Any]:

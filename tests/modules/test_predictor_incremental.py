@@ -182,3 +182,35 @@ def test_rows_with_the_same_number_of_frames_skip_the_padding_with_the_same_resu
     shared = pred.predict_next(z, mod, torch.full((B, 1), n), shared=2)
     torch.testing.assert_close(shared, uniform, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(pred.predict_next(z, mod, mixed_n[:B].clone(), shared=2), uniform)
+
+
+def test_the_compiled_planning_path_equals_the_eager_one():
+    """compile_planning: full windows, a shared prefix and short uniform contexts go through
+    torch.compile with the eager outputs (to float rounding); masked rows stay eager; bad input is
+    the same error; compile_planning(False) is eager again."""
+    from tclewm_rl.modules.action_embed import ActionEmbedder
+    from tclewm_rl.modules.predictor import ActionConditionedPredictor
+
+    pred = _perturbed(2)
+    net = ActionConditionedPredictor(ActionEmbedder(action_dim=28, embed_dim=16), pred).eval()
+    B = 6
+    z, a = torch.randn(B, 3, 16), torch.randn(B, 3, 28)
+    z[:, :1], a[:, :1] = z[:1, :1], a[:1, :1]
+    with torch.no_grad():
+        mod = net.action_modulations(a)
+        eager = {"full": net.predict_next(z, mod), "shared": net.predict_next(z, mod, shared=1),
+                 "short": net.predict_next(z, mod, torch.full((B,), 2)),
+                 "masked": net.predict_next(z, mod, torch.tensor([1, 2, 3, 3, 2, 1]))}  # fmt: skip
+        assert net.compile_planning() is net and pred._compiled == {}
+        cmod = net.action_modulations(a)
+        torch.testing.assert_close(cmod, mod, rtol=1e-5, atol=1e-6)
+        compiled = {"full": net.predict_next(z, cmod), "shared": net.predict_next(z, cmod, shared=1),
+                    "short": net.predict_next(z, cmod, torch.full((B,), 2)),
+                    "masked": net.predict_next(z, cmod, torch.tensor([1, 2, 3, 3, 2, 1]))}  # fmt: skip
+        assert set(pred._compiled) == {"modulations", "full", "shared"}  # the masked path is not compiled
+        for k in eager:
+            torch.testing.assert_close(compiled[k], eager[k], rtol=1e-5, atol=1e-5)
+        with pytest.raises(ValueError, match="k stacked 7-D actions"):
+            net.action_modulations(torch.randn(B, 3, 27))
+        net.compile_planning(False)
+        assert pred._compiled is None and torch.equal(net.predict_next(z, mod), eager["full"])

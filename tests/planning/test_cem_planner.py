@@ -115,3 +115,34 @@ def test_bad_settings_are_refused(toy):
         LatentCEMPlanner(env, 5, execute_blocks=6)
     with pytest.raises(ValueError, match="rollout"):
         LatentCEMPlanner(env, 5, rollout="scan")
+    with pytest.raises(ValueError, match="workers=0"):
+        LatentCEMPlanner(env, 5, workers=0)
+    with pytest.raises(ValueError, match="rollout='step'"):
+        LatentCEMPlanner(env, 5, workers=2, rollout="rollout")
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_candidates_split_over_worker_threads_give_the_same_plan(toy, batch):
+    """workers=3: every candidate is stepped once, on a worker thread with one torch thread, and the
+    plan is the one-thread plan (the toy's arithmetic does not depend on the batch)."""
+    import threading
+
+    seen = []
+
+    class Spy(type(toy)):
+        def predict_next(self, latent, modulation, num_valid=None):
+            seen.append((threading.current_thread().name, torch.get_num_threads(), latent.shape[:-2]))
+            return super().predict_next(latent, modulation, num_valid)
+
+    env = LatentPlanningEnv(Spy(), -torch.ones(4), torch.ones(4), horizon=5)
+    plans, calls = {}, {}
+    for w in (1, 3):
+        calls[w] = len(seen)
+        torch.manual_seed(0)
+        planner = LatentCEMPlanner(env, 5, optim_steps=4, num_candidates=100, top_k=10, workers=w)
+        plans[w] = planner(_toy_start(env, batch))["plan"]
+    assert torch.equal(plans[1], plans[3])
+    split = seen[calls[3] :]  # the workers=3 call: 4 iterations × 5 steps × 3 chunks
+    assert len(split) == 4 * 5 * 3 and all(name.startswith("cem") and n == 1 for name, n, _ in split)
+    sizes = sorted(s[-1] for *_, s in split)  # 100 candidates in 3 shares, at every step
+    assert sizes == [33] * 40 + [34] * 20

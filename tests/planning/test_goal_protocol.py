@@ -117,13 +117,14 @@ def test_plan_example_end_to_end(tiny_wm, tmp_path):
     out = tmp_path / "plan"
     cmd = [sys.executable, str(ROOT / "examples" / "plan.py"), "--wm-checkpoint", str(tiny_wm),
            "--suite", "smoke", "--tasks", "pick_place_bowl", "--ks", "8", "--pairs-per-task", "2",
-           "--iterations", "2",
+           "--iterations", "2", "--compile-planner", "--planner-workers", "2",
            "--candidates", "16", "--top-k", "4", "--videos", "1", "--out", str(out)]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     block = results["by_k"]["8"]
     assert block["horizon"] == 2 and block["counts"]["pairs"] == 2
+    assert results["config"]["compile_planner"] and results["config"]["planner_workers"] == 2
     assert set(block["summary"]) == {"mpc", "noop", "random", "replay"}
     assert block["summary"]["replay"]["success"] == 1.0 or block["summary"]["replay"]["pairs"] == 0
     assert (out / "results.md").read_text().startswith("# Goal protocol")

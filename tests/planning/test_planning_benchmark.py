@@ -36,3 +36,8 @@ def test_planning_benchmark_quick(tmp_path):
     assert r["machine"] and "2 thread(s), load average before" in res.stdout
     assert r["gflop_per_call"]["per_row"] > r["gflop_per_call"]["incremental"]
     assert set(r["by_threads"][1]["shared_over_per_row_calls_per_s"]) == {"torchrl", "bare"}
+    # the compiled planning path, also with the candidates split over worker threads
+    assert "compiled planning path" in res.stdout
+    for x in r["by_threads"]:
+        assert set(x["compiled_over_eager_calls_per_s"]) == {"torchrl", "torchrl_workers", "bare"}
+        assert all(v > 0 for v in x["compiled_over_eager_calls_per_s"].values())
