@@ -241,7 +241,10 @@ def evaluate_task_protocol(
                     pending.discard(slot)
                     rec = {"task": task, "init_state": slot,
                            "success": bool(ep.get(("next", keys.SUCCESS)).any()), "steps": ep.shape[0],
-                           "noise_seed": derive_seed(seed, NOISE_STREAM, tid, 0, slot)}  # fmt: skip
+                           "noise_seed": derive_seed(seed, NOISE_STREAM, tid, 0, slot),
+                           # where the gripper ended: tells two runs of the same rollout apart
+                           "final_ee_pos": [round(float(v), 5)
+                                            for v in ep.get(("next", *keys.EE_POS))[-1]]}  # fmt: skip
                     records.append(rec)
                     if on_episode is not None:
                         on_episode(rec, ep)

@@ -222,6 +222,12 @@ def test_plan_example_whole_task_protocol_end_to_end_and_resumed(tiny_wm, tmp_pa
     again = plan.main([*cmd[2:], "--rollouts-per-task", "2", "--resume"])
     assert again["resumed_rollouts"] == 1 and [r["init_state"] for r in again["rollouts"]] == [0, 1]
     assert again["rollouts"][0] == rec  # kept as it was, not run again
+    # a rollout depends on its init state alone: init state 1 run after 0 in one process is the same
+    fresh = plan.main([*cmd[2:-1], str(tmp_path / "fresh"), "--rollouts-per-task", "2"])
+    assert fresh["rollouts"][1]["final_ee_pos"] == again["rollouts"][1]["final_ee_pos"]
+    assert {k: v for k, v in fresh["rollouts"][0].items() if k != "video"} == {
+        k: v for k, v in rec.items() if k != "video"
+    }
     with pytest.raises(FileExistsError, match="--resume"):
         plan.main(cmd[2:])
     # other settings in the same --out are refused, and nothing on disk changes
