@@ -98,8 +98,9 @@ def collect_stage(
 
 
 def _warn_about_other_collections(cache: StageCache, conf: dict) -> None:
-    """Before a new collection of a suite: name the fields in which other collections of that suite
-    in this ``--out`` differ (e.g. a second process given another ``--collect-workers``)."""
+    """Before a new collection of a suite: name the fields in which other collections of the same
+    tasks in this ``--out`` differ (e.g. a second process given another ``--collect-workers``); a
+    collection of other tasks (each task's own, in the single-task setting) is no such mistake."""
     key = stage_key("collect", conf, {})
     if (cache.path("collect", key) / DONE_NAME).exists() or not cache.stages.is_dir():
         return
@@ -110,6 +111,8 @@ def _warn_about_other_collections(cache: StageCache, conf: dict) -> None:
             continue
         oc = other.get("config") or {}
         if other.get("key") == key or oc.get("suite") != conf["suite"]:
+            continue
+        if oc.get("tasks") != conf.get("tasks"):  # another task's collection (the single-task setting)
             continue
         diff = {k: (oc.get(k), conf.get(k)) for k in conf.keys() | oc.keys() if oc.get(k) != conf.get(k)}
         flags = {"workers": "--collect-workers", "seed": "--data-seed", "demos_per_task": "--demos-per-task"}

@@ -241,6 +241,7 @@ def test_a_second_collection_of_a_suite_names_what_differs(tmp_path, caplog):
         _warn_about_other_collections(cache, mine)
         _warn_about_other_collections(cache, theirs)  # the same collection: nothing to say
         _warn_about_other_collections(cache, {**mine, "suite": "goal"})  # another suite: nothing
+        _warn_about_other_collections(cache, {**mine, "tasks": ["b"]})  # other tasks: nothing
     (msg,) = [r.getMessage() for r in caplog.records]
     assert "--collect-workers" in msg and "'workers': (2, 1)" in msg
 
