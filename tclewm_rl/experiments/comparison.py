@@ -204,6 +204,11 @@ class CompareConfig:
     )
     demos_per_task: int | None = _f(None, "expert demonstrations per task (cpu 10, paper 50)")
     collect_workers: int = _f(1, "env workers of the demonstration collection")
+    collect_action_noise: float = _f(
+        0.0,
+        "a noisy expert (DART-style): std of the Gaussian noise on the executed expert actions, which the "
+        'expert corrects (0: clean demonstrations; docs/planning.md "Noisy experts")',
+    )
     data_seed: int = _f(0, "seed of the demonstration collection (shared by every run)")
     wm_steps: int | None = _f(None, "world-model optimizer steps (default: the WM preset's)")
     wm_batch_size: int | None = _f(None, "world-model batch size (default: the WM preset's)")
@@ -355,6 +360,11 @@ class CompareConfig:
         for name in ("seeds", "collect_workers", "eval_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not 0.0 <= self.collect_action_noise <= 1.0:
+            raise ValueError(
+                f"collect_action_noise={self.collect_action_noise} must be in [0, 1] (the std of the noise "
+                "on actions in [-1, 1]; the scripted experts tolerate about 0.05)"
+            )
         for name in (
             "demos_per_task",
             "wm_steps",

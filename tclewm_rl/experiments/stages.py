@@ -70,6 +70,9 @@ def collect_stage(
         "seed": cfg.data_seed,
         "workers": cfg.collect_workers,  # env seeds derive from the worker index: part of the data
     }
+    noise = float(getattr(cfg, "collect_action_noise", 0.0))
+    if noise > 0:  # only when set: a clean collection's key is what it was before the option
+        conf["action_noise"] = noise
 
     def work(d: Path, resumed: bool) -> dict:
         ds = collect_demonstrations(
@@ -82,6 +85,7 @@ def collect_stage(
                 image_size=conf["image_size"],
                 seed=cfg.data_seed,
                 progress=cfg.progress,
+                action_noise=noise,
             )
         )
         rec = ds.manifest.get("collection") or {}

@@ -145,3 +145,24 @@ def test_the_concrete_precision_changes_every_trained_stage_key_and_nothing_else
     fp32, bf16 = GOLDEN["cpu-fp32"], GOLDEN["cpu-bf16"]
     same = {k for k in fp32 if fp32[k] == bf16[k]}
     assert same == {("collect", "spatial")}
+
+
+def test_a_noisy_expert_collection_is_its_own_stage_and_really_noisy(tmp_path):
+    """--collect-action-noise: off, every key is the golden one (above); on, the collection's key and
+    every key downstream of it change, and the stage collects with the noise (its manifest says so)."""
+    from tclewm_rl.data import DemoDataset
+    from tclewm_rl.experiments.stages import StageCache, collect_stage
+
+    clean = _plan_keys(tmp_path / "a", preset="cpu", precision="fp32")
+    noisy = _plan_keys(tmp_path / "b", preset="cpu", precision="fp32", collect_action_noise=0.05)
+    assert clean.keys() == noisy.keys()
+    assert all(clean[k] != noisy[k] for k in clean)  # the collection feeds every stage
+    with pytest.raises(ValueError, match="collect_action_noise"):
+        compare.CompareConfig(out=str(tmp_path / "c"), collect_action_noise=1.5, **BASE)
+
+    cfg = compare.CompareConfig(out=str(tmp_path / "run"), suite=["smoke"], tasks=["pick_place_bowl"],
+                                demos_per_task=1, collect_action_noise=0.05, progress=False)  # fmt: skip
+    rec = collect_stage(StageCache(tmp_path / "run"), cfg, "smoke", tasks=["pick_place_bowl"])
+    assert rec["config"]["action_noise"] == 0.05
+    ds = DemoDataset.open(tmp_path / "run" / "stages" / f"collect-{rec['key']}" / "data")
+    assert ds.manifest["collection"]["config"]["action_noise"] == 0.05
