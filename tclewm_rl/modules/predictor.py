@@ -258,6 +258,14 @@ class ARPredictor(nn.Module):
         self._compile_threads = int(threads)
         return self
 
+    def __getstate__(self):
+        # pickling and deepcopy drop the compiled graphs (they hold this instance's bound methods);
+        # a copy of a compiled predictor compiles its own on first use
+        state = self.__dict__.copy()
+        if state.get("_compiled"):
+            state["_compiled"] = {}
+        return state
+
     def _compiled_call(self, name: str, fn, *args):
         compiled = getattr(self, "_compiled", None)
         if compiled is None:

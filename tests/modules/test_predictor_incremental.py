@@ -212,5 +212,11 @@ def test_the_compiled_planning_path_equals_the_eager_one():
             torch.testing.assert_close(compiled[k], eager[k], rtol=1e-5, atol=1e-5)
         with pytest.raises(ValueError, match="k stacked 7-D actions"):
             net.action_modulations(torch.randn(B, 3, 27))
+        # a pickled (or deep-copied) compiled predictor leaves its graphs behind and compiles its own
+        import pickle
+
+        back = pickle.loads(pickle.dumps(net))
+        assert back.predictor._compiled == {}
+        torch.testing.assert_close(back.predict_next(z, cmod), eager["full"], rtol=1e-5, atol=1e-5)
         net.compile_planning(False)
         assert pred._compiled is None and torch.equal(net.predict_next(z, mod), eager["full"])
