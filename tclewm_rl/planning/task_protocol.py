@@ -400,10 +400,12 @@ def run_task_protocol(cfg) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     settings = _task_settings(cfg)
     path = out / TASK_RECORDS_NAME
-    done = _read_task_records(path, settings) if cfg.resume else {}
-    done = {key: r for key, r in done.items() if key[0] in tasks and key[1] < cfg.rollouts_per_task}
+    kept = _read_task_records(path, settings) if cfg.resume else {}
+    # every kept record stays in the file (a run of fewer tasks or init states loses none); these
+    # tasks' first N init states are this run's
+    done = {key: r for key, r in kept.items() if key[0] in tasks and key[1] < cfg.rollouts_per_task}
     tmp = out / f".{TASK_RECORDS_NAME}.tmp"
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in [{"settings": settings}, *done.values()]))
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in [{"settings": settings}, *kept.values()]))
     os.replace(tmp, path)
     replays: dict[tuple[str, int], dict] = {}
 

@@ -228,6 +228,10 @@ def test_plan_example_whole_task_protocol_end_to_end_and_resumed(tiny_wm, tmp_pa
     assert {k: v for k, v in fresh["rollouts"][0].items() if k != "video"} == {
         k: v for k, v in rec.items() if k != "video"
     }
+    # fewer init states again: the results are of init state 0 alone, and no record is lost
+    fewer = plan.main([*cmd[2:], "--resume"])
+    assert [r["init_state"] for r in fewer["rollouts"]] == [0] and fewer["resumed_rollouts"] == 1
+    assert len((out / "task_records.jsonl").read_text().splitlines()) == 3  # settings + 2 rollouts
     with pytest.raises(FileExistsError, match="--resume"):
         plan.main(cmd[2:])
     # other settings in the same --out are refused, and nothing on disk changes
