@@ -41,7 +41,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
 
@@ -65,11 +65,6 @@ def parse(argv: list[str] | None = None) -> CompareConfig:
     return config_from_args(CompareConfig(suite=args.suite), args)
 
 
-def _without(argv: list[str], flag: str) -> list[str]:
-    """``argv`` without ``flag`` and the value after it."""
-    return [a for i, a in enumerate(argv) if a != flag and (i == 0 or argv[i - 1] != flag)]
-
-
 def _pct(x: float) -> str:
     return f"{100 * x:+.1f}"
 
@@ -80,7 +75,7 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
     ran = sum(s.get("status") in ("ran", "resumed") for s in out.get("stages", []))
     res = out.get("results")
     if res is None:  # --stage: the stages up to it, no report yet
-        rest = _without(argv, "--stage")
+        rest = without_option(argv, "--stage")
         return dict(
             done=f"ran the comparison's stages up to {cfg.stage!r} ({ran} run, the rest cached)",
             outputs={"stages": root / "stages"},
@@ -124,7 +119,7 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
 def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
     """What ``--archive`` prints last: what it wrote, what it left open, how to restore it."""
     got = out["archive"]
-    rest = _without(argv, "--archive")
+    rest = without_option(argv, "--archive")
     open_n = len(out["stages"]) - len(out["closed"])
     return dict(
         done=f"archived {len(got['archived'])} closed stage(s) ({len(got['present'])} were in it already); "

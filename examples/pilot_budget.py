@@ -24,7 +24,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
 
@@ -37,20 +37,6 @@ def parse(argv: list[str] | None = None) -> PilotConfig:
     return config_from_args(PilotConfig(), args)
 
 
-def _without(argv: list[str], option: str) -> list[str]:
-    """``argv`` without ``option`` and the values after it."""
-    out, skipping = [], False
-    for a in argv:
-        if a == option or a.startswith(option + "="):
-            skipping = a == option
-            continue
-        if skipping and not a.startswith("--"):
-            continue
-        skipping = False
-        out.append(a)
-    return out
-
-
 def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
     """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
     root = Path(cfg.out)
@@ -59,7 +45,10 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
             done=f"ran the pilot's {cfg.arms[0]} arm (nothing to compare yet)",
             outputs={"stages": root / "stages"},
             next_steps=[
-                (command("pilot_budget.py", *_without(argv, "--arms")), "both arms and the pilot's table")
+                (
+                    command("pilot_budget.py", *without_option(argv, "--arms")),
+                    "both arms and the pilot's table",
+                )
             ],
         )
     meaning = ""

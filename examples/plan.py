@@ -35,7 +35,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 
 
@@ -112,9 +112,8 @@ def _task_protocol(cfg, out: Path, argv: list[str]) -> dict:
 
 def _more_rollouts(argv: list[str], n: int) -> list[str]:
     """This command line with ``--rollouts-per-task n --resume`` (and without ``--overwrite``)."""
-    flag = "--rollouts-per-task"
-    kept = [a for i, a in enumerate(argv) if a != flag and (i == 0 or argv[i - 1] != flag)]
-    return [a for a in kept if a not in ("--overwrite", "--resume")] + [flag, str(n), "--resume"]
+    kept = [a for a in without_option(argv, "--rollouts-per-task") if a not in ("--overwrite", "--resume")]
+    return [*kept, "--rollouts-per-task", str(n), "--resume"]
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from typing import Any
 
 from tclewm_rl.errors import TclewmError
 
-__all__ = ["USER_ERRORS", "command", "finish", "run", "setup_logging"]
+__all__ = ["USER_ERRORS", "command", "finish", "run", "setup_logging", "without_option"]
 
 USER_ERRORS: tuple[type[BaseException], ...] = (TclewmError, ValueError, FileNotFoundError, FileExistsError)
 
@@ -60,6 +60,28 @@ def setup_logging(level: int = logging.INFO) -> None:
         datefmt="%H:%M:%S",
         stream=sys.stderr,
     )
+
+
+def without_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option`` and the values after it (``--option v1 v2`` or ``--option=v``):
+    a next step's command line made from this one.
+
+    Examples:
+        >>> without_option(["--suite", "goal", "--window", "2", "4", "--out", "r"], "--window")
+        ['--suite', 'goal', '--out', 'r']
+        >>> without_option(["--stage=bc", "--seeds", "3"], "--stage")
+        ['--seeds', '3']
+    """
+    out, skipping = [], False
+    for a in argv:
+        if a == option or a.startswith(option + "="):
+            skipping = a == option
+            continue
+        if skipping and not a.startswith("--"):
+            continue
+        skipping = False
+        out.append(a)
+    return out
 
 
 def command(script: str, *args: Any) -> str:

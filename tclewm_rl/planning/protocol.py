@@ -206,7 +206,6 @@ def _markdown(results: dict) -> str:
 def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     """Run the goal protocol for ``cfg``; writes ``results.json``, ``results.md``, videos."""
     from tclewm_rl.checkpoints import load_world_model
-    from tclewm_rl.envs import list_tasks
     from tclewm_rl.threads import configure_threads
 
     configure_threads(cfg.threads)
@@ -215,26 +214,16 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
-    suite_tasks = list_tasks(cfg.suite)
-    tasks = cfg.tasks or suite_tasks
-    unknown = [t for t in tasks if t not in suite_tasks]
-    if unknown:
-        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
+    tasks = checked_tasks(cfg)
     if cfg.wm_checkpoint:
         wm, meta = load_world_model(cfg.wm_checkpoint)
-        enc_cfg = meta["model_config"]["encoder"]
-        image_size, cameras = int(enc_cfg["image_size"]), tuple(enc_cfg["views"])
-        frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+        image_size, cameras, frame_skip = model_views(meta)
     else:  # the baselines alone: no model, the default cameras
         wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(keys.CAMERAS), None
     out.mkdir(parents=True, exist_ok=True)
-    settings = _record_settings(cfg)
-    done = _read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
-    # records.jsonl anew: these settings, the records kept, then each new pair's as it finishes
-    tmp = out / f".{RECORDS_NAME}.tmp"
-    kept = [{"settings": settings}, *done.values()]
-    tmp.write_text("".join(json.dumps(r, default=str) + "\n" for r in kept))
-    os.replace(tmp, out / RECORDS_NAME)
+    settings = record_settings(cfg)
+    done = read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
+    restart_records(out / RECORDS_NAME, settings, done.values())
     with (out / RECORDS_NAME).open("a") as log_file:
         return _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file)
 
@@ -337,21 +326,45 @@ _RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iter
                     "candidates", "top_k", "seed", "compile_planner", "planner_workers")  # fmt: skip
 
 
-def _record_settings(cfg: PlanConfig) -> dict[str, Any]:
-    """What a pair's outcome depends on: the settings, and the world model by its bytes (a resumed
-    run may find the same checkpoint under another path)."""
+def checked_tasks(cfg: PlanConfig) -> list[str]:
+    """``cfg.tasks`` (default: every task of ``cfg.suite``), each checked to be one of the suite's."""
+    from tclewm_rl.envs import list_tasks
+
+    suite_tasks = list_tasks(cfg.suite)
+    tasks = list(cfg.tasks or suite_tasks)
+    unknown = [t for t in tasks if t not in suite_tasks]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
+    return tasks
+
+
+def model_views(meta: dict) -> tuple[int, tuple[str, ...], int]:
+    """A world model's image size, cameras (its encoder's views, in order) and frame skip, from its
+    checkpoint metadata (:func:`tclewm_rl.checkpoints.load_world_model`)."""
+    enc = meta["model_config"]["encoder"]
+    frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    return int(enc["image_size"]), tuple(enc["views"]), frame_skip
+
+
+def record_settings(cfg: PlanConfig, fields: tuple[str, ...] = _RECORD_SETTINGS) -> dict[str, Any]:
+    """What a record's outcome depends on: the settings ``fields``, and the world model by its bytes
+    (a resumed run may find the same checkpoint under another path)."""
     from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
 
-    out = {f: getattr(cfg, f) for f in _RECORD_SETTINGS}
+    out = {f: getattr(cfg, f) for f in fields}
     out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint)) if cfg.wm_checkpoint else None
     out["image_size"] = None if cfg.wm_checkpoint else cfg.image_size
     return json.loads(json.dumps(out))
 
 
-def _read_records(path: Path, settings: dict) -> dict[tuple, dict]:
-    """The per-pair records of an unfinished run in ``path``, by (k, task, init state, method); the
-    file's first line holds that run's settings, and records of other settings are refused. A line
-    cut short by a kill is dropped (its pair runs again)."""
+def _pair_key(rec: dict) -> tuple:
+    return int(rec["k"]), rec["task"], int(rec["init_state"]), rec["method"]
+
+
+def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]:
+    """The records of an unfinished run in ``path`` by ``key(record)`` (a goal pair's: k, task,
+    init state, method); the file's first line holds that run's settings, and records of other
+    settings are refused. A line cut short by a kill is dropped (its record is made again)."""
     if not path.is_file():
         return {}
     lines = []
@@ -369,8 +382,17 @@ def _read_records(path: Path, settings: dict) -> dict[tuple, dict]:
                     "--overwrite to start over, or the same settings to resume it"
                 )
             continue
-        out[(int(rec["k"]), rec["task"], int(rec["init_state"]), rec["method"])] = rec
+        out[key(rec)] = rec
     return out
+
+
+def restart_records(path: Path, settings: dict, records) -> None:
+    """``path`` anew, atomically: the settings line, then ``records`` (those kept by a resumed
+    run); each new record is appended as it finishes."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    lines = [{"settings": settings}, *records]
+    tmp.write_text("".join(json.dumps(r, default=str) + "\n" for r in lines))
+    os.replace(tmp, path)
 
 
 def _video(out: Path, write_video, pair, res, cameras, scale) -> str:

@@ -272,38 +272,8 @@ _TASK_SETTINGS = ("suite", "ks", "horizon", "execute_blocks", "iterations", "can
                   "seed", "max_steps", "compile_planner", "planner_workers")  # fmt: skip
 
 
-def _task_settings(cfg) -> dict[str, Any]:
-    """What a rollout's outcome depends on: the settings and the world model's bytes (not the
-    number of rollouts per task, nor the workers: a rollout depends on its init state alone)."""
-    from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
-
-    out = {f: getattr(cfg, f) for f in _TASK_SETTINGS}
-    out["protocol"] = "task"
-    out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint))
-    return json.loads(json.dumps(out))
-
-
-def _read_task_records(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
-    """The per-rollout records of an unfinished run in ``path`` by (task, init state); its first
-    line holds that run's settings, and records of other settings are refused. A line cut short
-    by a kill is dropped (its rollout runs again)."""
-    if not path.is_file():
-        return {}
-    out = {}
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if "settings" in rec:
-            if rec["settings"] != settings:
-                raise ValueError(
-                    f"{path} holds the rollouts of a run with other settings ({rec['settings']}); pass "
-                    "--overwrite to start over, or the same settings to resume it"
-                )
-            continue
-        out[(rec["task"], int(rec["init_state"]))] = rec
-    return out
+def _rollout_key(rec: dict) -> tuple[str, int]:
+    return rec["task"], int(rec["init_state"])
 
 
 def _task_video(out: Path, ep: TensorDictBase, rec: dict, subgoals: dict, cameras, k: int, scale: int) -> str:
@@ -376,7 +346,13 @@ def run_task_protocol(cfg) -> dict[str, Any]:
     it lacks) and ``videos/`` (the first ``videos`` rollouts per task, the subgoal beside them)."""
     from tclewm_rl.checkpoints import load_world_model
     from tclewm_rl.config import machine_info
-    from tclewm_rl.envs import list_tasks
+    from tclewm_rl.planning.protocol import (
+        checked_tasks,
+        model_views,
+        read_records,
+        record_settings,
+        restart_records,
+    )
     from tclewm_rl.threads import configure_threads
 
     threads = configure_threads(cfg.threads)
@@ -385,28 +361,21 @@ def run_task_protocol(cfg) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
-    suite_tasks = list_tasks(cfg.suite)
-    tasks = list(cfg.tasks or suite_tasks)
-    unknown = [t for t in tasks if t not in suite_tasks]
-    if unknown:
-        raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {suite_tasks}")
+    tasks = checked_tasks(cfg)
     _, meta = load_world_model(cfg.wm_checkpoint)
-    enc = meta["model_config"]["encoder"]
-    image_size, cameras = int(enc["image_size"]), tuple(enc["views"])
-    frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    image_size, cameras, frame_skip = model_views(meta)
     (k,) = cfg.ks
     H = cfg.horizon or max(1, math.ceil(k / frame_skip))
     R = cfg.execute_blocks or H
     out.mkdir(parents=True, exist_ok=True)
-    settings = _task_settings(cfg)
+    # what a rollout depends on: not the rollouts per task, nor the workers (its init state alone)
+    settings = {**record_settings(cfg, _TASK_SETTINGS), "protocol": "task"}
     path = out / TASK_RECORDS_NAME
-    kept = _read_task_records(path, settings) if cfg.resume else {}
+    kept = read_records(path, settings, key=_rollout_key) if cfg.resume else {}
     # every kept record stays in the file (a run of fewer tasks or init states loses none); these
     # tasks' first N init states are this run's
     done = {key: r for key, r in kept.items() if key[0] in tasks and key[1] < cfg.rollouts_per_task}
-    tmp = out / f".{TASK_RECORDS_NAME}.tmp"
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in [{"settings": settings}, *kept.values()]))
-    os.replace(tmp, path)
+    restart_records(path, settings, kept.values())
     replays: dict[tuple[str, int], dict] = {}
 
     def replay(task: str, i: int) -> dict:
