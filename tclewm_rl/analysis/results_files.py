@@ -11,11 +11,17 @@ goes, so does any re-analysis. What a report needs is small, so it is committed 
   records with its evaluation config and policy metadata;
 - ``stages.json`` (exported runs): every stage's kind, key, label, config, inputs, seconds, finish
   time and machine (no checkpoints, no datasets), and ``comparison.json``: the comparison's own
-  ``results.json`` (representation summary, per-task and stage-wise tables).
+  ``results.json`` (representation summary, per-task and stage-wise tables);
+- for a comparison with planning stages (``compare.py --planning-ks``), ``results.json["planning"]``
+  (per k, arm, group and training seed the successes and pairs not solved at the start, per task;
+  the pair counts; the baselines' counts; the open-loop R²) and ``planning/<group>/<stage>.json``:
+  every planning stage's per-pair records with its config. A ``--planning-only`` comparison has no
+  BC arms (``arms`` is empty) and only these.
 
 :func:`export_comparison` gathers these from a finished comparison's run directory;
-:func:`results_tables` turns a ``results.json`` into the README's result tables with the
-statistics of :mod:`tclewm_rl.analysis.stats` (``scripts/readme_tables.py`` is its command line).
+:func:`results_tables` (BC) and :func:`planning_tables` (planning) turn a ``results.json`` into the
+README's result tables with the statistics of :mod:`tclewm_rl.analysis.stats`
+(``scripts/readme_tables.py`` is their command line).
 
 Examples:
     >>> rec = {"format": RESULTS_FORMAT, "experiment": "toy", "strata": ["goal"], "setting": "suite",
@@ -37,7 +43,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms
+from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms, wilson_interval
 
 __all__ = [
     "RESULTS_FORMAT",
@@ -48,6 +54,8 @@ __all__ = [
     "figure_input",
     "load_results",
     "marked_block",
+    "planning_statistics",
+    "planning_tables",
     "replace_marked_block",
     "results_tables",
 ]
@@ -111,7 +119,39 @@ def check_results(rec: Mapping[str, Any], where: str = "results") -> dict[str, A
                     raise ValueError(
                         f"{where}: {lab}/{stratum}/seed {s.get('seed')}: per-task counts do not add up"
                     )
+    if "planning" in rec:
+        _check_planning(rec["planning"], where)
+    elif not labels:
+        raise ValueError(f"{where}: no arms and no planning results: nothing to report")
     return dict(rec)
+
+
+def _check_planning(pl: Any, where: str) -> None:
+    if not isinstance(pl, Mapping):
+        raise ValueError(f"{where}: 'planning' must be an object, got {type(pl).__name__}")
+    for k in ("ks", "groups", "arms", "comparisons", "counts", "pairs", "baselines"):
+        if k not in pl:
+            raise ValueError(f"{where}: planning: missing {k!r}")
+    labels = [a["label"] for a in pl["arms"]]
+    for a, b in pl["comparisons"]:
+        if a not in labels or b not in labels:
+            raise ValueError(f"{where}: planning comparison {a} − {b} names an arm not in {labels}")
+    for k in map(str, pl["ks"]):
+        for lab in labels:
+            by = pl["counts"].get(k, {}).get(lab)
+            if by is None or any(not by.get(g) for g in pl["groups"]):
+                raise ValueError(f"{where}: planning k = {k}: arm {lab!r} lacks a group's seeds")
+            for g in pl["groups"]:
+                for s in by[g]:
+                    c, n = s.get("successes"), s.get("pairs")
+                    ok = isinstance(c, int) and isinstance(n, int) and 0 <= c <= n
+                    tasks = s.get("tasks") or {}
+                    if not ok or (sum(t["successes"] for t in tasks.values()),
+                                  sum(t["pairs"] for t in tasks.values())) != (c, n):  # fmt: skip
+                        raise ValueError(
+                            f"{where}: planning k = {k} {lab}/{g}/seed {s.get('seed')}: need integer "
+                            f"0 <= successes <= pairs that the per-task counts add up to; got {c} of {n}"
+                        )
 
 
 def arms_from_results(rec: Mapping[str, Any]) -> dict[str, Arm]:
@@ -268,11 +308,144 @@ def results_tables(rec: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ----------------------------------------------------------------------------------------------
+# planning (compare.py --planning-ks): the same statistics, a pair where BC has a rollout
+# ----------------------------------------------------------------------------------------------
+def _planning_arm(seeds: list[dict]) -> tuple[list[list[int]], list[list[int]]]:
+    """[seeds, tasks] successes and pairs over the tasks with a pair left in every seed (the pairs
+    do not depend on the model, so the same tasks in every seed)."""
+    seeds = sorted(seeds, key=lambda s: s["seed"])
+    if all(s.get("tasks") for s in seeds):
+        tasks = [
+            t for t in seeds[0]["tasks"] if all(s["tasks"].get(t, {}).get("pairs", 0) > 0 for s in seeds)
+        ]
+        return (
+            [[s["tasks"][t]["successes"] for t in tasks] for s in seeds],
+            [[s["tasks"][t]["pairs"] for t in tasks] for s in seeds],
+        )
+    return [[s["successes"]] for s in seeds], [[s["pairs"]] for s in seeds]
+
+
+def planning_statistics(rec: Mapping[str, Any]) -> dict[str, dict]:
+    """Per k (a string) each planning arm's success per group and on average (``arm_summary``) and
+    every planning comparison's Δ (``compare_arms``): with >= 2 training seeds per arm the
+    seed-level t interval and the test it inverts, with one the rollouts-only (here: pairs-only)
+    bootstrap and Fisher's p; computed from the per-task counts of ``rec["planning"]``."""
+    pl = rec["planning"]
+    groups = list(pl["groups"])
+    out = {}
+    for k in map(str, pl["ks"]):
+        arms = {}
+        for a in pl["arms"]:
+            got = [_planning_arm(pl["counts"][k][a["label"]][g]) for g in groups]
+            arms[a["label"]] = Arm.from_counts([x[0] for x in got], [x[1] for x in got])
+        summ = {}
+        for lab, arm in arms.items():
+            s = arm_summary(arm)
+            summ[lab] = {**dict(zip(groups, s["suites"])), "avg": s["avg"], "method": s["method"]}
+        comps = []
+        for a, b in pl["comparisons"]:
+            d = compare_arms(arms[a], arms[b])
+            comps.append(
+                {"a": a, "b": b, **dict(zip(groups, d["suites"])), "avg": d["avg"], "method": d["method"]}
+            )
+        out[k] = {"arms": summ, "comparisons": comps}
+    return out
+
+
+def _wilson_cell(c: Mapping[str, int] | None) -> str:
+    if not c or not c["pairs"]:
+        return "–"
+    lo, hi = wilson_interval(c["successes"], c["pairs"])
+    return f"{_pct(c['successes'] / c['pairs'])} % [{_pct(lo)}, {_pct(hi)}] ({c['successes']}/{c['pairs']})"
+
+
+def planning_tables(rec: Mapping[str, Any]) -> str:
+    """The planning result tables of one experiment as markdown: per k (and per group, with the
+    average where there are several) each arm's success over the pairs not solved at the start, the
+    baselines with Wilson intervals, every Δ with its 95 % CI, p and the CI's half-width, and the
+    open-loop R² of every arm beside copying the last latent."""
+    pl = rec["planning"]
+    stats = planning_statistics(rec)
+    groups = list(pl["groups"])
+    display = {a["label"]: a.get("display", a["label"]) for a in pl["arms"]}
+    cols = [*groups, "avg"] if len(groups) > 1 else groups
+    names = {g: g for g in groups} | {"avg": "average"}
+    labels = [a["label"] for a in pl["arms"]]
+    bls = list(pl.get("baselines_run", []))
+    methods = {arm["method"] for st in stats.values() for arm in st["arms"].values()}
+    ci_name = "t over training seeds" if methods == {"seed level"} else "bootstrap of pairs; pairs only"
+    lines = [
+        f"Planning success over the pairs not solved at the start (mean ± std over training seeds [95 % CI: "
+        f"{ci_name}]; per seed; successes / pairs); baselines on the same pairs [Wilson 95 % CI]:",
+        "",
+        "| k | group | pairs (solved at the start, left out) | "
+        + " | ".join([*(display[lab] for lab in labels), *bls])
+        + " |",
+        "| --- | --- | --- |" + " --- |" * (len(labels) + len(bls)),
+    ]
+    for k, st in stats.items():
+        for c in cols:
+            if c == "avg":
+                n = sum(pl["pairs"][k][g]["pairs"] for g in groups)
+                s0 = sum(pl["pairs"][k][g]["solved_at_start"] for g in groups)
+                have = [m for m in bls if all(m in pl["baselines"][k].get(g, {}) for g in groups)]
+                pooled = {
+                    m: {f: sum(pl["baselines"][k][g][m][f] for g in groups) for f in ("successes", "pairs")}
+                    for m in have
+                }
+            else:
+                n, s0 = pl["pairs"][k][c]["pairs"], pl["pairs"][k][c]["solved_at_start"]
+                pooled = pl["baselines"][k].get(c, {})
+            cells = [_arm_cell(st["arms"][lab][c], True) for lab in labels]
+            cells += [_wilson_cell(pooled.get(m)) for m in bls]
+            lines.append(f"| {k} | {names[c]} | {n} ({s0}) | " + " | ".join(cells) + " |")
+    comps = [(k, d) for k, st in stats.items() for d in st["comparisons"]]
+    if comps:
+        test = (
+            "the seed-level t test and interval (the training seed as the unit; Welch–Satterthwaite df; "
+            "p < 0.05 exactly when the CI excludes 0)"
+            if {d["method"] for _, d in comps} == {"seed level"}
+            else "pairs only: bootstrap CI of pairs and Fisher's exact p on pooled pairs, no seed variance"
+        )
+        lines += [
+            "",
+            f"Differences in percentage points: Δ [95 % CI], p, and the CI's half-width — {test}:",
+            "",
+        ]
+        heads = [f"{display[a]} {_MINUS} {display[b]}" for a, b in pl["comparisons"]]
+        lines += ["| k | group | " + " | ".join(heads) + " |", "| --- | --- |" + " --- |" * len(heads)]
+        for k, st in stats.items():
+            for c in cols:
+                cells = []
+                for d in st["comparisons"]:
+                    e = d[c]
+                    cells.append(f"{_delta_cell(e)}; half-width {_pct((e['ci'][1] - e['ci'][0]) / 2)}")
+                lines.append(f"| {k} | {names[c]} | " + " | ".join(cells) + " |")
+    r2 = pl.get("r2") or {}
+    if r2:
+        ks = next(iter(next(iter(r2.values())).values()))["k"]
+        lines += ["", "Open-loop R² on the held-out episodes, k action blocks ahead (mean ± std over "
+                  "training seeds), beside copying the last latent:", "",
+                  "| Method | group | " + " | ".join(f"R²_{i}" for i in ks) + " | "
+                  + " | ".join(f"copy R²_{i}" for i in ks) + " |",
+                  "| --- | --- |" + " --- |" * (2 * len(ks))]  # fmt: skip
+        for lab, row in r2.items():
+            for g, e in row.items():
+                cells = [f"{x['mean']:.3f} ± {x['std']:.3f}" for x in [*e["r2"], *e["r2_copy"]]]
+                lines.append(f"| {display.get(lab, lab)} | {g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def marked_block(rec: Mapping[str, Any]) -> str:
-    """:func:`results_tables` between the README markers of the experiment (what ``--write`` puts
-    in, and ``--check`` compares)."""
+    """The experiment's tables (:func:`results_tables` for its BC arms, then :func:`planning_tables`
+    where it has planning results) between its README markers (what ``--write`` puts in, and
+    ``--check`` compares)."""
     name = rec["experiment"]
-    return f"<!-- results-tables: {name} -->\n{results_tables(rec)}<!-- /results-tables: {name} -->"
+    parts = [results_tables(rec)] if rec["arms"] else []
+    parts += [planning_tables(rec)] if rec.get("planning") else []
+    body = "\n".join(parts)
+    return f"<!-- results-tables: {name} -->\n{body}<!-- /results-tables: {name} -->"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -346,7 +519,7 @@ def export_comparison(
                 stage_record(rel)
         for rel in runs.get("analyze", {}).values():
             stage_record(rel)
-        for name, rel in sorted(runs["eval"].items()):
+        for name, rel in sorted(runs.get("eval", {}).items()):
             label, seed_txt = name.rsplit("/seed", 1)
             seed = int(seed_txt)
             rec = stage_record(rel)
@@ -395,6 +568,12 @@ def export_comparison(
         "machines": comp.get("machines"),
         "created": comp.get("created"),
     }
+    if comp.get("planning"):
+        out["planning"] = _export_planning(run_dir, comp["planning"], arms, stage_record, files)
+    elif not files:
+        raise ValueError(
+            f"{run_dir / 'results.json'} names no evaluation and no planning stage: nothing to export"
+        )
     check_results(out, where=str(dest / RESULTS_NAME))
     dest.mkdir(parents=True, exist_ok=True)
     for path, content in files:
@@ -404,6 +583,91 @@ def export_comparison(
     (dest / "comparison.json").write_text(json.dumps(comp, indent=1, default=str) + "\n")
     (dest / RESULTS_NAME).write_text(json.dumps(out, indent=1, ensure_ascii=False, default=str) + "\n")
     return dest / RESULTS_NAME
+
+
+def _pair_counts(records: list[dict], method: str) -> dict[str, dict[str, int]]:
+    """Per task (in record order) the pairs not solved at the start and the successes among them."""
+    out: dict[str, dict[str, int]] = {}
+    for r in records:
+        if r["method"] == method:
+            t = out.setdefault(r["task"], {"successes": 0, "pairs": 0})
+            if not r["solved_at_start"]:
+                t["pairs"] += 1
+                t["successes"] += int(bool(r["success"]))
+    return out
+
+
+def _export_planning(run_dir: Path, pl: dict, arms: list[dict], stage_record, files: list) -> dict:
+    """``results.json["planning"]`` of an export, recomputed from every planning stage's per-pair
+    records (which go into ``files`` as ``planning/<group>/<stage>.json``)."""
+    ks = [str(k) for k in pl["ks"]]
+    groups = list(pl["groups"])
+    counts: dict[str, dict] = {k: {} for k in ks}
+    pairs: dict[str, dict] = {k: {} for k in ks}
+    baselines: dict[str, dict] = {k: {} for k in ks}
+    records: dict[str, dict] = {}
+    for g in groups:
+        for name, rel in sorted(pl["runs"].get(g, {}).items()):
+            rec = stage_record(rel)
+            res = _read_json(
+                run_dir / rel / rec["outputs"].get("results", "results.json"), f"planning {name}"
+            )
+            path = Path("planning") / g / f"{name.replace('/', '-')}.json"
+            records.setdefault(g, {})[name] = str(path)
+            files.append((path, {"config": res["config"], "machine": res.get("machine"),
+                                 "by_k": {k: {f: b[f] for f in ("counts", "horizon", "records")}
+                                          for k, b in res["by_k"].items()}}))  # fmt: skip
+            for k in ks:
+                b = res["by_k"].get(k)
+                if b is None:
+                    continue
+                seen = pairs[k].setdefault(
+                    g, {f: b["counts"][f] for f in ("pairs", "too_short", "solved_at_start")}
+                )
+                if seen != {f: b["counts"][f] for f in seen}:
+                    raise ValueError(
+                        f"planning stage {rel}: its pair counts at k = {k} ({b['counts']}) differ from "
+                        f"another stage's of {g} ({seen}); the pairs do not depend on the model, so they "
+                        "must agree"
+                    )
+                if name == "baselines":
+                    per_task = {
+                        m: _pair_counts(b["records"], m)
+                        for m in dict.fromkeys(r["method"] for r in b["records"])
+                    }
+                    baselines[k][g] = {
+                        m: {f: sum(t[f] for t in tasks.values()) for f in ("successes", "pairs")}
+                        for m, tasks in per_task.items()
+                    }
+                else:
+                    label, seed = name.rsplit("/seed", 1)
+                    tasks = _pair_counts(b["records"], "mpc")
+                    counts[k].setdefault(label, {}).setdefault(g, []).append(
+                        {"seed": int(seed), "successes": sum(t["successes"] for t in tasks.values()),
+                         "pairs": sum(t["pairs"] for t in tasks.values()), "tasks": tasks}
+                    )  # fmt: skip
+    for by in counts.values():
+        for lab in by:
+            for g in by[lab]:
+                by[lab][g].sort(key=lambda s: s["seed"])
+    method_arms = [a for a in arms if all(counts[k].get(a["label"], {}).get(g) for k in ks for g in groups)]
+    labels = [a["label"] for a in method_arms]
+    comparisons = [[c["a"], c["b"]] for c in (pl["by_k"][ks[0]]["comparisons"] if ks else [])
+                   if c["a"] in labels and c["b"] in labels]  # fmt: skip
+    return {
+        "ks": [int(k) for k in ks],
+        "groups": groups,
+        "pairs_per_task": pl.get("pairs_per_task"),
+        "cem": pl.get("cem"),
+        "baselines_run": list(pl.get("baselines_run", [])),
+        "arms": method_arms,
+        "comparisons": comparisons,
+        "counts": counts,
+        "pairs": pairs,
+        "baselines": baselines,
+        "r2": pl.get("r2", {}),
+        "records": records,
+    }
 
 
 def replace_marked_block(text: str, rec: Mapping[str, Any]) -> tuple[str, bool]:

@@ -56,6 +56,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -73,6 +74,7 @@ __all__ = [
     "seed_level_mean",
     "t_inference",
     "welch_interval",
+    "wilson_interval",
     "CONFIDENCE",
     "N_BOOT",
     "ROLLOUTS_ONLY",
@@ -547,3 +549,20 @@ def welch_interval(a: Sequence[float], b: Sequence[float], confidence: float = C
         return None
     r = seed_level_difference([a], [b], confidence)["strata"][0]
     return {"delta": float(r["delta"]), **_t_fields(r), "p": float(r["p"])}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (NaNs for n = 0).
+
+    Examples:
+        >>> lo, hi = wilson_interval(8, 10)
+        >>> round(lo, 3), round(hi, 3)
+        (0.49, 0.943)
+    """
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)

@@ -30,6 +30,7 @@ from typing import Any, Literal
 import torch
 
 from tclewm_rl import keys
+from tclewm_rl.analysis.stats import wilson_interval
 from tclewm_rl.config import config_field as _f
 
 log = logging.getLogger(__name__)
@@ -147,23 +148,6 @@ class PlanConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (NaNs for n = 0).
-
-    Examples:
-        >>> lo, hi = wilson_interval(8, 10)
-        >>> round(lo, 3), round(hi, 3)
-        (0.49, 0.943)
-    """
-    if n == 0:
-        return math.nan, math.nan
-    p = successes / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
 
 
 def _summary(records: list[dict], methods: list[str]) -> dict[str, dict]:

@@ -143,3 +143,54 @@ def test_planning_only_comparison_end_to_end_then_cached(tmp_path, cli_args, cap
     again = run_comparison(CompareConfig(out=str(out), **TINY))
     assert {e["status"] for e in again["stages"]} == {"cached"}
     assert again["results"]["planning"]["by_k"] == pl["by_k"]
+
+    # The export for results/: every stage's per-pair records, and counts recomputed from them that
+    # give the report's own numbers through the same statistics
+    from tclewm_rl.analysis.results_files import (
+        export_comparison,
+        load_results,
+        marked_block,
+        planning_statistics,
+    )
+
+    dest = tmp_path / "results" / "toy-planning"
+    rec = load_results(export_comparison(out, dest))
+    assert rec["arms"] == [] and rec["comparisons"] == []  # --planning-only: no BC arms
+    ex = rec["planning"]
+    assert [a["label"] for a in ex["arms"]] == ["raw", "tc"] and ex["comparisons"] == [["tc", "raw"]]
+    assert ex["pairs"]["8"]["smoke"] == {"pairs": 2, "too_short": 0, "solved_at_start": 1}
+    assert ex["baselines"]["8"]["smoke"]["replay"] == {"successes": 1, "pairs": 1}
+    for name, rel in ex["records"]["smoke"].items():
+        got = json.loads((dest / rel).read_text())["by_k"]["8"]["records"]
+        assert (
+            got
+            == json.loads((out / pl["runs"]["smoke"][name] / "results.json").read_text())["by_k"]["8"][
+                "records"
+            ]
+        )
+    st = planning_statistics(rec)["8"]
+    for lab in ("raw", "tc"):
+        mine, theirs = st["arms"][lab]["smoke"], b["arms"][lab]["smoke"]
+        assert (mine["mean"], mine["ci"], mine["successes"]) == (
+            theirs["mean"],
+            theirs["ci"],
+            theirs["successes"],
+        )
+    (mine,) = st["comparisons"]
+    assert (
+        mine["smoke"]["delta"] == e["delta"]
+        and mine["smoke"]["ci"] == e["ci"]
+        and mine["smoke"]["p"] == e["p"]
+    )
+    block = marked_block(rec)
+    assert (
+        block.startswith("<!-- results-tables: toy-planning -->\nPlanning success")
+        and "| 8 | smoke | 2 (1) |" in block
+    )
+    assert "| TC-LeWM − Raw LeWM |" in block and "R²_1" in block and not list(dest.rglob("*.pt"))
+    # a record whose counts do not add up is refused with what is wrong
+    bad = json.loads((dest / "results.json").read_text())
+    bad["planning"]["counts"]["8"]["tc"]["smoke"][0]["successes"] += 5
+    (dest / "results.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="planning k = 8 tc/smoke/seed 0"):
+        load_results(dest)
