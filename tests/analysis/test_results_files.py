@@ -230,3 +230,28 @@ def test_export_gathers_records_configs_and_machines_without_checkpoints(tmp_pat
     with pytest.raises(FileNotFoundError, match="is the comparison finished"):
         export_comparison(tmp_path / "empty", tmp_path / "results" / "other")
     assert RESULTS_FORMAT == rec["format"]
+
+
+def test_export_of_a_comparison_with_no_evaluation_and_no_planning_is_refused(tmp_path):
+    run = tmp_path / "run"
+    collect = _stage(run, "collect-spatial00", "collect", {}, "spatial/collect")
+    comp = {"format": "tclewm-rl/compare/5", "suites": ["spatial"], "config": {"seeds": 1},
+            "variants": [{"label": "raw", "method": "raw"}],
+            "runs": {"spatial": {"collect": collect}}}  # fmt: skip
+    (run / "results.json").write_text(json.dumps(comp))
+    with pytest.raises(ValueError, match="names no evaluation and no planning stage"):
+        export_comparison(run, tmp_path / "results" / "empty")
+    assert not (tmp_path / "results").exists()  # nothing written
+    rec = {
+        "format": RESULTS_FORMAT,
+        "experiment": "x",
+        "strata": [],
+        "arms": [],
+        "counts": {},
+        "comparisons": [],
+    }
+    with pytest.raises(ValueError, match="no arms and no planning results"):
+        check_results(rec)
+    with pytest.raises(ValueError, match="planning: missing 'pairs'"):
+        check_results({**rec, "planning": {"ks": [20], "groups": ["g"], "arms": [], "comparisons": [],
+                                           "counts": {}, "baselines": {}}})  # fmt: skip
