@@ -54,6 +54,7 @@ __all__ = [
     "figure_input",
     "load_results",
     "marked_block",
+    "pair_counts",
     "planning_statistics",
     "planning_tables",
     "replace_marked_block",
@@ -105,25 +106,30 @@ def check_results(rec: Mapping[str, Any], where: str = "results") -> dict[str, A
             if not seeds:
                 raise ValueError(f"{where}: arm {lab!r} has no seeds in {stratum!r}")
             for s in seeds:
-                c, n = s.get("successes"), s.get("rollouts")
-                if not (isinstance(c, int) and isinstance(n, int) and 0 <= c <= n and n >= 1):
-                    raise ValueError(
-                        f"{where}: {lab}/{stratum}/seed {s.get('seed')}: need integer 0 <= successes <= "
-                        f"rollouts, rollouts >= 1; got {c} of {n}"
-                    )
-                tasks = s.get("tasks")
-                if tasks and (
-                    sum(t["successes"] for t in tasks.values()),
-                    sum(t["rollouts"] for t in tasks.values()),
-                ) != (c, n):
-                    raise ValueError(
-                        f"{where}: {lab}/{stratum}/seed {s.get('seed')}: per-task counts do not add up"
-                    )
+                _check_seed(s, "rollouts", f"{where}: {lab}/{stratum}/seed {s.get('seed')}")
     if "planning" in rec:
         _check_planning(rec["planning"], where)
     elif not labels:
         raise ValueError(f"{where}: no arms and no planning results: nothing to report")
     return dict(rec)
+
+
+def _check_seed(
+    s: Mapping[str, Any], n_field: str, where: str, *, min_n: int = 1, tasks_needed: bool = False
+):
+    """One training seed's counts: integer 0 <= successes <= ``n_field`` (>= ``min_n``), and per-task
+    counts (where given, or always with ``tasks_needed``) that add up to them."""
+    c, n = s.get("successes"), s.get(n_field)
+    if not (isinstance(c, int) and isinstance(n, int) and 0 <= c <= n and n >= min_n):
+        raise ValueError(
+            f"{where}: need integer 0 <= successes <= {n_field}, {n_field} >= {min_n}; got {c} of {n}"
+        )
+    tasks = s.get("tasks") or {}
+    if (tasks or tasks_needed) and (
+        sum(t["successes"] for t in tasks.values()),
+        sum(t[n_field] for t in tasks.values()),
+    ) != (c, n):
+        raise ValueError(f"{where}: per-task counts do not add up")
 
 
 def _check_planning(pl: Any, where: str) -> None:
@@ -143,15 +149,8 @@ def _check_planning(pl: Any, where: str) -> None:
                 raise ValueError(f"{where}: planning k = {k}: arm {lab!r} lacks a group's seeds")
             for g in pl["groups"]:
                 for s in by[g]:
-                    c, n = s.get("successes"), s.get("pairs")
-                    ok = isinstance(c, int) and isinstance(n, int) and 0 <= c <= n
-                    tasks = s.get("tasks") or {}
-                    if not ok or (sum(t["successes"] for t in tasks.values()),
-                                  sum(t["pairs"] for t in tasks.values())) != (c, n):  # fmt: skip
-                        raise ValueError(
-                            f"{where}: planning k = {k} {lab}/{g}/seed {s.get('seed')}: need integer "
-                            f"0 <= successes <= pairs that the per-task counts add up to; got {c} of {n}"
-                        )
+                    at = f"{where}: planning k = {k} {lab}/{g}/seed {s.get('seed')}"
+                    _check_seed(s, "pairs", at, min_n=0, tasks_needed=True)
 
 
 def arms_from_results(rec: Mapping[str, Any]) -> dict[str, Arm]:
@@ -585,7 +584,7 @@ def export_comparison(
     return dest / RESULTS_NAME
 
 
-def _pair_counts(records: list[dict], method: str) -> dict[str, dict[str, int]]:
+def pair_counts(records: list[dict], method: str) -> dict[str, dict[str, int]]:
     """Per task (in record order) the pairs not solved at the start and the successes among them."""
     out: dict[str, dict[str, int]] = {}
     for r in records:
@@ -632,7 +631,7 @@ def _export_planning(run_dir: Path, pl: dict, arms: list[dict], stage_record, fi
                     )
                 if name == "baselines":
                     per_task = {
-                        m: _pair_counts(b["records"], m)
+                        m: pair_counts(b["records"], m)
                         for m in dict.fromkeys(r["method"] for r in b["records"])
                     }
                     baselines[k][g] = {
@@ -641,7 +640,7 @@ def _export_planning(run_dir: Path, pl: dict, arms: list[dict], stage_record, fi
                     }
                 else:
                     label, seed = name.rsplit("/seed", 1)
-                    tasks = _pair_counts(b["records"], "mpc")
+                    tasks = pair_counts(b["records"], "mpc")
                     counts[k].setdefault(label, {}).setdefault(g, []).append(
                         {"seed": int(seed), "successes": sum(t["successes"] for t in tasks.values()),
                          "pairs": sum(t["pairs"] for t in tasks.values()), "tasks": tasks}

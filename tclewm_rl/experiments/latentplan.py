@@ -38,6 +38,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tclewm_rl.analysis.results_files import pair_counts
 from tclewm_rl.experiments.arms import Variant, partner
 from tclewm_rl.experiments.results import _mean_std, _pct
 from tclewm_rl.experiments.stage_cache import StageCache
@@ -88,19 +89,6 @@ def _plan_config(cfg: CompareConfig, data: dict, methods, wm_checkpoint: str = "
     )  # fmt: skip
 
 
-def _task_counts(records: list[dict], method: str) -> dict[str, dict[str, int]]:
-    """Per task (in record order) the pairs not solved at the start and the successes among them."""
-    out: dict[str, dict[str, int]] = {}
-    for r in records:
-        if r["method"] != method:
-            continue
-        t = out.setdefault(r["task"], {"successes": 0, "pairs": 0})
-        if not r["solved_at_start"]:
-            t["pairs"] += 1
-            t["successes"] += int(bool(r["success"]))
-    return out
-
-
 def _by_k(res: dict, methods) -> dict[str, dict]:
     """The compact per-k outputs of an :func:`evaluate_goals` result (the stage record's)."""
     return {
@@ -108,7 +96,7 @@ def _by_k(res: dict, methods) -> dict[str, dict]:
             "counts": b["counts"],
             "horizon": b["horizon"],
             "summary": b["summary"],
-            "tasks": {m: _task_counts(b["records"], m) for m in methods},
+            "tasks": {m: pair_counts(b["records"], m) for m in methods},
             "start_distance_median": b["start_distance_median"],
             "planning_calls": b["planning_calls"],
             "pair_seconds": b["pair_seconds"],
