@@ -19,7 +19,11 @@ context, 300 candidates x 30 iterations x 5 blocks unless changed):
    at the round's torch threads, and with the candidates split over ``--workers`` Python threads
    of one torch thread each (``LatentCEMPlanner(workers=...)``, which uses ``--workers`` cores
    whatever the round's thread count), and the bare loop compiled; ``--no-compile`` leaves them out;
-7. the CPU kind, and the machine's load average before and after each thread count (other
+7. with ``--bf16 yes`` (default ``auto``: where the CPU has bf16 matrix units, such as AMX), the
+   planner and the bare loop with the predictor under bf16 autocast (``precision="bf16"`` of the
+   latent env), eager and (unless ``--no-compile``) compiled with the candidates split over
+   ``--workers`` threads;
+8. the CPU kind, and the machine's load average before and after each thread count (other
    processes share the cores).
 
 Every timing is repeated for each ``--threads`` value (default 1 and 2) in the same run.
@@ -27,6 +31,7 @@ Every timing is repeated for each ``--threads`` value (default 1 and 2) in the s
     python benchmarks/planning.py                        # cpu preset, 1 and 2 threads
     python benchmarks/planning.py --wm-checkpoint runs/wm --threads 1
     python benchmarks/planning.py --quick                # a smoke run (used by the tests)
+    python benchmarks/planning.py --threads 2 --bf16 yes # the bf16 rows too (AMX Xeon: the fast path)
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from tclewm_rl.config import cpu_supports_bf16
 from tclewm_rl.modules import AdaLNZeroBlock, get_preset, make_predictor
 from tclewm_rl.planning import (
     CTX_LATENT,
@@ -121,10 +127,10 @@ def _cpu_name() -> str:
     return "unknown CPU"
 
 
-def _env_copy(env, predictor):
+def _env_copy(env, predictor, precision: str = "fp32"):
     """The same latent env over another predictor (a copy, to compile without touching ``env``)."""
     low, high = env.action_spec.space.low, env.action_spec.space.high
-    return LatentPlanningEnv(predictor, low, high, horizon=env.horizon)
+    return LatentPlanningEnv(predictor, low, high, horizon=env.horizon, precision=precision)
 
 
 def _no_share(env):
@@ -190,6 +196,10 @@ def main(argv=None) -> dict:
     )  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="Python threads of the split-candidates rows")
     p.add_argument("--no-compile", action="store_true", help="leave out the compiled rows (no C++ compiler)")
+    p.add_argument(
+        "--bf16", choices=("auto", "yes", "no"), default="auto",
+        help="also time the planner under bf16 autocast (auto: where the CPU has bf16 matrix units)",
+    )  # fmt: skip
     p.add_argument("--json", help="also write the numbers to this file")
     p.add_argument("--quick", action="store_true", help="tiny settings: a smoke run")
     args = p.parse_args(argv)
@@ -265,6 +275,22 @@ def main(argv=None) -> dict:
         calls["torchrl_compiled"] = lambda: planner_c(start.clone(False))
         calls["torchrl_compiled_workers"] = lambda: planner_w(start.clone(False))
         calls["bare_compiled"] = lambda: bare_cem_plan(env_c, start, **kw)
+    bf16 = args.bf16 == "yes" or (args.bf16 == "auto" and cpu_supports_bf16())
+    if bf16:
+        import copy
+
+        env_b = _env_copy(env, env.predictor, "bf16")  # eager: shares the fp32 rows' predictor
+        start_b = env_b.reset(make_start(start[CTX_LATENT], past, start[GOAL_LATENT], history=h))
+        planner_b = LatentCEMPlanner(env_b, args.horizon, args.iterations, args.candidates, args.top_k)
+        calls["torchrl_bf16"] = lambda: planner_b(start_b.clone(False))
+        calls["bare_bf16"] = lambda: bare_cem_plan(env_b, start_b, **kw)
+        if not args.no_compile:
+            env_bw = _env_copy(env, copy.deepcopy(env.predictor), "bf16")
+            env_bw.predictor.compile_planning(threads=1)
+            planner_bw = LatentCEMPlanner(
+                env_bw, args.horizon, args.iterations, args.candidates, args.top_k, workers=args.workers
+            )
+            calls["torchrl_bf16_compiled_workers"] = lambda: planner_bw(start_b.clone(False))
     cpu_name = _cpu_name()
     print(f"machine: {cpu_name}, {os.cpu_count()} CPUs, load {_loadavg()}")
     print(f"model: {source}; h={h}, D={D}, A={A}; CEM {args.candidates} x {args.iterations} x {args.horizon}")
@@ -314,6 +340,16 @@ def main(argv=None) -> dict:
                   f"split over {args.workers} worker threads (1 torch thread each, {args.workers} cores) "
                   f"{s['torchrl_compiled_workers']:.3f} s (goal <= 1.5 s on 2 cores); bare loop "
                   f"{s['bare_compiled']:.3f} s")  # fmt: skip
+        if "torchrl_bf16" in s:
+            r["bf16_over_fp32_calls_per_s"] = {"torchrl": s["torchrl"] / s["torchrl_bf16"],
+                                               "bare": s["bare"] / s["bare_bf16"]}  # fmt: skip
+            line = (f"  bf16 autocast: TorchRL planner {s['torchrl_bf16']:.3f} s "
+                    f"({r['bf16_over_fp32_calls_per_s']['torchrl']:.2f}x fp32's calls/s), bare loop "
+                    f"{s['bare_bf16']:.3f} s")  # fmt: skip
+            if "torchrl_bf16_compiled_workers" in s:
+                t = s["torchrl_bf16_compiled_workers"]
+                line += f"; compiled, {args.workers} worker threads {t:.3f} s (goal <= 1.5 s on 2 cores)"
+            print(line + ("" if cpu_supports_bf16() else " [no bf16 matrix units: emulated]"))
         sh = r["share_of_matmul"]
         print(f"  achieved FLOP/s as a share of a 2048^2 fp32 matmul ({r['matmul_gflops']:.0f} GFLOP/s): "
               f"TorchRL {100 * sh['torchrl']:.1f} %, bare {100 * sh['bare']:.1f} %, "
@@ -328,6 +364,7 @@ def main(argv=None) -> dict:
             "iterations": args.iterations,
             "horizon": args.horizon,
             "source": source,
+            "bf16": bf16,
         },  # fmt: skip
         "gflop_per_call": {
             "incremental": flops_inc / 1e9,

@@ -71,8 +71,8 @@ PLANNING_SEED = 0  # the pairs' replays and t0 draws, the planner's and the rand
 _PLAN_NON_KEY = {"wm_checkpoint", "out", "overwrite", "resume", "threads", "videos", "video_scale"}
 # the whole-task protocol's fields (plan.py --protocol task): the goal protocol's stages never use them
 _PLAN_NON_KEY |= {"protocol", "rollouts_per_task", "max_steps", "workers"}
-# the planner's speed options: the comparison leaves them at their defaults (eager, one worker)
-_PLAN_NON_KEY |= {"compile_planner", "planner_workers"}
+# the planner's speed options: the comparison leaves them at their defaults (eager, one worker, fp32)
+_PLAN_NON_KEY |= {"compile_planner", "planner_workers", "planner_precision"}
 _CEM_FIELDS = ("horizon", "execute_blocks", "iterations", "candidates", "top_k")  # MPC's alone
 _PLAN_BOOT_SEED = 2000  # the arms' bootstrap streams (rollouts only), apart from the BC report's
 

@@ -280,7 +280,7 @@ def bare_cem_plan(
     same plan (to float rounding).
 
     Args:
-        env: supplies the predictor and the action bounds.
+        env: supplies the predictor, the action bounds and the precision.
         start: one reset state of ``env`` (batch ``[]``: ``env.reset(make_start(...))``).
         init_mean: [H, A] first mean (default zeros).
 
@@ -304,12 +304,14 @@ def bare_cem_plan(
         if keep_mean:
             actions[:1] = mean
         actions = torch.maximum(torch.minimum(actions, high), low)
-        mods = net.action_modulations(actions)  # [N, H, depth, 6D]: every new action at once
+        with env.autocast():  # the env's precision (bf16 autocast or none)
+            mods = net.action_modulations(actions).to(env.modulation_dtype)  # [N, H, depth, 6D]: all at once
         z, m, a, n = z0, m0, a0, n0
         for t in range(H):
             m = torch.cat([m, mods[:, t : t + 1]], dim=1)  # [N, h, depth, 6D]
             a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
-            z_next = net.predict_next(z, m, n, shared=shared_prefix(z, a))  # [N, D]
+            with env.autocast():
+                z_next = net.predict_next(z, m, n, shared=shared_prefix(z, a)).float()  # [N, D]
             z, m, a, n = (
                 torch.cat([z[:, 1:], z_next[:, None]], dim=1),
                 m[:, 1:],

@@ -23,6 +23,11 @@ leading tokens of the window that are the same in every row (a planner's candida
 from one context) are computed once per step (``predict_next``'s ``shared``, counted by
 :func:`~tclewm_rl.modules.predictor.shared_prefix` from the latents and the actions).
 
+``precision="bf16"`` runs the predictor under bf16 autocast (its matrix products in bf16, norms and
+the cost in fp32; the cached modulations are kept in bf16, the latents in fp32): several times
+faster where the CPU has bf16 matrix units (AMX; ``tclewm_rl.config.cpu_supports_bf16``) or on a
+GPU, and emulated, far slower, elsewhere. Plans differ from fp32's by the rounding CEM amplifies.
+
 ``reset`` needs the start in its input (``ctx_latent``, ``ctx_action``, ``ctx_valid``,
 ``goal_latent``; :func:`make_start` builds it from latents and actions); it computes the cache
 and zeroes ``plan_step``.
@@ -60,6 +65,7 @@ CTX_MODULATION = "ctx_modulation"
 CTX_VALID = "ctx_valid"
 GOAL_LATENT = "goal_latent"
 PLAN_STEP = "plan_step"
+PRECISIONS = ("fp32", "bf16")
 _START_KEYS = (CTX_LATENT, CTX_ACTION, CTX_VALID, GOAL_LATENT)
 _INTERFACE = ("history", "latent_dim", "action_dim", "modulation_shape", "action_modulations", "predict_next")
 
@@ -92,6 +98,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             space (:func:`normalized_action_bounds`).
         horizon: the planning step that gets the reward (and is truncated).
         device: where the env and predictor live.
+        precision: ``"fp32"`` (default) or ``"bf16"``: the predictor under bf16 autocast.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -114,6 +121,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         *,
         horizon: int,
         device: torch.device | str = "cpu",
+        precision: str = "fp32",
     ) -> None:
         missing = [a for a in _INTERFACE if not hasattr(predictor, a)]
         if not isinstance(predictor, nn.Module) or missing:
@@ -124,6 +132,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             )
         if not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"{horizon=} must be a positive int (planning steps, in action blocks)")
+        if precision not in PRECISIONS:
+            raise ValueError(f"{precision=} must be one of {PRECISIONS} (the predictor's compute precision)")
         super().__init__(predictor, device=device, batch_size=torch.Size([]))
         self.world_model.eval()
         A = predictor.action_dim
@@ -135,6 +145,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
                 f"{tuple(low.shape)} and {tuple(high.shape)}"
             )
         self.horizon = horizon
+        self.precision = precision
         # whether predict_next takes the leading tokens every row shares (ARPredictor does)
         self._takes_shared = "shared" in inspect.signature(predictor.predict_next).parameters
         self.history = h = int(predictor.history)
@@ -145,7 +156,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             {
                 CTX_LATENT: Unbounded((h, D)),
                 CTX_ACTION: Unbounded((h - 1, A)),
-                CTX_MODULATION: Unbounded((h - 1, *mod_shape)),
+                CTX_MODULATION: Unbounded((h - 1, *mod_shape), dtype=self.modulation_dtype),
                 CTX_VALID: Bounded(1, h, (1,), dtype=torch.int64),
                 GOAL_LATENT: Unbounded((D,)),
                 PLAN_STEP: Unbounded((1,), dtype=torch.int64),
@@ -165,6 +176,16 @@ class LatentPlanningEnv(ModelBasedEnvBase):
     def predictor(self) -> nn.Module:
         return self.world_model
 
+    @property
+    def modulation_dtype(self) -> torch.dtype:
+        """The dtype of the cached modulations: the predictor's compute dtype."""
+        return torch.bfloat16 if self.precision == "bf16" else torch.float32
+
+    def autocast(self):
+        """The context the predictor runs in: bf16 autocast for ``precision="bf16"``, else none.
+        Entered in every reset and step (autocast is per thread: a planner's worker threads too)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
+
     def train(self, mode: bool = True) -> LatentPlanningEnv:
         """The env itself may change mode; the predictor stays in eval mode (planning needs it)."""
         super().train(mode)
@@ -179,8 +200,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
                 "build it with tclewm_rl.planning.make_start(latents, actions, goal_latent)"
             )
         batch = tensordict.batch_size
-        with torch.no_grad():
-            mod = self.predictor.action_modulations(tensordict.get(CTX_ACTION))
+        with torch.no_grad(), self.autocast():
+            mod = self.predictor.action_modulations(tensordict.get(CTX_ACTION)).to(self.modulation_dtype)
         out = TensorDict(
             {
                 CTX_LATENT: tensordict.get(CTX_LATENT),
@@ -202,8 +223,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         n = tensordict.get(CTX_VALID)  # [*, 1]
         goal = tensordict.get(GOAL_LATENT)  # [*, D]
         step = tensordict.get(PLAN_STEP) + 1  # [*, 1]
-        with torch.no_grad():
-            new_mod = self.predictor.action_modulations(action.unsqueeze(-2))  # [*, 1, depth, 6D]
+        with torch.no_grad(), self.autocast():
+            new_mod = self.predictor.action_modulations(action.unsqueeze(-2)).to(self.modulation_dtype)
             mod = torch.cat([tensordict.get(CTX_MODULATION), new_mod], dim=z.dim() - 2)  # [*, h, ...]
             ctx_action = tensordict.get(CTX_ACTION)
             if self._takes_shared:  # the window's leading tokens that every row shares
@@ -211,6 +232,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
                 z_next = self.predictor.predict_next(z, mod, n, shared=shared_prefix(z, window))  # [*, D]
             else:
                 z_next = self.predictor.predict_next(z, mod, n)
+        z_next = z_next.float()  # the latents and the cost stay fp32
         last = step >= self.horizon  # [*, 1]
         cost = (z_next - goal).square().sum(-1, keepdim=True)
         reward = torch.where(last, -cost, torch.zeros_like(cost))
@@ -282,7 +304,9 @@ def make_start(
     )
 
 
-def make_latent_env(world_model, *, horizon: int, device: torch.device | str = "cpu") -> LatentPlanningEnv:
+def make_latent_env(
+    world_model, *, horizon: int, device: torch.device | str = "cpu", precision: str = "fp32"
+) -> LatentPlanningEnv:
     """The latent env of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`):
     its predictor, and action bounds from its action statistics and frame skip."""
     try:
@@ -295,4 +319,4 @@ def make_latent_env(world_model, *, horizon: int, device: torch.device | str = "
         ) from None
     k = predictor.action_dim // norm.mean.numel()
     low, high = normalized_action_bounds(norm.mean, norm.std, k)
-    return LatentPlanningEnv(predictor, low, high, horizon=horizon, device=device)
+    return LatentPlanningEnv(predictor, low, high, horizon=horizon, device=device, precision=precision)

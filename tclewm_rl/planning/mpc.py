@@ -198,6 +198,7 @@ def make_mpc_actor(
     device="cpu",
     compile: bool = False,
     workers: int = 1,
+    precision: str = "fp32",
 ) -> MPCActor:
     """The MPC actor of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`).
 
@@ -205,12 +206,14 @@ def make_mpc_actor(
     (:meth:`~tclewm_rl.modules.predictor.ActionConditionedPredictor.compile_planning`);
     ``workers``: Python threads stepping the candidates (:class:`LatentCEMPlanner`). Both leave
     each prediction as it is to float rounding; CEM's iterations can amplify that rounding, so a
-    plan is reproducible under the same settings, not across them."""
+    plan is reproducible under the same settings, not across them. ``precision="bf16"``: the
+    predictor under bf16 autocast (:class:`~tclewm_rl.planning.LatentPlanningEnv`; fast only with
+    bf16 matrix units), which changes the predictions by bf16's rounding."""
     from tclewm_rl.planning.latent_env import make_latent_env
 
     if compile:
         world_model["predictor"].module.compile_planning(threads=1 if workers > 1 else 0)
-    env = make_latent_env(world_model, horizon=horizon, device=device)
+    env = make_latent_env(world_model, horizon=horizon, device=device, precision=precision)
     planner = LatentCEMPlanner(
         env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks, workers=workers
     )

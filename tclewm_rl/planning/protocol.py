@@ -79,6 +79,11 @@ class PlanConfig:
         "Python threads stepping the CEM candidates, one torch thread each (2 with --compile-planner: "
         "the fastest call on 2 cores)",
     )
+    planner_precision: str = _f(
+        "fp32",
+        "the predictor's precision while planning: fp32, or bf16 (autocast; fast only on CPUs with bf16 "
+        "matrix units, such as AMX, or on a GPU; emulated and far slower on AVX2)",
+    )
     seed: int = _f(
         0, "seed of the pairs' replays and t0 draws, the planner's and the random baseline's noise"
     )
@@ -142,6 +147,12 @@ class PlanConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        from tclewm_rl.planning.latent_env import PRECISIONS
+
+        if self.planner_precision not in PRECISIONS:
+            raise ValueError(
+                f"planner_precision={self.planner_precision!r}: choose one of {list(PRECISIONS)}"
+            )
         for name in ("horizon", "execute_blocks", "videos", "threads", "max_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
@@ -227,7 +238,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
         actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
                                optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
                                cameras=cameras, compile=cfg.compile_planner, workers=cfg.planner_workers,
-                               ) if "mpc" in cfg.methods else None  # fmt: skip
+                               precision=cfg.planner_precision) if "mpc" in cfg.methods else None  # fmt: skip
         records: list[dict] = []
         counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0}
         t_k = time.perf_counter()
@@ -306,8 +317,8 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
 
 
 RECORDS_NAME = "records.jsonl"
-_RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations",
-                    "candidates", "top_k", "seed", "compile_planner", "planner_workers")  # fmt: skip
+_RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations", "candidates",
+                    "top_k", "seed", "compile_planner", "planner_workers", "planner_precision")  # fmt: skip
 
 
 def checked_tasks(cfg: PlanConfig) -> list[str]:
@@ -336,6 +347,8 @@ def record_settings(cfg: PlanConfig, fields: tuple[str, ...] = _RECORD_SETTINGS)
     from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
 
     out = {f: getattr(cfg, f) for f in fields}
+    if out.get("planner_precision") == "fp32":  # the only precision before it was a setting: records
+        del out["planner_precision"]  # written then, without the field, resume as they are
     out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint)) if cfg.wm_checkpoint else None
     out["image_size"] = None if cfg.wm_checkpoint else cfg.image_size
     return json.loads(json.dumps(out))

@@ -135,7 +135,8 @@ class SubgoalMPC(TensorDictModuleBase):
 def make_subgoal_actor(wm_checkpoint: str, suite: str, task: str, *, k: int, horizon: int, execute_blocks,
                        optim_steps: int, num_candidates: int, top_k: int, seed: int, task_index: int,
                        rollouts_per_task: int, image_size: int, max_steps: int | None = None,
-                       threads: int = 0, compile: bool = False, planner_workers: int = 1):  # fmt: skip
+                       threads: int = 0, compile: bool = False, planner_workers: int = 1,
+                       planner_precision: str = "fp32"):  # fmt: skip
     """Built in each collector worker: the world model's MPC actor behind subgoals and a seeder."""
     from tclewm_rl.checkpoints import load_world_model
     from tclewm_rl.collectors.evaluate import RolloutSeeder
@@ -147,7 +148,7 @@ def make_subgoal_actor(wm_checkpoint: str, suite: str, task: str, *, k: int, hor
     cameras = tuple(meta["model_config"]["encoder"]["views"])
     actor = make_mpc_actor(wm, horizon=horizon, execute_blocks=execute_blocks, optim_steps=optim_steps,
                            num_candidates=num_candidates, top_k=top_k, cameras=cameras, compile=compile,
-                           workers=planner_workers)  # fmt: skip
+                           workers=planner_workers, precision=planner_precision)  # fmt: skip
     sub = SubgoalMPC(actor, suite=suite, task=task, k=k, seed=seed, rollouts_per_task=rollouts_per_task,
                      image_size=image_size, max_steps=max_steps)  # fmt: skip
     # the planner draws from torch's global stream: each rollout reseeds it (RolloutSeeder)
@@ -181,6 +182,7 @@ def evaluate_task_protocol(
     threads: int = 0,
     compile: bool = False,
     planner_workers: int = 1,
+    planner_precision: str = "fp32",
     skip: Collection[tuple[str, int]] = (),
     on_episode: Callable[[dict, TensorDictBase], None] | None = None,
 ) -> dict[str, Any]:
@@ -228,6 +230,7 @@ def evaluate_task_protocol(
             execute_blocks=execute_blocks, optim_steps=optim_steps, num_candidates=num_candidates,
             top_k=top_k, seed=seed, task_index=tid, rollouts_per_task=R, image_size=image_size,
             max_steps=max_steps, threads=threads, compile=compile, planner_workers=planner_workers,
+            planner_precision=planner_precision,
         )  # fmt: skip
         collector = make_collector(env_fns, factory, backend="direct" if nw == 1 else "process",
                                    frames_per_batch=64, trajs_per_batch=nw)  # fmt: skip
@@ -269,7 +272,7 @@ def evaluate_task_protocol(
 # ----------------------------------------------------------------------------------------------
 TASK_RECORDS_NAME = "task_records.jsonl"
 _TASK_SETTINGS = ("suite", "ks", "horizon", "execute_blocks", "iterations", "candidates", "top_k",
-                  "seed", "max_steps", "compile_planner", "planner_workers")  # fmt: skip
+                  "seed", "max_steps", "compile_planner", "planner_workers", "planner_precision")  # fmt: skip
 
 
 def _rollout_key(rec: dict) -> tuple[str, int]:
@@ -406,7 +409,8 @@ def run_task_protocol(cfg) -> dict[str, Any]:
             optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
             rollouts_per_task=cfg.rollouts_per_task, workers=cfg.workers, max_steps=cfg.max_steps or None,
             seed=cfg.seed, threads=threads if cfg.workers > 1 else 0, compile=cfg.compile_planner,
-            planner_workers=cfg.planner_workers, skip=set(done), on_episode=on_episode,
+            planner_workers=cfg.planner_workers, planner_precision=cfg.planner_precision, skip=set(done),
+            on_episode=on_episode,
         )  # fmt: skip
     records = [*done.values(), *res["rollouts"]]
     records.sort(key=lambda r: (tasks.index(r["task"]), r["init_state"]))

@@ -146,3 +146,40 @@ def test_candidates_split_over_worker_threads_give_the_same_plan(toy, batch):
     assert len(split) == 4 * 5 * 3 and all(name.startswith("cem") and n == 1 for name, n, _ in split)
     sizes = sorted(s[-1] for *_, s in split)  # 100 candidates in 3 shares, at every step
     assert sizes == [33] * 40 + [34] * 20
+
+
+def test_bf16_planner_and_bare_loop_give_the_same_plan(small_predictor):
+    """Under bf16 autocast the TorchRL planner and the bare loop still plan alike (the same batches:
+    the same kernels), and the plan stays within the bounds."""
+    env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5,
+                            precision="bf16")  # fmt: skip
+    start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
+    planner = LatentCEMPlanner(env, 5, optim_steps=3, num_candidates=40, top_k=6)
+    torch.manual_seed(5)
+    a = planner(start.clone())["plan"]
+    torch.manual_seed(5)
+    b = bare_cem_plan(env, start, optim_steps=3, num_candidates=40, top_k=6)
+    assert a.dtype == torch.float32 and bool((a.abs() <= 2).all())
+    torch.testing.assert_close(a, b, rtol=0.05, atol=0.05)
+
+
+def test_bf16_autocast_reaches_the_worker_threads(small_predictor, monkeypatch):
+    """Autocast is per thread: the env enters it in each step, so the workers' predictions run
+    under it too (and every prediction of a call does)."""
+    import threading
+
+    seen = []
+    inner = small_predictor.predictor.predict_next
+
+    def spy(*args, **kwargs):
+        seen.append((threading.current_thread().name, torch.is_autocast_enabled("cpu")))
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(small_predictor.predictor, "predict_next", spy)
+    env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5,
+                            precision="bf16")  # fmt: skip
+    start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
+    plan = LatentCEMPlanner(env, 5, optim_steps=2, num_candidates=40, top_k=6, workers=2)(start)["plan"]
+    assert bool(plan.isfinite().all()) and bool((plan.abs() <= 2).all())
+    assert len(seen) == 2 * 2 * 5 and all(on for _, on in seen)  # iterations x workers x steps
+    assert {name for name, _ in seen} != {threading.current_thread().name}  # on the workers

@@ -115,3 +115,32 @@ def test_make_latent_env_bounds_are_the_raw_box_in_zscored_units():
     torch.testing.assert_close(lo[:7], (-1 - mean) / std)
     torch.testing.assert_close(hi[21:], (1 - mean) / std)
     torch.testing.assert_close(normalized_action_bounds(mean, std, 4)[0], lo)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_bf16_precision_runs_the_predictor_under_autocast(small_predictor, n):
+    """precision="bf16": specs pass (the modulation cache in bf16), the latents and rewards stay
+    fp32, and each prediction is the fp32 one to bf16's rounding (not the same bits)."""
+    envs = {p: LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=3,
+                                 precision=p) for p in ("fp32", "bf16")}  # fmt: skip
+    start = make_start(torch.randn(4, n, 16), torch.randn(4, n - 1, 28), torch.randn(4, 16), history=3)
+    check_env_specs(envs["bf16"], tensordict=envs["bf16"].reset(start.clone()))
+    plan = torch.randn(4, 3, 28).clamp(-2, 2)
+    out = {}
+    for p, env in envs.items():
+        td = env.reset(start.clone())
+        assert td["ctx_modulation"].dtype == (torch.bfloat16 if p == "bf16" else torch.float32)
+        for t in range(3):
+            td["action"] = plan[:, t]
+            td = env.step(td)["next"]
+        assert td[CTX_LATENT].dtype == td["reward"].dtype == torch.float32
+        out[p] = td
+    z32, z16 = out["fp32"][CTX_LATENT], out["bf16"][CTX_LATENT]
+    assert not torch.equal(z32, z16)  # bf16's matrix products did run
+    torch.testing.assert_close(z16, z32, rtol=0.05, atol=0.05)
+    torch.testing.assert_close(out["bf16"]["reward"], out["fp32"]["reward"], rtol=0.05, atol=0.1)
+
+
+def test_unknown_precision_is_refused(small_predictor):
+    with pytest.raises(ValueError, match="precision='fp16' must be one of"):
+        LatentPlanningEnv(small_predictor, -torch.ones(28), torch.ones(28), horizon=5, precision="fp16")

@@ -19,6 +19,8 @@ def test_planning_benchmark_quick(tmp_path):
             "--threads",
             "1",
             "2",
+            "--bf16",
+            "yes",
             "--json",
             str(out),
         ],
@@ -41,3 +43,8 @@ def test_planning_benchmark_quick(tmp_path):
     for x in r["by_threads"]:
         assert set(x["compiled_over_eager_calls_per_s"]) == {"torchrl", "torchrl_workers", "bare"}
         assert all(v > 0 for v in x["compiled_over_eager_calls_per_s"].values())
+    # the bf16 rows (asked for: this CPU may lack bf16 units, then they are emulated and say so)
+    assert "bf16 autocast: TorchRL planner" in res.stdout and r["settings"]["bf16"] is True
+    for x in r["by_threads"]:
+        assert set(x["bf16_over_fp32_calls_per_s"]) == {"torchrl", "bare"}
+        assert x["seconds_per_call"]["torchrl_bf16_compiled_workers"] > 0

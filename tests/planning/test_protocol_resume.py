@@ -41,3 +41,14 @@ def test_the_baselines_need_no_world_model_and_a_resumed_run_keeps_its_records(t
 def test_planning_needs_a_world_model():
     with pytest.raises(ValueError, match="wm_checkpoint is required"):
         PlanConfig(suite="smoke")
+
+
+def test_planner_precision_is_checked_and_kept_in_the_records_settings():
+    from tclewm_rl.planning.protocol import record_settings
+
+    with pytest.raises(ValueError, match="planner_precision='fp16': choose one of"):
+        PlanConfig(suite="smoke", methods=["noop"], planner_precision="fp16")
+    fp32 = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
+    bf16 = record_settings(PlanConfig(suite="smoke", methods=["noop"], planner_precision="bf16"))
+    # fp32 records look as they did before the setting existed (older records.jsonl resume as they are)
+    assert "planner_precision" not in fp32 and bf16 == {**fp32, "planner_precision": "bf16"}
