@@ -255,3 +255,17 @@ def test_export_of_a_comparison_with_no_evaluation_and_no_planning_is_refused(tm
     with pytest.raises(ValueError, match="planning: missing 'pairs'"):
         check_results({**rec, "planning": {"ks": [20], "groups": ["g"], "arms": [], "comparisons": [],
                                            "counts": {}, "baselines": {}}})  # fmt: skip
+
+
+def test_single_task_tables_have_a_row_per_task_and_name_their_unit():
+    """The single-task setting's tables (the long run's): one row per stratum (task), the average
+    last, the (task, training seed) named as the unit, and the same numbers as the columns' layout."""
+    rec = load_results(DECISIVE)
+    single = results_tables({**rec, "setting": "single-task"})
+    suite = results_tables(rec)
+    assert "| Stratum | Raw LeWM | TC-LeWM |" in single and "(task, training seed) as the unit" in single
+    assert "| Method |" not in single and "(the training seed as the unit" in suite
+    rows = {line.split(" | ")[0]: line for line in single.splitlines() if line.startswith("| ")}
+    assert list(rows)[-1] == "| average" and {"| spatial", "| goal"} <= set(rows)
+    # the average Δ of TC − Raw is the same cell in both layouts
+    assert "+2.0 [−4.5, +8.5], p = 0.48" in rows["| average"] and "+2.0 [−4.5, +8.5], p = 0.48" in suite

@@ -141,6 +141,27 @@ def test_single_task_setting_end_to_end(tmp_path, cli_args):  # ~55 s on the 2-c
     assert [(c["a"], c["b"]) for c in res["statistics"]["comparisons"]] == [("tc", "raw")]
     assert set(res["statistics"]["comparisons"][0]) >= {*groups, "avg"}
 
+    # What the long run ends with: the export for results/ and the README tables from it, whose
+    # statistics are the report's own (per task and the average Δ over the (task, seed) units)
+    from tclewm_rl.analysis.results_files import export_comparison, figure_input, load_results, marked_block
+
+    rec = load_results(export_comparison(out, tmp_path / "results" / "toy-single"))
+    assert rec["setting"] == "single-task" and rec["strata"] == groups
+    fig = figure_input(rec)
+    (mine,) = fig["statistics"]["comparisons"]
+    theirs = res["statistics"]["comparisons"][0]
+    for col in (*groups, "avg"):
+        for f in ("delta", "ci", "p"):
+            assert mine[col][f] == pytest.approx(theirs[col][f], nan_ok=True), (col, f)
+    for lab in ("raw", "tc"):
+        assert fig["statistics"]["arms"][lab]["avg"]["mean"] == pytest.approx(
+            res["success"][lab]["avg"]["mean"]
+        )
+    block = marked_block(rec)
+    assert block.startswith("<!-- results-tables: toy-single -->") and "| Stratum |" in block
+    # one seed per task here: the rollouts-only interval, labelled so (two seeds: the (task, seed) units)
+    assert all(f"| {g} |" in block for g in groups) and "rollouts only" in block
+
 
 @pytest.mark.slow  # ~100 s on the 2-core EPYC: a spatial collection and evaluation besides smoke's
 def test_all_suites_setting_end_to_end(tmp_path):
