@@ -13,6 +13,7 @@ with the actor's primer appended, run by :func:`~tclewm_rl.collectors.demos.make
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import logging
@@ -43,13 +44,36 @@ __all__ = [
 ]
 
 
+_REPLAYS: collections.OrderedDict[tuple, dict[str, Any]] = collections.OrderedDict()
+_REPLAYS_KEPT = 8  # the last replays of this process (a few hundred kB each)
+
+
 def expert_subgoal_frames(suite: str, task: str, init_state: int, *, k: int, seed: int, cameras,
                           image_size: int = 64, max_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     """The expert's replay from ``init_state``: its frames at steps k, 2k, … and its last frame
     (``{"frames": {camera: uint8 [n, 3, H, W]}, "success": bool, "steps": int}``).
 
     The replay stops at the task's success or after ``max_steps`` (default: the task's own limit),
-    so an expert that fails still gives its last frame as the final subgoal."""
+    so an expert that fails still gives its last frame as the final subgoal.
+
+    A replay is deterministic (a seeded expert from a fixed init state), so the process keeps its
+    last few and returns the same (read-only) result for the same arguments: the whole-task runner
+    asks for the replay the rollout's actor made (its record and video need it), and with one
+    collector worker (the direct backend: one process) it no longer replays the expert twice."""
+    key = (suite, task, int(init_state), int(k), int(seed), tuple(cameras), int(image_size),
+           None if max_steps is None else int(max_steps))  # fmt: skip
+    if key in _REPLAYS:
+        _REPLAYS.move_to_end(key)
+        return _REPLAYS[key]
+    out = _replay_expert(*key)
+    _REPLAYS[key] = out
+    while len(_REPLAYS) > _REPLAYS_KEPT:
+        _REPLAYS.popitem(last=False)
+    return out
+
+
+def _replay_expert(suite, task, init_state, k, seed, cameras, image_size, max_steps) -> dict[str, Any]:
+    """:func:`expert_subgoal_frames` without the cache."""
     from tclewm_rl.collectors.evaluate import derive_seed
     from tclewm_rl.envs import list_tasks, make_expert
     from tclewm_rl.envs.registry import get_task

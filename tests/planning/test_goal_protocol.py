@@ -241,6 +241,33 @@ def test_plan_example_whole_task_protocol_end_to_end_and_resumed(tiny_wm, tmp_pa
     assert (out / "task_records.jsonl").read_bytes() == before
 
 
+def test_whole_task_runner_replays_each_expert_once_in_one_process(tiny_wm, tmp_path, monkeypatch):
+    """One collector worker runs in the runner's process: the record's and video's replay is the one
+    the rollout's actor made (kept by expert_subgoal_frames), not a second replay."""
+    import importlib.util
+
+    from tclewm_rl.planning import task_protocol
+
+    calls = []
+    real = task_protocol._replay_expert
+    monkeypatch.setattr(task_protocol, "_replay_expert", lambda *a: calls.append(a) or real(*a))
+    monkeypatch.setattr(task_protocol, "_REPLAYS", type(task_protocol._REPLAYS)())  # none kept yet
+    spec = importlib.util.spec_from_file_location("plan_example", ROOT / "examples" / "plan.py")
+    plan = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plan)
+    res = plan.main(["--protocol", "task", "--wm-checkpoint", str(tiny_wm), "--suite", "smoke", "--tasks",
+                     "pick_place_bowl", "--ks", "8", "--rollouts-per-task", "2", "--max-steps", "12",
+                     "--iterations", "1", "--candidates", "8", "--top-k", "2", "--videos", "1",
+                     "--out", str(tmp_path / "task")])  # fmt: skip
+    assert [r["init_state"] for r in res["rollouts"]] == [0, 1] and res["rollouts"][0]["video"]
+    assert sorted(c[2] for c in calls) == [0, 1]  # one replay per init state
+    (one,) = [c for c in calls if c[2] == 1]
+    cams, size = one[5], one[6]
+    again = task_protocol.expert_subgoal_frames("smoke", "pick_place_bowl", 1, k=8, seed=0, cameras=cams,
+                                                image_size=size, max_steps=12)  # fmt: skip
+    assert len(calls) == 2 and again["steps"] == res["rollouts"][1]["expert_steps"]
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
