@@ -194,3 +194,15 @@ def test_planning_only_comparison_end_to_end_then_cached(tmp_path, cli_args, cap
     (dest / "results.json").write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="planning k = 8 tc/smoke/seed 0"):
         load_results(dest)
+
+    # The planning run outlives its machine as the long run does: the archive of its closed stages
+    # (records and per-pair results, no checkpoint), restored into a new --out, gives the same
+    # planning results without running a stage again but the report
+    arch = tmp_path / "arch"
+    run_comparison(CompareConfig(out=str(out), archive=str(arch), **TINY))
+    files = [p for p in arch.rglob("*") if p.is_file()]
+    assert files and not [p for p in files if p.suffix not in (".json", ".jsonl", ".md", ".csv", ".txt")]
+    restored = run_comparison(CompareConfig(out=str(tmp_path / "machine2"), restore=str(arch), **TINY))
+    ran = {(e["stage"], e["label"]) for e in restored["stages"] if e["status"] in ("ran", "resumed")}
+    assert ran <= {("report", "report")}, ran
+    assert restored["results"]["planning"]["by_k"] == pl["by_k"]
