@@ -38,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -58,6 +59,7 @@ __all__ = [
     "planning_statistics",
     "planning_tables",
     "replace_marked_block",
+    "representation_table",
     "results_tables",
 ]
 
@@ -107,6 +109,8 @@ def check_results(rec: Mapping[str, Any], where: str = "results") -> dict[str, A
                 raise ValueError(f"{where}: arm {lab!r} has no seeds in {stratum!r}")
             for s in seeds:
                 _check_seed(s, "rollouts", f"{where}: {lab}/{stratum}/seed {s.get('seed')}")
+    if "representation" in rec:
+        _check_representation(rec["representation"], rec["strata"], where)
     if "planning" in rec:
         _check_planning(rec["planning"], where)
     elif not labels:
@@ -130,6 +134,32 @@ def _check_seed(
         sum(t[n_field] for t in tasks.values()),
     ) != (c, n):
         raise ValueError(f"{where}: per-task counts do not add up")
+
+
+def _check_representation(rep: Any, strata, where: str) -> None:
+    """``{"names": {key: name}, "values": {stratum: {label: {key: [one number per seed]}}}}``."""
+    if not isinstance(rep, Mapping) or not isinstance(rep.get("values"), Mapping):
+        raise ValueError(
+            f"{where}: 'representation' must be an object with 'values' (per stratum, arm, metric)"
+        )
+    for stratum, by in rep["values"].items():
+        if stratum not in strata:
+            raise ValueError(f"{where}: representation names stratum {stratum!r}, not one of {list(strata)}")
+        for lab, metrics in by.items():
+            for key, xs in metrics.items():
+                ok = (
+                    isinstance(xs, list)
+                    and xs
+                    and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                        for x in xs
+                    )
+                )
+                if not ok:
+                    raise ValueError(
+                        f"{where}: representation {stratum}/{lab}/{key}: need a list of finite numbers "
+                        f"(one per training seed), got {xs!r}"
+                    )
 
 
 def _check_planning(pl: Any, where: str) -> None:
@@ -436,12 +466,43 @@ def planning_tables(rec: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def representation_table(rec: Mapping[str, Any]) -> str:
+    """The representation summary of an exported comparison as markdown: per metric of its
+    analyses (``analyze_checkpoints``' scalars, one analysis per stratum and training seed) and per
+    arm, the mean ± SD over those units and their number. Empty where the record has none."""
+    rep = rec.get("representation") or {}
+    values, names = rep.get("values") or {}, rep.get("names") or {}
+    if not values:
+        return ""
+    display = {a["label"]: a.get("display", a["label"]) for a in rec["arms"]}
+    labels = [a["label"] for a in rec["arms"] if any(a["label"] in by for by in values.values())]
+    labels += sorted({lab for by in values.values() for lab in by} - set(labels))
+    keys = list(dict.fromkeys(k for by in values.values() for m in by.values() for k in m))
+    unit = "(task, training seed)" if rec.get("setting") == "single-task" else "(stratum, training seed)"
+    lines = [f"Representations (mean ± SD over the {unit} units, one analysis each; n units):", "",
+             "| Metric | " + " | ".join(display.get(lab, lab) for lab in labels) + " |",
+             "| --- |" + " --- |" * len(labels)]  # fmt: skip
+    for k in keys:
+        cells = []
+        for lab in labels:
+            xs = [x for st in rec["strata"] for x in values.get(st, {}).get(lab, {}).get(k, [])]
+            if not xs:
+                cells.append("–")
+                continue
+            m = sum(xs) / len(xs)
+            sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
+            cells.append(f"{m:.3f} ± {sd:.3f} ({len(xs)})")
+        lines.append(f"| {names.get(k, k)} (`{k}`) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def marked_block(rec: Mapping[str, Any]) -> str:
-    """The experiment's tables (:func:`results_tables` for its BC arms, then :func:`planning_tables`
-    where it has planning results) between its README markers (what ``--write`` puts in, and
-    ``--check`` compares)."""
+    """The experiment's tables (:func:`results_tables` for its BC arms, :func:`representation_table`
+    where it has analyses, then :func:`planning_tables` where it has planning results) between its
+    README markers (what ``--write`` puts in, and ``--check`` compares)."""
     name = rec["experiment"]
     parts = [results_tables(rec)] if rec["arms"] else []
+    parts += [representation_table(rec)] if (rec.get("representation") or {}).get("values") else []
     parts += [planning_tables(rec)] if rec.get("planning") else []
     body = "\n".join(parts)
     return f"<!-- results-tables: {name} -->\n{body}<!-- /results-tables: {name} -->"
@@ -567,6 +628,17 @@ def export_comparison(
         "machines": comp.get("machines"),
         "created": comp.get("created"),
     }
+    # the analyses' per-seed scalars, as the report's representation summary averaged them
+    rep: dict[str, dict] = {}
+    for st, by in (comp.get("representation") or {}).items():
+        for lab, metrics in by.items() if st in suites else ():
+            kept = {
+                k: v["per_seed"] for k, v in metrics.items() if isinstance(v, Mapping) and v.get("per_seed")
+            }
+            if kept:
+                rep.setdefault(st, {})[lab] = kept
+    if rep:
+        out["representation"] = {"names": comp.get("metric_names", {}), "values": rep}
     if comp.get("planning"):
         out["planning"] = _export_planning(run_dir, comp["planning"], arms, stage_record, files)
     elif not files:

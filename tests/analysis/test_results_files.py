@@ -269,3 +269,39 @@ def test_single_task_tables_have_a_row_per_task_and_name_their_unit():
     assert list(rows)[-1] == "| average" and {"| spatial", "| goal"} <= set(rows)
     # the average Δ of TC − Raw is the same cell in both layouts
     assert "+2.0 [−4.5, +8.5], p = 0.48" in rows["| average"] and "+2.0 [−4.5, +8.5], p = 0.48" in suite
+
+
+def test_representation_table_pools_the_units_and_bad_values_are_refused():
+    """The exported analyses' per-seed scalars: one row per metric, each arm's mean ± SD over every
+    (stratum, seed) unit; an arm with no value shows a dash; a non-number is refused by name."""
+    from tclewm_rl.analysis.results_files import representation_table
+
+    rec = load_results(DECISIVE)
+    share = "variance/consecutive/residual_share"
+    rec["representation"] = {
+        "names": {share: "residual share"},
+        "values": {
+            "spatial": {"raw": {share: [0.1, 0.3]}, "tc": {share: [0.5, 0.7], "object_pose/z": [0.2]}},
+            "goal": {"raw": {share: [0.2]}, "tc": {share: [0.6]}, "random": {"object_pose/z": [0.9]}},
+        },
+    }
+    table = representation_table(check_results(rec))
+    rows = {line.split(" | ")[0]: line for line in table.splitlines() if line.startswith("| ")}
+    # arms in the record's order, only those with values (no oracle here; "random" is the random arm)
+    assert "| Metric | Raw LeWM | TC-LeWM | Random frozen encoder |\n" in table
+    assert rows[f"| residual share (`{share}`)"].startswith(
+        f"| residual share (`{share}`) | 0.200 ± 0.100 (3) | 0.600 ± 0.100 (3) | – |"
+    )
+    assert rows["| object_pose/z (`object_pose/z`)"].endswith("| – | 0.200 ± 0.000 (1) | 0.900 ± 0.000 (1) |")
+    assert table.startswith("Representations (mean ± SD over the (stratum, training seed) units")
+    assert "Representations" in marked_block(rec) and "Representations" not in marked_block(
+        load_results(DECISIVE)
+    )
+    for bad, match in (([float("nan")], "finite numbers"), ([], "finite numbers"), ("0.3", "finite numbers")):
+        rec["representation"]["values"]["goal"]["raw"][share] = bad
+        with pytest.raises(ValueError, match=f"representation goal/raw/{share}: need a list of " + match):
+            check_results(rec)
+    rec["representation"]["values"]["goal"]["raw"][share] = [0.2]
+    rec["representation"]["values"]["long"] = {}
+    with pytest.raises(ValueError, match="stratum 'long'"):
+        check_results(rec)

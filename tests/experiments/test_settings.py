@@ -161,6 +161,15 @@ def test_single_task_setting_end_to_end(tmp_path, cli_args):  # ~55 s on the 2-c
     assert block.startswith("<!-- results-tables: toy-single -->") and "| Stratum |" in block
     # one seed per task here: the rollouts-only interval, labelled so (two seeds: the (task, seed) units)
     assert all(f"| {g} |" in block for g in groups) and "rollouts only" in block
+    # the representation summary: every (task, seed) analysis of each arm, pooled over the tasks
+    key = "variance/consecutive/residual_share"
+    comp_rep = res["representation"]
+    assert set(rec["representation"]["values"]) == set(groups)
+    for lab in ("raw", "tc"):
+        xs = [x for g in groups for x in comp_rep[g][lab][key]["per_seed"]]
+        assert [x for g in groups for x in rec["representation"]["values"][g][lab][key]] == xs
+        assert f"{sum(xs) / len(xs):.3f} ± " in block.split(f"(`{key}`)")[1].splitlines()[0]
+    assert "Representations (mean ± SD over the (task, training seed) units" in block
 
 
 @pytest.mark.slow  # ~100 s on the 2-core EPYC: a spatial collection and evaluation besides smoke's
