@@ -239,13 +239,18 @@ def plot_comparison(results: Mapping, path) -> Path:
     """
     suites = list(results["suites"])
     cols = [*suites, "avg"] if len(suites) > 1 else suites
-    col_names = [*suites, "average"] if len(suites) > 1 else suites
+    # more than 4 columns (the single-task setting's ten tasks): T0, T1, ... in the tables' order, as
+    # the paper's Table 1, and on the right the first comparison per column with every average
+    many = len(suites) > 4
+    col_names = ([f"T{i}" for i in range(len(suites))] if many else suites) + (
+        ["average"] if len(suites) > 1 else []
+    )
     display = {v["label"]: v.get("display", v["label"]) for v in results["variants"]}
     arms = results["statistics"]["arms"]
     labels = [lab for lab in display if lab in arms]
     comps = results["statistics"]["comparisons"]
-    fig = _new_figure((11, 4.2))
-    ax, axd = fig.subplots(1, 2, width_ratios=[1.25, 1])
+    fig = _new_figure((14, 5.2) if many else (11, 4.2))
+    ax, axd = fig.subplots(1, 2, width_ratios=[1.6 if many else 1.25, 1])
     width = 0.8 / max(len(labels), 1)
     for i, lab in enumerate(labels):
         color = _arm_color(lab, i)
@@ -268,10 +273,19 @@ def plot_comparison(results: Mapping, path) -> Path:
     ax.set_ylabel("success rate (%)")
     ax.set_title("success per arm (bar: mean over seeds, dots: seeds)", fontsize=10)
     top = max((100 * max(e["per_seed"]) for lab in labels for e in arms[lab].values() if e), default=100)
-    ax.set_ylim(0, min(100, 1.3 * top + 2))  # room for the legend above the bars
-    ax.legend(fontsize=8, frameon=False, loc="upper left", ncol=2)
+    if many:  # the legend below the axis: the bars may reach the top in any column
+        ax.set_ylim(0, 100)
+        ax.set_xlabel("task (T0, T1, ...: the tables' order)")
+        ax.legend(
+            fontsize=8, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=len(labels)
+        )
+    else:
+        ax.set_ylim(0, min(100, 1.3 * top + 2))  # room for the legend above the bars
+        ax.legend(fontsize=8, frameon=False, loc="upper left", ncol=2)
     ax.grid(axis="y", alpha=0.3)
     rows = [(c, col, name) for c in comps for col, name in zip(cols, col_names) if c.get(col)]
+    if many:
+        rows = [r for r in rows if r[0] is comps[0] and r[1] != "avg"] + [r for r in rows if r[1] == "avg"]
     for k, (c, col, _name) in enumerate(rows):
         e = c[col]
         y = len(rows) - 1 - k

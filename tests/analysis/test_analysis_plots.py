@@ -50,3 +50,31 @@ def test_attention_overlay(tmp_path):
         tmp_path / "att.png",
     )
     assert _is_png(path)
+
+
+def test_comparison_figure_with_ten_tasks_names_them_t0_to_t9(tmp_path, monkeypatch):
+    """The single-task setting's ten strata: columns T0..T9 and the average (the tables' order, as the
+    paper's Table 1), and on the right the first comparison per task with every comparison's average."""
+    import copy
+    from pathlib import Path
+
+    from tclewm_rl.analysis import plots
+    from tclewm_rl.analysis.results_files import figure_input, load_results
+
+    rec = load_results(Path(__file__).resolve().parents[2] / "results" / "decisive-2026-12-17")
+    tasks = [f"long/task_{i}" for i in range(10)]
+    many = {**copy.deepcopy(rec), "setting": "single-task", "strata": tasks}
+    many["counts"] = {lab: {t: by["spatial"] for t in tasks} for lab, by in rec["counts"].items()}
+    figs = []
+    real = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figs.append(fig) or real(fig, path))
+    assert _is_png(plots.plot_comparison(figure_input(many), tmp_path / "ten.png"))
+    assert _is_png(plots.plot_comparison(figure_input(rec), tmp_path / "two.png"))
+    (bars, forest), (bars2, forest2) = (f.axes[:2] for f in figs)
+    assert [t.get_text() for t in bars.get_xticklabels()] == [*(f"T{i}" for i in range(10)), "average"]
+    rows = [t.get_text() for t in forest.get_yticklabels()][::-1]  # top to bottom
+    assert rows[:10] == [f"TC-LeWM − Raw LeWM, T{i}" for i in range(10)] and len(rows) == 10 + 3
+    assert all(r.endswith(", average") for r in rows[10:])
+    # two suites keep their names and every comparison per column
+    assert [t.get_text() for t in bars2.get_xticklabels()] == ["spatial", "goal", "average"]
+    assert len(forest2.get_yticklabels()) == 3 * 3
