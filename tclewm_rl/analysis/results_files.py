@@ -271,7 +271,9 @@ def results_tables(rec: Mapping[str, Any]) -> str:
     summ = {lab: arm_summary(arm) for lab, arm in arms.items()}
     comps = [(a, b, compare_arms(arms[a], arms[b])) for a, b in rec["comparisons"]]
     cols = [*strata, "avg"] if len(strata) > 1 else strata
-    names = [*strata, "average"] if len(strata) > 1 else strata
+    # more than 4 strata are also T0, T1, ... (the figure's columns, as the paper's Table 1)
+    tagged = [f"T{i} {st}" for i, st in enumerate(strata)] if len(strata) > 4 else strata
+    names = [*tagged, "average"] if len(strata) > 1 else strata
 
     def arm_entry(lab, col):
         s = summ[lab]

@@ -75,6 +75,11 @@ def test_comparison_figure_with_ten_tasks_names_them_t0_to_t9(tmp_path, monkeypa
     rows = [t.get_text() for t in forest.get_yticklabels()][::-1]  # top to bottom
     assert rows[:10] == [f"TC-LeWM − Raw LeWM, T{i}" for i in range(10)] and len(rows) == 10 + 3
     assert all(r.endswith(", average") for r in rows[10:])
+    # the tables' rows carry the same T0..T9 (their order is the figure's)
+    from tclewm_rl.analysis.results_files import results_tables
+
+    table = results_tables(many)
+    assert "| T0 long/task_0 |" in table and "| T9 long/task_9 |" in table and "| average |" in table
     # two suites keep their names and every comparison per column
     assert [t.get_text() for t in bars2.get_xticklabels()] == ["spatial", "goal", "average"]
     assert len(forest2.get_yticklabels()) == 3 * 3
