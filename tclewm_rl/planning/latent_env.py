@@ -35,6 +35,7 @@ and zeroes ``plan_step``.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 
 import torch
@@ -183,8 +184,12 @@ class LatentPlanningEnv(ModelBasedEnvBase):
 
     def autocast(self):
         """The context the predictor runs in: bf16 autocast for ``precision="bf16"``, else none.
-        Entered in every reset and step (autocast is per thread: a planner's worker threads too)."""
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
+        Entered in every reset and step (autocast is per thread: a planner's worker threads too).
+        fp32 gets a null context, not ``torch.autocast(enabled=False)``, whose entering and leaving
+        cost about 3 % of an fp32 planning call at 1 thread (the EPYC, idle, 2026-12-24)."""
+        if self.precision != "bf16":
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
     def train(self, mode: bool = True) -> LatentPlanningEnv:
         """The env itself may change mode; the predictor stays in eval mode (planning needs it)."""
