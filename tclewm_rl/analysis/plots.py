@@ -239,9 +239,11 @@ def plot_comparison(results: Mapping, path) -> Path:
     """
     suites = list(results["suites"])
     cols = [*suites, "avg"] if len(suites) > 1 else suites
-    # more than 4 columns (the single-task setting's ten tasks): T0, T1, ... in the tables' order, as
-    # the paper's Table 1, and on the right the first comparison per column with every average
-    many = len(suites) > 4
+    # many columns (the single-task setting's ten tasks): T0, T1, ... in the tables' order, as the
+    # paper's Table 1, and on the right the first comparison per column with every average
+    from tclewm_rl.analysis.results_files import MANY_STRATA
+
+    many = len(suites) > MANY_STRATA
     col_names = ([f"T{i}" for i in range(len(suites))] if many else suites) + (
         ["average"] if len(suites) > 1 else []
     )

@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import statistics
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ from typing import Any
 from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms, wilson_interval
 
 __all__ = [
+    "MANY_STRATA",
     "RESULTS_FORMAT",
     "RESULTS_NAME",
     "arms_from_results",
@@ -65,6 +67,8 @@ __all__ = [
 
 RESULTS_FORMAT = "tclewm-rl/results/1"
 RESULTS_NAME = "results.json"
+# more strata than this: tables get a row per stratum, rows and figure columns the tags T0, T1, ...
+MANY_STRATA = 4
 _MINUS = "\u2212"
 
 
@@ -271,8 +275,8 @@ def results_tables(rec: Mapping[str, Any]) -> str:
     summ = {lab: arm_summary(arm) for lab, arm in arms.items()}
     comps = [(a, b, compare_arms(arms[a], arms[b])) for a, b in rec["comparisons"]]
     cols = [*strata, "avg"] if len(strata) > 1 else strata
-    # more than 4 strata are also T0, T1, ... (the figure's columns, as the paper's Table 1)
-    tagged = [f"T{i} {st}" for i, st in enumerate(strata)] if len(strata) > 4 else strata
+    # many strata are also T0, T1, ... (the figure's columns, as the paper's Table 1)
+    tagged = [f"T{i} {st}" for i, st in enumerate(strata)] if len(strata) > MANY_STRATA else strata
     names = [*tagged, "average"] if len(strata) > 1 else strata
 
     def arm_entry(lab, col):
@@ -296,7 +300,7 @@ def results_tables(rec: Mapping[str, Any]) -> str:
         else f"training seed {seeds[0]} [{ci_name}]"
     )
     lines = [f"Success ({head}; successes / rollouts):", ""]
-    transpose = rec.get("setting") == "single-task" or len(strata) > 4
+    transpose = rec.get("setting") == "single-task" or len(strata) > MANY_STRATA
     labels = list(arms)
     if not transpose:
         lines += ["| Method | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(cols)]
@@ -491,9 +495,8 @@ def representation_table(rec: Mapping[str, Any]) -> str:
             if not xs:
                 cells.append("–")
                 continue
-            m = sum(xs) / len(xs)
-            sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
-            cells.append(f"{m:.3f} ± {sd:.3f} ({len(xs)})")
+            sd = statistics.stdev(xs) if len(xs) > 1 else 0.0  # sample SD over the units
+            cells.append(f"{statistics.fmean(xs):.3f} ± {sd:.3f} ({len(xs)})")
         lines.append(f"| {names.get(k, k)} (`{k}`) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -304,20 +304,19 @@ def bare_cem_plan(
         if keep_mean:
             actions[:1] = mean
         actions = torch.maximum(torch.minimum(actions, high), low)
-        with env.autocast():  # the env's precision (bf16 autocast or none)
+        with env.autocast():  # the env's precision (bf16 autocast or none) for the whole rollout
             mods = net.action_modulations(actions).to(env.modulation_dtype)  # [N, H, depth, 6D]: all at once
-        z, m, a, n = z0, m0, a0, n0
-        for t in range(H):
-            m = torch.cat([m, mods[:, t : t + 1]], dim=1)  # [N, h, depth, 6D]
-            a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
-            with env.autocast():
+            z, m, a, n = z0, m0, a0, n0
+            for t in range(H):
+                m = torch.cat([m, mods[:, t : t + 1]], dim=1)  # [N, h, depth, 6D]
+                a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
                 z_next = net.predict_next(z, m, n, shared=shared_prefix(z, a)).float()  # [N, D]
-            z, m, a, n = (
-                torch.cat([z[:, 1:], z_next[:, None]], dim=1),
-                m[:, 1:],
-                a[:, 1:],
-                (n + 1).clamp(max=h),
-            )
+                z, m, a, n = (
+                    torch.cat([z[:, 1:], z_next[:, None]], dim=1),
+                    m[:, 1:],
+                    a[:, 1:],
+                    (n + 1).clamp(max=h),
+                )
         cost = (z_next - goal).square().sum(-1)  # [N]
         top = cost.topk(K, largest=False).indices
         best = actions[top]
