@@ -76,8 +76,8 @@ class PlanConfig:
     )
     planner_workers: int = _f(
         1,
-        "Python threads stepping the CEM candidates, one torch thread each (2 with --compile-planner: "
-        "the fastest call on 2 cores)",
+        "Python threads stepping the CEM candidates, one torch thread each (with --compile-planner; "
+        "since 2026-12-24 no faster than 2 torch threads on 2 cores: docs/planning.md, Speed)",
     )
     planner_precision: str = _f(
         "fp32",
@@ -319,6 +319,9 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
 RECORDS_NAME = "records.jsonl"
 _RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations", "candidates",
                     "top_k", "seed", "compile_planner", "planner_workers", "planner_precision")  # fmt: skip
+# settings added after records were first written, with the value every record written before had:
+# a records file without the field resumes as if it held this value
+_SETTING_DEFAULTS = {"planner_precision": "fp32"}
 
 
 def checked_tasks(cfg: PlanConfig) -> list[str]:
@@ -347,8 +350,6 @@ def record_settings(cfg: PlanConfig, fields: tuple[str, ...] = _RECORD_SETTINGS)
     from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
 
     out = {f: getattr(cfg, f) for f in fields}
-    if out.get("planner_precision") == "fp32":  # the only precision before it was a setting: records
-        del out["planner_precision"]  # written then, without the field, resume as they are
     out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint)) if cfg.wm_checkpoint else None
     out["image_size"] = None if cfg.wm_checkpoint else cfg.image_size
     return json.loads(json.dumps(out))
@@ -361,7 +362,8 @@ def _pair_key(rec: dict) -> tuple:
 def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]:
     """The records of an unfinished run in ``path`` by ``key(record)`` (a goal pair's: k, task,
     init state, method); the file's first line holds that run's settings, and records of other
-    settings are refused. A line cut short by a kill is dropped (its record is made again)."""
+    settings are refused. A line cut short by a kill is dropped (its record is made again). A setting
+    added since the file was written (``_SETTING_DEFAULTS``) is read there as its old value."""
     if not path.is_file():
         return {}
     lines = []
@@ -373,7 +375,8 @@ def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]
     out = {}
     for rec in lines:
         if "settings" in rec:
-            if rec["settings"] != settings:
+            stored = {**{f: v for f, v in _SETTING_DEFAULTS.items() if f in settings}, **rec["settings"]}
+            if stored != settings:
                 raise ValueError(
                     f"{path} holds the records of a run with other settings ({rec['settings']}); pass "
                     "--overwrite to start over, or the same settings to resume it"

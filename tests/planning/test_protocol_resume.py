@@ -50,5 +50,18 @@ def test_planner_precision_is_checked_and_kept_in_the_records_settings():
         PlanConfig(suite="smoke", methods=["noop"], planner_precision="fp16")
     fp32 = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
     bf16 = record_settings(PlanConfig(suite="smoke", methods=["noop"], planner_precision="bf16"))
-    # fp32 records look as they did before the setting existed (older records.jsonl resume as they are)
-    assert "planner_precision" not in fp32 and bf16 == {**fp32, "planner_precision": "bf16"}
+    assert fp32["planner_precision"] == "fp32" and bf16 == {**fp32, "planner_precision": "bf16"}
+
+
+def test_records_written_before_a_setting_existed_resume_with_its_old_value(tmp_path):
+    from tclewm_rl.planning.protocol import read_records, record_settings
+
+    fp32 = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
+    bf16 = record_settings(PlanConfig(suite="smoke", methods=["noop"], planner_precision="bf16"))
+    old = {f: v for f, v in fp32.items() if f != "planner_precision"}  # fp32 was the only precision
+    rec = {"k": 8, "task": "pick_place_bowl", "init_state": 0, "method": "noop", "success": False}
+    path = tmp_path / RECORDS_NAME
+    path.write_text(json.dumps({"settings": old}) + "\n" + json.dumps(rec) + "\n")
+    assert list(read_records(path, fp32).values()) == [rec]
+    with pytest.raises(ValueError, match="other settings"):
+        read_records(path, bf16)
