@@ -8,8 +8,8 @@
         # the baselines alone need no world model
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan --resume
         # a killed run: only the pairs records.jsonl lacks
-    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --compile-planner --planner-workers 2
-        # compiled planning path, candidates split over 2 threads: the fastest call on 2 cores
+    python examples/plan.py --wm-checkpoint runs/wm --suite spatial --compile-planner
+        # the compiled planning path: the fastest call on 2 cores (docs/planning.md, Speed)
     python examples/plan.py --protocol task --wm-checkpoint runs/wm --suite spatial --ks 20 \
         --rollouts-per-task 10 --out runs/plan_task
         # whole tasks: follow the expert's subgoal images every k steps, the task's own success

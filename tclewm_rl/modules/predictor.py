@@ -10,6 +10,8 @@ LeWM projector MLP (with BatchNorm) close it. Output t is the prediction ẑ_{t+
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -99,6 +101,9 @@ class ARPredictor(nn.Module):
         torch.Size([5, 4, 16])
     """
 
+    # predict_next takes the window's modulations one per token as well (the latent env's state)
+    takes_token_modulations = True
+
     def __init__(
         self,
         *,
@@ -145,7 +150,7 @@ class ARPredictor(nn.Module):
         return torch.stack([block.modulation(c) for block in self.blocks], dim=-2)
 
     def predict_next(
-        self, z: Tensor, mod: Tensor, num_valid: Tensor | None = None, *, shared: int = 0
+        self, z: Tensor, mod: Tensor | Sequence[Tensor], num_valid: Tensor | None = None, *, shared: int = 0
     ) -> Tensor:
         """ẑ for the frame after a window: z [*, T, D], mod [*, T, depth, 6·D] → [*, D] (T <= h).
 
@@ -155,6 +160,11 @@ class ARPredictor(nn.Module):
         the valid frames get positions 0..n-1, as in :meth:`forward` on the n frames alone. That
         is how a batch whose rows have different context lengths (episode starts) is stepped;
         where every row holds the same n, the last n frames alone are computed.
+
+        ``mod`` may also be a sequence of the T tokens' modulations, [*, depth, 6·D] each, oldest
+        first: the latent planning env keeps its window so, so that sliding it copies nothing
+        (``takes_token_modulations``). Compiled (:meth:`compile_planning`), they are stacked inside
+        the fused graph; eager, stacked first.
 
         ``shared`` = P: the caller vouches that the first P of the T tokens (latent and modulation)
         are the same in every row (:func:`shared_prefix` counts them from the latents and the
@@ -183,13 +193,25 @@ class ARPredictor(nn.Module):
                 f"expected latents [*, T, {self.latent_dim}] with 1 <= T <= h={self.num_frames}, "
                 f"got {tuple(z.shape)}"
             )
-        if tuple(mod.shape) != (*batch, T, depth, 6 * D):
+        mods = None  # the window's modulations token by token, where given so and compiled
+        if isinstance(mod, (list, tuple)):
+            if len(mod) != T or any(tuple(m.shape) != (*batch, depth, 6 * D) for m in mod):
+                raise ValueError(
+                    f"expected T={T} modulations [*, depth, 6·D] = {(*batch, depth, 6 * D)}, one per "
+                    f"token, got {[tuple(m.shape) for m in mod]}"
+                )
+            mods = [m.reshape(-1, depth, 6 * D) for m in mod]
+            mod = None
+            if getattr(self, "_compiled", None) is None:  # eager: one window tensor
+                mod, mods = torch.stack(mods, dim=1), None
+        elif tuple(mod.shape) != (*batch, T, depth, 6 * D):
             raise ValueError(
                 f"expected modulations [*, T, depth, 6·D] = {(*batch, T, depth, 6 * D)} (from "
                 f"modulations(c)), got {tuple(mod.shape)}"
             )
+        else:
+            mod = mod.reshape(-1, T, depth, 6 * D)
         z = z.reshape(-1, T, D)  # [B', T, D]
-        mod = mod.reshape(-1, T, depth, 6 * D)
         mask = mask_last = None  # None: every slot is a frame (causal attention, positions 0..T-1)
         if num_valid is not None:
             n = num_valid.reshape(-1, 1).to(device=z.device, dtype=torch.long)  # [B', 1]
@@ -203,14 +225,23 @@ class ARPredictor(nn.Module):
                 # slots, no mask), as forward on the n frames does
                 shared -= T - int(n[0])  # the padding slots dropped from the front
                 T = int(n[0])
-                z, mod, num_valid = z[:, -T:], mod[:, -T:], None
+                z, num_valid = z[:, -T:], None
+                mod, mods = (mod[:, -T:], None) if mods is None else (None, mods[-T:])
         P = min(max(int(shared), 0), T - 1) if num_valid is None and self.share_prefix else 0
         if P and z.shape[0] > 1:
-            out = self._compiled_call("shared", self._predict_next_shared, z, mod, P)  # [B', D]
+            if mods is not None:  # compiled: the window is stacked inside the graph
+                out = self._compiled_call("shared_tokens", self._predict_next_shared_tokens, z, P, *mods)
+            else:
+                out = self._compiled_call("shared", self._predict_next_shared, z, mod, P)  # [B', D]
             return out.reshape(*batch, D)
         if num_valid is None:
-            out = self._compiled_call("full", self._predict_next_full, z, mod)
+            if mods is not None:
+                out = self._compiled_call("full_tokens", self._predict_next_full_tokens, z, *mods)
+            else:
+                out = self._compiled_call("full", self._predict_next_full, z, mod)
             return out.reshape(*batch, D)
+        if mods is not None:
+            mod = torch.stack(mods, dim=1)
         pos = torch.arange(T, device=z.device) - (T - n)  # [B', T]; < 0: padding
         valid = pos >= 0
         x = z + self.pos_embed[pos.clamp(min=0)].to(z.dtype)
@@ -220,6 +251,12 @@ class ARPredictor(nn.Module):
         mask = ((causal & valid[:, None, :]) | eye)[:, None]  # [B', 1, Tq, Tk]
         mask_last = valid[:, None, None, :]  # [B', 1, 1, Tk]
         return self._next_from(x, mod, mask, mask_last).reshape(*batch, D)
+
+    def _predict_next_full_tokens(self, z: Tensor, *mods: Tensor) -> Tensor:
+        return self._predict_next_full(z, torch.stack(mods, dim=1))
+
+    def _predict_next_shared_tokens(self, z: Tensor, P: int, *mods: Tensor) -> Tensor:
+        return self._predict_next_shared(z, torch.stack(mods, dim=1), P)
 
     def _predict_next_full(self, z: Tensor, mod: Tensor) -> Tensor:
         """:meth:`predict_next` of full windows z [B', T, D] (every slot a frame): [B', D]."""
@@ -317,10 +354,10 @@ class ARPredictor(nn.Module):
                 m = mask if S > 1 else None  # one suffix token sees every key
             k = torch.cat([kp.expand(B, -1, -1, -1), ks], dim=2)  # [B', heads, T, dh]
             v = torch.cat([vp.expand(B, -1, -1, -1), vs], dim=2)
-            xs = xs + gate1 * _attn_out(block.attn, F.scaled_dot_product_attention(qs, k, v, attn_mask=m))
+            xs = xs + gate1 * _attn_out(block.attn, _sdpa(qs, k, v, m))
             xs = xs + gate2 * block.mlp(block.norm2(xs) * (1 + scale2) + shift2)
             if not last:  # the prefix's own tokens, for the next block's keys and values
-                op = F.scaled_dot_product_attention(qp, kp, vp, is_causal=P > 1)
+                op = _sdpa(qp, kp, vp, causal=P > 1)
                 xp = xp + gate1p * _attn_out(block.attn, op)
                 xp = xp + gate2p * block.mlp(block.norm2(xp) * (1 + scale2p) + shift2p)
         return self.projector(self.norm(xs))[:, -1]  # [B', D]
@@ -414,13 +451,36 @@ def _attend(attn: nn.Module, hq: Tensor, hkv: Tensor, mask: Tensor | None) -> Te
         q = q.view(B, Tq, attn.heads, attn.dim_head).transpose(1, 2)  # [B', heads, Tq, dh]
         kv = F.linear(hkv, w[inner:], None if b is None else b[inner:])
         k, v = kv.view(B, T, 2, attn.heads, attn.dim_head).permute(2, 0, 3, 1, 4).unbind(0)
-    if mask is None:
-        # Tq == T: causal; Tq == 1: the last query sees every key
-        out = F.scaled_dot_product_attention(q, k, v, is_causal=Tq == T and T > 1)
-    else:
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    # mask None: Tq == T is causal, Tq == 1 (the last query) sees every key
+    out = _sdpa(q, k, v, mask, causal=mask is None and Tq == T and T > 1)
     out = out.transpose(1, 2).reshape(B, Tq, inner)
     return attn.proj_drop(attn.proj(out))
+
+
+# key lengths up to this are attended by broadcasting (planning's windows: h = 3), longer ones by
+# F.scaled_dot_product_attention
+_SHORT_KEYS = 4
+
+
+def _sdpa(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, *, causal: bool = False) -> Tensor:
+    """``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)`` (boolean mask,
+    True = attend; causal with as many queries as keys): q [B', heads, Tq, dh], k and v
+    [B', heads, Tk, dh] → [B', heads, Tq, dh].
+
+    For the few keys of a planning window (Tk <= 4) the scores and the weighted sum are products
+    broadcast over [Tq, Tk] and summed, not batched matrix products: at 300 candidates × 4 heads ×
+    3 tokens the attention kernel's own cost dominates the tiny arithmetic, and these few
+    element-wise operations fuse into one kernel under torch.compile. Equal to the kernel to float
+    rounding (tested)."""
+    Tq, Tk = q.shape[-2], k.shape[-2]
+    if Tk > _SHORT_KEYS:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+    s = (q.unsqueeze(-2) * k.unsqueeze(-3)).sum(-1) * q.shape[-1] ** -0.5  # [B', heads, Tq, Tk]
+    if causal:
+        mask = torch.ones(Tq, Tk, dtype=torch.bool, device=q.device).tril()
+    if mask is not None:
+        s = s.masked_fill(~mask, float("-inf"))
+    return (s.softmax(-1).unsqueeze(-1) * v.unsqueeze(-3)).sum(-2)
 
 
 class ActionConditionedPredictor(nn.Module):
@@ -442,6 +502,8 @@ class ActionConditionedPredictor(nn.Module):
         >>> net(torch.randn(2, 4, 16), torch.randn(2, 4, 28), targets_only=True).shape
         torch.Size([2, 3, 16])
     """
+
+    takes_token_modulations = True  # as ARPredictor.predict_next
 
     def __init__(self, action_embedder: nn.Module, predictor: ARPredictor) -> None:
         super().__init__()
@@ -482,9 +544,10 @@ class ActionConditionedPredictor(nn.Module):
         return self
 
     def predict_next(
-        self, latent: Tensor, modulation: Tensor, num_valid: Tensor | None = None, *, shared: int = 0
+        self, latent: Tensor, modulation, num_valid: Tensor | None = None, *, shared: int = 0
     ) -> Tensor:
-        """ẑ after a window of latents [*, T, D] with its actions' modulations: see
+        """ẑ after a window of latents [*, T, D] with its actions' modulations (a tensor, or one per
+        token): see
         :meth:`ARPredictor.predict_next` (``shared``: :func:`shared_prefix`). Equal to
         ``self(latent, action)[..., -1, :]`` in eval mode with ``modulation = action_modulations(action)``."""
         return self.predictor.predict_next(latent, modulation, num_valid, shared=shared)

@@ -77,8 +77,9 @@ class LatentCEMPlanner(CEMPlanner):
         workers: Python threads that step the candidates (``rollout="step"``), each its share of
             them with one torch thread (the plan is the same to float rounding). Where the
             predictor's planning path is compiled (``compile_planning(threads=1)``), a thread holds
-            the GIL only between fused graphs, and 2 workers beat 2 torch threads (the Speed section
-            of docs/planning.md); eager, the Python between the many small operations holds it.
+            the GIL only between fused graphs; eager, the Python between the many small operations
+            holds it. Since the compiled graphs fuse the window's attention, 2 torch threads are as
+            fast on 2 cores (the Speed section of docs/planning.md).
         plan_key, prev_plan_key, is_init_key: where the plan is written, the previous plan read,
             and the reset flag read.
 
@@ -293,7 +294,8 @@ def bare_cem_plan(
     N, K, H, A, h = num_candidates, top_k, planning_horizon, env.action_dim, env.history
     low, high = env.action_spec.space.low, env.action_spec.space.high
     z0 = start.get(CTX_LATENT).expand(N, h, env.latent_dim)
-    m0 = start.get(CTX_MODULATION).expand(N, *start.get(CTX_MODULATION).shape)
+    ctx_mod = start.get(CTX_MODULATION)  # the context tokens' modulations, as the env keeps them
+    m0 = [ctx_mod.get(str(i)).expand(N, *ctx_mod.get(str(i)).shape) for i in range(h - 1)]
     a0 = start.get(CTX_ACTION).expand(N, h - 1, A)  # the context's blocks, for shared_prefix
     n0 = start.get(CTX_VALID).expand(N, 1)
     goal = start.get(GOAL_LATENT)
@@ -308,12 +310,13 @@ def bare_cem_plan(
             mods = net.action_modulations(actions).to(env.modulation_dtype)  # [N, H, depth, 6D]: all at once
             z, m, a, n = z0, m0, a0, n0
             for t in range(H):
-                m = torch.cat([m, mods[:, t : t + 1]], dim=1)  # [N, h, depth, 6D]
+                m = [*m, mods[:, t]]  # the window's h modulations [N, depth, 6D], one per token
                 a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
-                z_next = net.predict_next(z, m, n, shared=shared_prefix(z, a)).float()  # [N, D]
+                window = m if env._takes_tokens else torch.stack(m, dim=1)  # [N, h, depth, 6D]
+                z_next = net.predict_next(z, window, n, shared=shared_prefix(z, a)).float()  # [N, D]
                 z, m, a, n = (
                     torch.cat([z[:, 1:], z_next[:, None]], dim=1),
-                    m[:, 1:],
+                    m[1:],
                     a[:, 1:],
                     (n + 1).clamp(max=h),
                 )

@@ -6,7 +6,7 @@ State (per row; h = the predictor's history, D its width, A = k·7 the stacked a
 | --- | --- | --- |
 | ``"ctx_latent"`` | [h, D] | the last h latents, oldest first; the first h − n slots are padding |
 | ``"ctx_action"`` | [h − 1, A] | the (z-scored) action blocks taken after the first h − 1 of them |
-| ``"ctx_modulation"`` | [h − 1, depth, 6·D] | their AdaLN modulations: a cache computed at reset |
+| ``"ctx_modulation"`` | ``"0"``..``"h−2"``: [depth, 6·D] each | their AdaLN modulations, cached at reset |
 | ``"ctx_valid"`` | int64 [1] | n, the latent slots that hold frames (1..h; fewer at an episode start) |
 | ``"goal_latent"`` | [D] | the latent of the goal image |
 | ``"plan_step"`` | int64 [1] | planning steps taken since reset |
@@ -18,7 +18,9 @@ window. The reward is −‖ẑ − z_goal‖² at the step that reaches ``horiz
 terminates. The predictor runs in eval mode (:meth:`train` keeps it there), so no BatchNorm pools
 statistics over candidates and dropout does not randomise their ranking, and through its
 incremental path (:meth:`~tclewm_rl.modules.ARPredictor.predict_next`): each step embeds and
-modulates only the new action, and the modulations of the older ones travel in the state. The
+modulates only the new action, and the modulations of the older ones travel in the state, one
+entry per token, so that sliding the window moves references instead of copying it (a window
+tensor copied at every step cost about 10 % of a compiled planning call). The
 leading tokens of the window that are the same in every row (a planner's candidates all start
 from one context) are computed once per step (``predict_next``'s ``shared``, counted by
 :func:`~tclewm_rl.modules.predictor.shared_prefix` from the latents and the actions).
@@ -153,11 +155,16 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         self.latent_dim = D = int(predictor.latent_dim)
         self.action_dim = A
         mod_shape = tuple(predictor.modulation_shape)
+        # whether predict_next takes the window's modulations as one per token (ARPredictor does);
+        # otherwise they are stacked into [*, h, *modulation_shape] for it
+        self._takes_tokens = bool(getattr(predictor, "takes_token_modulations", False))
         self.observation_spec = Composite(
             {
                 CTX_LATENT: Unbounded((h, D)),
                 CTX_ACTION: Unbounded((h - 1, A)),
-                CTX_MODULATION: Unbounded((h - 1, *mod_shape), dtype=self.modulation_dtype),
+                CTX_MODULATION: Composite(
+                    {str(i): Unbounded(mod_shape, dtype=self.modulation_dtype) for i in range(h - 1)}
+                ),
                 CTX_VALID: Bounded(1, h, (1,), dtype=torch.int64),
                 GOAL_LATENT: Unbounded((D,)),
                 PLAN_STEP: Unbounded((1,), dtype=torch.int64),
@@ -211,7 +218,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             {
                 CTX_LATENT: tensordict.get(CTX_LATENT),
                 CTX_ACTION: tensordict.get(CTX_ACTION),
-                CTX_MODULATION: mod,
+                CTX_MODULATION: _slots(mod.unbind(-len(self.predictor.modulation_shape) - 1), batch),
                 CTX_VALID: tensordict.get(CTX_VALID),
                 GOAL_LATENT: tensordict.get(GOAL_LATENT),
                 PLAN_STEP: torch.zeros(*batch, 1, dtype=torch.int64, device=self.device),
@@ -228,12 +235,16 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         n = tensordict.get(CTX_VALID)  # [*, 1]
         goal = tensordict.get(GOAL_LATENT)  # [*, D]
         step = tensordict.get(PLAN_STEP) + 1  # [*, 1]
+        h = self.history
         with torch.no_grad(), self.autocast():
             new_mod = self.predictor.action_modulations(action.unsqueeze(-2)).to(self.modulation_dtype)
-            mod = torch.cat([tensordict.get(CTX_MODULATION), new_mod], dim=z.dim() - 2)  # [*, h, ...]
+            ctx_mod = tensordict.get(CTX_MODULATION)
+            # the window's modulations, one per token, oldest first: [*, *modulation_shape] each
+            tokens = [ctx_mod.get(str(i)) for i in range(h - 1)] + [new_mod.squeeze(z.dim() - 2)]
+            mod = tokens if self._takes_tokens else torch.stack(tokens, dim=z.dim() - 2)  # [*, h, ...]
             ctx_action = tensordict.get(CTX_ACTION)
+            window = torch.cat([ctx_action, action.unsqueeze(-2)], dim=-2)  # [*, h, A]
             if self._takes_shared:  # the window's leading tokens that every row shares
-                window = torch.cat([ctx_action, action.unsqueeze(-2)], dim=-2)  # [*, h, A]
                 z_next = self.predictor.predict_next(z, mod, n, shared=shared_prefix(z, window))  # [*, D]
             else:
                 z_next = self.predictor.predict_next(z, mod, n)
@@ -244,8 +255,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         return TensorDict(
             {
                 CTX_LATENT: torch.cat([z[..., 1:, :], z_next.unsqueeze(-2)], dim=-2),
-                CTX_ACTION: torch.cat([ctx_action[..., 1:, :], action.unsqueeze(-2)], dim=-2),
-                CTX_MODULATION: mod[(slice(None),) * (z.dim() - 2) + (slice(1, None),)],
+                CTX_ACTION: window[..., 1:, :],
+                CTX_MODULATION: _slots(tokens[1:], tensordict.batch_size),  # slid: no copy
                 CTX_VALID: (n + 1).clamp(max=self.history),
                 GOAL_LATENT: goal,
                 PLAN_STEP: step,
@@ -257,6 +268,12 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             batch_size=tensordict.batch_size,
             device=self.device,
         )
+
+
+def _slots(tokens, batch) -> TensorDict:
+    """The ``"ctx_modulation"`` entry: the context tokens' modulations as ``"0"``, ``"1"``, ...,
+    oldest first (references, not copies)."""
+    return TensorDict({str(i): t for i, t in enumerate(tokens)}, batch_size=batch)
 
 
 def make_start(

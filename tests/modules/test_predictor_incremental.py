@@ -87,6 +87,18 @@ def _perturb(module):
                 m.modulation[-1].weight.copy_(torch.randn(m.modulation[-1].weight.shape, generator=g) * 0.3)
 
 
+def test_modulations_one_per_token_equal_the_window_tensor():
+    pred = _perturbed(2)
+    z, c = torch.randn(4, 3, 16), torch.randn(4, 3, 16)
+    mod = pred.modulations(c)  # [4, 3, depth, 6D]
+    tokens = list(mod.unbind(1))
+    assert torch.equal(pred.predict_next(z, tokens), pred.predict_next(z, mod))  # eager: stacked first
+    n = torch.tensor([1, 2, 3, 3])
+    assert torch.equal(pred.predict_next(z, tokens, n), pred.predict_next(z, mod, n))
+    with pytest.raises(ValueError, match="one per token"):
+        pred.predict_next(z, [t[:, :1] for t in tokens])
+
+
 def test_incremental_path_refuses_training_mode_and_bad_shapes():
     pred = _perturbed().train()
     z, c = torch.randn(2, 3, 16), torch.randn(2, 3, 16)
@@ -210,6 +222,16 @@ def test_the_compiled_planning_path_equals_the_eager_one():
         assert set(pred._compiled) == {"modulations", "full", "shared"}  # the masked path is not compiled
         for k in eager:
             torch.testing.assert_close(compiled[k], eager[k], rtol=1e-5, atol=1e-5)
+        # the window's modulations one per token (the latent env's state): stacked inside the graph
+        tokens = list(cmod.unbind(1))
+        by_token = {"full": net.predict_next(z, tokens), "shared": net.predict_next(z, tokens, shared=1),
+                    "short": net.predict_next(z, tokens, torch.full((B,), 2)),
+                    "masked": net.predict_next(z, tokens, torch.tensor([1, 2, 3, 3, 2, 1]))}  # fmt: skip
+        assert {"full_tokens", "shared_tokens"} <= set(pred._compiled)
+        for k in eager:
+            torch.testing.assert_close(by_token[k], eager[k], rtol=1e-5, atol=1e-5)
+        with pytest.raises(ValueError, match="one per token"):
+            net.predict_next(z, tokens[:2])
         with pytest.raises(ValueError, match="k stacked 7-D actions"):
             net.action_modulations(torch.randn(B, 3, 27))
         # a pickled (or deep-copied) compiled predictor leaves its graphs behind and compiles its own
@@ -220,3 +242,22 @@ def test_the_compiled_planning_path_equals_the_eager_one():
         torch.testing.assert_close(back.predict_next(z, cmod), eager["full"], rtol=1e-5, atol=1e-5)
         net.compile_planning(False)
         assert pred._compiled is None and torch.equal(net.predict_next(z, mod), eager["full"])
+
+
+@pytest.mark.parametrize("Tk", [1, 2, 3, 4, 6])
+def test_short_window_attention_equals_the_attention_kernel(Tk):
+    from tclewm_rl.modules.predictor import _sdpa
+
+    F = torch.nn.functional
+    g = torch.Generator().manual_seed(Tk)
+    q, k, v = (torch.randn(5, 2, Tk, 8, generator=g) for _ in range(3))
+    ref = F.scaled_dot_product_attention(q, k, v, is_causal=Tk > 1)
+    torch.testing.assert_close(_sdpa(q, k, v, causal=Tk > 1), ref, rtol=1e-5, atol=1e-6)
+    last = q[:, :, -1:]  # the last query over every key
+    torch.testing.assert_close(_sdpa(last, k, v), F.scaled_dot_product_attention(last, k, v))
+    # a boolean mask per row (True: attend), as the left-padded path builds, each query sees itself
+    mask = torch.rand(5, 1, Tk, Tk, generator=g) > 0.5
+    mask |= torch.eye(Tk, dtype=torch.bool)
+    ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    torch.testing.assert_close(_sdpa(q, k, v, mask), ref, rtol=1e-5, atol=1e-6)
+    assert (_sdpa(q, k, v) - _sdpa(q, k, v, causal=True)).abs().max() > 1e-3 or Tk == 1  # the mask matters

@@ -81,6 +81,24 @@ class _Replay:
         return td
 
 
+def test_sliding_the_window_moves_the_cached_modulations_without_copying(small_predictor):
+    from tclewm_rl.planning import CTX_MODULATION
+
+    env = LatentPlanningEnv(small_predictor, -torch.ones(28), torch.ones(28), horizon=4)
+    start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
+    assert list(start[CTX_MODULATION].keys()) == ["0", "1"]  # oldest first, one per context token
+    with torch.no_grad():
+        want = small_predictor.action_modulations(start["ctx_action"])  # [2, depth, 6D]
+    torch.testing.assert_close(torch.stack([start[CTX_MODULATION, "0"], start[CTX_MODULATION, "1"]]), want)
+    td = start.clone(False).set("action", torch.rand(28) * 2 - 1)
+    nxt = env.step(td)["next"]
+    # the newer token moved to the older slot by reference; the new action's modulation is the newest
+    assert nxt[CTX_MODULATION, "0"].data_ptr() == start[CTX_MODULATION, "1"].data_ptr()
+    with torch.no_grad():
+        new = small_predictor.action_modulations(td["action"][None])[0]
+    torch.testing.assert_close(nxt[CTX_MODULATION, "1"], new)
+
+
 def test_predictor_stays_in_eval_mode(small_predictor):
     env = _env(small_predictor)
     env.train()
