@@ -312,7 +312,7 @@ def bare_cem_plan(
             for t in range(H):
                 m = [*m, mods[:, t]]  # the window's h modulations [N, depth, 6D], one per token
                 a = torch.cat([a, actions[:, t : t + 1]], dim=1)  # [N, h, A]: the window's blocks
-                window = m if env._takes_tokens else torch.stack(m, dim=1)  # [N, h, depth, 6D]
+                window = env.window_modulations(m)  # as predict_next takes the h tokens' modulations
                 z_next = net.predict_next(z, window, n, shared=shared_prefix(z, a)).float()  # [N, D]
                 z, m, a, n = (
                     torch.cat([z[:, 1:], z_next[:, None]], dim=1),

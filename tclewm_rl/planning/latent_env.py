@@ -189,6 +189,15 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         """The dtype of the cached modulations: the predictor's compute dtype."""
         return torch.bfloat16 if self.precision == "bf16" else torch.float32
 
+    def window_modulations(self, tokens: list[torch.Tensor]) -> list[torch.Tensor] | torch.Tensor:
+        """The window's modulations as the predictor's ``predict_next`` takes them, from the h
+        tokens' modulations ([*, *modulation_shape] each, oldest first): the list itself where the
+        predictor takes one per token (``takes_token_modulations``: sliding copies nothing), else
+        stacked into [*, h, *modulation_shape]."""
+        if self._takes_tokens:
+            return tokens
+        return torch.stack(tokens, dim=tokens[0].dim() - len(self.predictor.modulation_shape))
+
     def autocast(self):
         """The context the predictor runs in: bf16 autocast for ``precision="bf16"``, else none.
         Entered in every reset and step (autocast is per thread: a planner's worker threads too).
@@ -241,7 +250,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             ctx_mod = tensordict.get(CTX_MODULATION)
             # the window's modulations, one per token, oldest first: [*, *modulation_shape] each
             tokens = [ctx_mod.get(str(i)) for i in range(h - 1)] + [new_mod.squeeze(z.dim() - 2)]
-            mod = tokens if self._takes_tokens else torch.stack(tokens, dim=z.dim() - 2)  # [*, h, ...]
+            mod = self.window_modulations(tokens)
             ctx_action = tensordict.get(CTX_ACTION)
             window = torch.cat([ctx_action, action.unsqueeze(-2)], dim=-2)  # [*, h, A]
             if self._takes_shared:  # the window's leading tokens that every row shares

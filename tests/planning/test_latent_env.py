@@ -99,6 +99,14 @@ def test_sliding_the_window_moves_the_cached_modulations_without_copying(small_p
     torch.testing.assert_close(nxt[CTX_MODULATION, "1"], new)
 
 
+def test_window_modulations_are_what_each_predictor_takes(small_predictor, toy):
+    tokens = [torch.randn(5, 2, 96) for _ in range(3)]  # [B, depth, 6D] per token, oldest first
+    assert _env(small_predictor).window_modulations(tokens) is tokens  # one per token: no copy
+    toy_tokens = [torch.randn(5, 4) for _ in range(2)]  # the toy stacks its window: [B, h, D]
+    stacked = LatentPlanningEnv(toy, -torch.ones(4), torch.ones(4), horizon=2).window_modulations(toy_tokens)
+    torch.testing.assert_close(stacked, torch.stack(toy_tokens, dim=1))
+
+
 def test_predictor_stays_in_eval_mode(small_predictor):
     env = _env(small_predictor)
     env.train()
