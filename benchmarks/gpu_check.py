@@ -13,9 +13,14 @@
 4. Where two or more GPUs exist: ``GlobalBatchNorm1d`` over 2 NCCL ranks with unequal shards
    equals ``nn.BatchNorm1d`` on the concatenated batch (outputs, input gradients, running
    statistics, reduced weight gradients), as ``tests/trainers/test_data_parallel.py`` checks on gloo.
+5. Latent planning on the GPU (:func:`check_planning`): the MPC actor of a ``cpu``-preset world
+   model on the GPU steps a tensordict that stays on the CPU (as the simulator's do) and returns
+   its action and state there; TorchRL's planner and the bare loop give the same plan on the GPU;
+   and the seconds per planning call at LeWM's 300 x 30 x 5, fp32 and bf16 autocast (unless
+   ``--skip-speed``).
 
     bash scripts/gpu_check.sh                 # everything (this file: benchmarks/gpu_check.py)
-    bash scripts/gpu_check.sh --skip-speed    # checks 1, 2 and 4 only
+    bash scripts/gpu_check.sh --skip-speed    # no timings: checks 1, 2, 4 and 5 without its speed
 """
 
 from __future__ import annotations
@@ -149,6 +154,76 @@ def check_global_batchnorm() -> bool | None:
     return True
 
 
+def check_planning(device: str = "cuda", *, candidates: int = 300, iterations: int = 30, horizon: int = 5,
+                   calls: int = 5, speed: bool = True) -> bool:  # fmt: skip
+    """Check 5 on ``device`` (any torch device: the tests run it on the CPU at tiny settings)."""
+    import torch
+    from tensordict import TensorDict
+
+    from tclewm_rl import keys
+    from tclewm_rl.checkpoints import build_world_model
+    from tclewm_rl.modules import AdaLNZeroBlock, get_preset
+    from tclewm_rl.planning import LatentCEMPlanner, bare_cem_plan, make_latent_env, make_start
+    from tclewm_rl.planning.latent_env import GOAL_LATENT
+    from tclewm_rl.planning.mpc import make_mpc_actor
+
+    torch.manual_seed(0)
+    cfg = get_preset("cpu")
+    A = cfg.predictor.action_dim
+    wm = build_world_model(cfg, torch.zeros(keys.ACTION_DIM), torch.ones(keys.ACTION_DIM)).to(device).eval()
+    for m in wm["predictor"].module.modules():  # open the AdaLN-zero gates: the actions matter
+        if isinstance(m, AdaLNZeroBlock):
+            torch.nn.init.normal_(m.modulation[-1].weight, std=0.05)
+    D, size, ok = cfg.encoder.latent_dim, cfg.encoder.image_size, True
+    # the actor on the model's device, the tensordict on the CPU (uint8 views, a CPU goal latent)
+    actor = make_mpc_actor(wm, horizon=horizon, optim_steps=2, num_candidates=16, top_k=4)
+    td = TensorDict({(keys.PIXELS, v): torch.randint(0, 256, (1, 3, size, size), dtype=torch.uint8)
+                     for v in cfg.encoder.views}, batch_size=[1])  # fmt: skip
+    td.set(GOAL_LATENT, torch.randn(1, D))
+    td.set(keys.IS_INIT, torch.ones(1, 1, dtype=torch.bool))
+    out = actor(td)
+    where = {str(t.device) for t in out.select(keys.ACTION, "next").values(True, True)}
+    good = where == {"cpu"} and out.get(keys.ACTION).shape == (1, keys.ACTION_DIM) and actor.num_plans == 1
+    ok &= good
+    print(f"  MPC actor, model on {device}, tensordict on the CPU: action and state on {sorted(where)}: "
+          f"{'ok' if good else 'FAIL'}")  # fmt: skip
+    # TorchRL's planner and the bare loop: the same plan (the same random numbers on this device), at
+    # the tests' short settings (CEM's 30 iterations amplify float rounding into different elites)
+    h = wm["predictor"].module.history
+    s0 = make_start(torch.randn(h, D, device=device), torch.randn(h - 1, A, device=device) * 0.5,
+                    torch.randn(D, device=device), history=h)  # fmt: skip
+    env = make_latent_env(wm, horizon=horizon)
+    start = env.reset(s0.clone())
+    torch.manual_seed(1)
+    a = LatentCEMPlanner(env, horizon, 4, 40, 6)(start.clone())["plan"]
+    torch.manual_seed(1)
+    b = bare_cem_plan(env, start, planning_horizon=horizon, optim_steps=4, num_candidates=40, top_k=6)
+    diff = float((a - b).abs().max())
+    good = a.device.type == torch.device(device).type and diff <= 1e-3
+    ok &= good
+    print(f"  TorchRL planner and bare loop on {device}: plans differ by {diff:.1e} (tolerance 1e-3): "
+          f"{'ok' if good else 'FAIL'}")  # fmt: skip
+    if not speed:
+        return ok
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+    for precision in ("fp32", "bf16"):
+        env_p = make_latent_env(wm, horizon=horizon, precision=precision)
+        start_p = env_p.reset(s0.clone())
+        planner = LatentCEMPlanner(env_p, horizon, iterations, candidates, min(30, candidates))
+        planner(start_p.clone())  # warm-up
+        times = []
+        for _ in range(calls):
+            sync()
+            t = time.perf_counter()
+            planner(start_p.clone())
+            sync()
+            times.append(time.perf_counter() - t)
+        times.sort()
+        print(f"  planning call {candidates} x {iterations} x {horizon}, {precision}, on {device}: "
+              f"median {times[len(times) // 2]:.3f} s (min {times[0]:.3f}, {calls} calls)")  # fmt: skip
+    return ok
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--skip-speed", action="store_true")
@@ -166,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         results["speed"] = check_speed()
     print("4. GlobalBatchNorm1d on 2 GPUs")
     results["global_batchnorm"] = check_global_batchnorm()
+    print("5. latent planning on the GPU")
+    results["planning"] = check_planning("cuda", speed=not args.skip_speed)
     verdicts = {k: "ok" if v else ("skipped" if v is None else "FAILED") for k, v in results.items()}
     print(f"done in {time.perf_counter() - t0:.0f} s: " + ", ".join(f"{k} {v}" for k, v in verdicts.items()))
     return 0 if all(v is not False for v in results.values()) else 1

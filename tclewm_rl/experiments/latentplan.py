@@ -73,6 +73,8 @@ _PLAN_NON_KEY = {"wm_checkpoint", "out", "overwrite", "resume", "threads", "vide
 _PLAN_NON_KEY |= {"protocol", "rollouts_per_task", "max_steps", "workers"}
 # the planner's speed options: the comparison leaves them at their defaults (eager, one worker, fp32)
 _PLAN_NON_KEY |= {"compile_planner", "planner_workers", "planner_precision"}
+# where the model plans: the comparison's --device, which is in no stage key (the training stages' neither)
+_PLAN_NON_KEY |= {"device"}
 _CEM_FIELDS = ("horizon", "execute_blocks", "iterations", "candidates", "top_k")  # MPC's alone
 _PLAN_BOOT_SEED = 2000  # the arms' bootstrap streams (rollouts only), apart from the BC report's
 
@@ -85,7 +87,7 @@ def _plan_config(cfg: CompareConfig, data: dict, methods, wm_checkpoint: str = "
         wm_checkpoint=wm_checkpoint, suite=c["suite"], tasks=list(c["tasks"]), ks=list(cfg.planning_ks),
         pairs_per_task=cfg.planning_pairs_per_task, methods=list(methods), iterations=cfg.planning_iterations,
         candidates=cfg.planning_candidates, top_k=cfg.planning_top_k, seed=PLANNING_SEED, videos=cfg.videos,
-        image_size=int(c["image_size"]),
+        image_size=int(c["image_size"]), device=cfg.device,
     )  # fmt: skip
 
 

@@ -299,10 +299,13 @@ def bare_cem_plan(
     a0 = start.get(CTX_ACTION).expand(N, h - 1, A)  # the context's blocks, for shared_prefix
     n0 = start.get(CTX_VALID).expand(N, 1)
     goal = start.get(GOAL_LATENT)
-    mean = torch.zeros(1, H, A) if init_mean is None else init_mean.reshape(1, H, A).float()
+    dev = z0.device
+    mean = (
+        torch.zeros(1, H, A, device=dev) if init_mean is None else init_mean.reshape(1, H, A).float().to(dev)
+    )
     std = torch.full_like(mean, init_std)
     for _ in range(optim_steps):
-        actions = mean + std * torch.randn(N, H, A)
+        actions = mean + std * torch.randn(N, H, A, device=dev)
         if keep_mean:
             actions[:1] = mean
         actions = torch.maximum(torch.minimum(actions, high), low)

@@ -47,6 +47,10 @@ class MPCActor(TensorDictModuleBase):
 
     Reads ``("pixels", view)`` per camera, ``goal_key`` and ``is_init``; writes ``"action"`` [7]
     and its state under ``("next", ...)``. Batch ``[]`` or ``[B]`` (one plan per row).
+
+    The actor computes where the world model is (:attr:`device`, e.g. a GPU) and reads and writes
+    on the tensordict's device (the simulator's, the CPU): inputs move to the model, the action
+    and the state move back.
     """
 
     def __init__(self, encoder, action_norm, planner: LatentCEMPlanner, *, cameras=keys.CAMERAS,
@@ -66,6 +70,17 @@ class MPCActor(TensorDictModuleBase):
         self.in_keys = [*((keys.PIXELS, c) for c in self.cameras), goal_key, keys.IS_INIT, *state]
         self.out_keys = [keys.ACTION] + [("next", k) for k in state]
         self.num_plans = 0  # planning calls so far (diagnostics)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the world model computes (its encoder's parameters)."""
+        return next(self.encoder.parameters()).device
+
+    @torch.no_grad()
+    def encode(self, *views: torch.Tensor) -> torch.Tensor:
+        """Latents [*, D] of the views (uint8 [*, 3, H, W] each, in :attr:`cameras` order, on any
+        device), on :attr:`device`: how the caller encodes a goal image once."""
+        return self.encoder(*(v.to(self.device) for v in views), return_tokens=False)
 
     def make_tensordict_primer(self):
         """The ``TensorDictPrimer`` that puts the actor's state keys into an env's specs, so that the
@@ -102,12 +117,21 @@ class MPCActor(TensorDictModuleBase):
             return tensordict
         if tensordict.batch_dims != 1:
             raise ValueError(f"MPCActor takes batch [] or [B], got {tuple(tensordict.batch_size)}")
-        B, device = tensordict.batch_size, tensordict.device
-        goal = tensordict.get(self.goal_key, None)
-        if goal is None:
+        if self.goal_key not in tensordict.keys():
             raise KeyError(
                 f"MPCActor needs the goal latent under {self.goal_key!r} (encode the goal image once)"
             )
+        # one path wherever the model is: its inputs moved to it (a no-op on the same device), the
+        # action and the state moved back to the simulator's side
+        here, there = tensordict.get((keys.PIXELS, self.cameras[0])).device, self.device
+        work = tensordict.select(*self.in_keys, strict=False)
+        out = self._forward(work if here == there else work.to(there)).select(*self.out_keys)
+        return tensordict.update(out if here == there else out.to(here))
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """:meth:`forward` on a [B] tensordict on :attr:`device`."""
+        B, device = tensordict.batch_size, self.device
+        goal = tensordict.get(self.goal_key)
         state = self._fresh(B, device)
         carried = tensordict.select(*state.keys(), strict=False)
         if set(carried.keys()) == set(state.keys()):  # a running episode: keep its state, unless is_init
@@ -195,7 +219,7 @@ def make_mpc_actor(
     num_candidates: int = 300,
     top_k: int = 30,
     cameras=keys.CAMERAS,
-    device="cpu",
+    device=None,
     compile: bool = False,
     workers: int = 1,
     precision: str = "fp32",
@@ -208,8 +232,18 @@ def make_mpc_actor(
     each prediction as it is to float rounding; CEM's iterations can amplify that rounding, so a
     plan is reproducible under the same settings, not across them. ``precision="bf16"``: the
     predictor under bf16 autocast (:class:`~tclewm_rl.planning.LatentPlanningEnv`; fast only with
-    bf16 matrix units), which changes the predictions by bf16's rounding."""
+    bf16 matrix units), which changes the predictions by bf16's rounding. ``device``: where the
+    latent env plans, by default the world model's (load it there:
+    ``load_world_model(path, device="cuda")``); the simulator's tensordicts may stay on the CPU."""
     from tclewm_rl.planning.latent_env import make_latent_env
+
+    model_device = next(world_model.parameters()).device
+    device = model_device if device is None else torch.device(device)
+    if device != model_device:
+        raise ValueError(
+            f"device={device} but the world model is on {model_device}: load it there "
+            f"(load_world_model(path, device={str(device)!r})) or leave device out"
+        )
 
     if compile:
         world_model["predictor"].module.compile_planning(threads=1 if workers > 1 else 0)

@@ -84,6 +84,11 @@ class PlanConfig:
         "the predictor's precision while planning: fp32, or bf16 (autocast; fast only on CPUs with bf16 "
         "matrix units, such as AMX, or on a GPU; emulated and far slower on AVX2)",
     )
+    device: str = _f(
+        "auto",
+        "where the world model encodes and plans: auto (CUDA when available), cpu or cuda[:N]; the "
+        "scenes simulate and render on the CPU either way",
+    )
     seed: int = _f(
         0, "seed of the pairs' replays and t0 draws, the planner's and the random baseline's noise"
     )
@@ -153,6 +158,13 @@ class PlanConfig:
             raise ValueError(
                 f"planner_precision={self.planner_precision!r}: choose one of {list(PRECISIONS)}"
             )
+        if self.device != "auto":  # a device that is not one; an absent GPU is refused when the run starts
+            try:
+                torch.device(self.device)
+            except RuntimeError as e:
+                raise ValueError(
+                    f"device={self.device!r} is not a torch device; use 'auto', 'cpu' or 'cuda[:N]'"
+                ) from e
         for name in ("horizon", "execute_blocks", "videos", "threads", "max_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
@@ -201,9 +213,11 @@ def _markdown(results: dict) -> str:
 def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     """Run the goal protocol for ``cfg``; writes ``results.json``, ``results.md``, videos."""
     from tclewm_rl.checkpoints import load_world_model
+    from tclewm_rl.config import resolve_device
     from tclewm_rl.threads import configure_threads
 
     configure_threads(cfg.threads)
+    device = resolve_device(cfg.device)
     out = Path(cfg.out)
     if (out / "results.json").exists() and not (cfg.overwrite or cfg.resume):
         raise FileExistsError(
@@ -211,7 +225,7 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
         )
     tasks = checked_tasks(cfg)
     if cfg.wm_checkpoint:
-        wm, meta = load_world_model(cfg.wm_checkpoint)
+        wm, meta = load_world_model(cfg.wm_checkpoint, device=device)
         image_size, cameras, frame_skip = model_views(meta)
     else:  # the baselines alone: no model, the default cameras
         wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(keys.CAMERAS), None
@@ -220,10 +234,10 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     done = read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
     restart_records(out / RECORDS_NAME, settings, done.values())
     with (out / RECORDS_NAME).open("a") as log_file:
-        return _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file)
+        return _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device)
 
 
-def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file) -> dict[str, Any]:
+def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device) -> dict[str, Any]:
     """:func:`evaluate_goals`' loop over k, tasks, pairs and methods (``done``: the kept records)."""
     from tclewm_rl.collectors.evaluate import write_video
     from tclewm_rl.config import machine_info
@@ -231,7 +245,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
     from tclewm_rl.planning.mpc import make_mpc_actor
 
     t_start = time.perf_counter()
-    results: dict[str, Any] = {"config": cfg.to_dict(), "machine": machine_info("cpu"), "by_k": {}}
+    results: dict[str, Any] = {"config": cfg.to_dict(), "machine": machine_info(device), "by_k": {}}
     videos: list[str] = []
     for k in cfg.ks:
         H = cfg.horizon or (max(1, math.ceil(k / frame_skip)) if frame_skip else 0)
@@ -254,9 +268,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                     goal_latent = None
                     kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
                     if actor is not None and kept["mpc"] is None:
-                        with torch.no_grad():
-                            goal_latent = actor.encoder(*(pair.goal_pixels[v][None] for v in cameras),
-                                                        return_tokens=False)[0]  # fmt: skip
+                        goal_latent = actor.encode(*(pair.goal_pixels[v][None] for v in cameras))[0]
                     solved0 = None
                     for m in cfg.methods:
                         if kept[m] is not None:  # run before this resumed attempt: the same outcome
@@ -318,10 +330,11 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
 
 RECORDS_NAME = "records.jsonl"
 _RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations", "candidates",
-                    "top_k", "seed", "compile_planner", "planner_workers", "planner_precision")  # fmt: skip
+                    "top_k", "seed", "compile_planner", "planner_workers", "planner_precision",
+                    "device")  # fmt: skip
 # settings added after records were first written, with the value every record written before had:
 # a records file without the field resumes as if it held this value
-_SETTING_DEFAULTS = {"planner_precision": "fp32"}
+_SETTING_DEFAULTS = {"planner_precision": "fp32", "device": "cpu"}
 
 
 def checked_tasks(cfg: PlanConfig) -> list[str]:
@@ -350,6 +363,10 @@ def record_settings(cfg: PlanConfig, fields: tuple[str, ...] = _RECORD_SETTINGS)
     from tclewm_rl.checkpoints import file_digest, resolve_checkpoint
 
     out = {f: getattr(cfg, f) for f in fields}
+    if "device" in out:  # the kind that computed (a GPU's plans differ from the CPU's by rounding)
+        from tclewm_rl.config import resolve_device
+
+        out["device"] = resolve_device(cfg.device).type if cfg.wm_checkpoint else "cpu"  # baselines: no model
     out["wm_sha256"] = file_digest(resolve_checkpoint(cfg.wm_checkpoint)) if cfg.wm_checkpoint else None
     out["image_size"] = None if cfg.wm_checkpoint else cfg.image_size
     return json.loads(json.dumps(out))

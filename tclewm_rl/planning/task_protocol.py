@@ -109,7 +109,8 @@ def expert_subgoals(suite: str, task: str, init_state: int, *, k: int, seed: int
     rep = expert_subgoal_frames(suite, task, init_state, k=k, seed=seed, cameras=cameras,
                                 image_size=image_size, max_steps=max_steps)  # fmt: skip
     f = rep["frames"]
-    z = encoder(*(f[c] for c in cameras), return_tokens=False)
+    dev = next(encoder.parameters()).device  # the model's (a GPU's): the latents stay there
+    z = encoder(*(f[c].to(dev) for c in cameras), return_tokens=False)
     return z, f[cameras[0]]
 
 
@@ -160,7 +161,7 @@ def make_subgoal_actor(wm_checkpoint: str, suite: str, task: str, *, k: int, hor
                        optim_steps: int, num_candidates: int, top_k: int, seed: int, task_index: int,
                        rollouts_per_task: int, image_size: int, max_steps: int | None = None,
                        threads: int = 0, compile: bool = False, planner_workers: int = 1,
-                       planner_precision: str = "fp32"):  # fmt: skip
+                       planner_precision: str = "fp32", device: str = "cpu"):  # fmt: skip
     """Built in each collector worker: the world model's MPC actor behind subgoals and a seeder."""
     from tclewm_rl.checkpoints import load_world_model
     from tclewm_rl.collectors.evaluate import RolloutSeeder
@@ -168,7 +169,7 @@ def make_subgoal_actor(wm_checkpoint: str, suite: str, task: str, *, k: int, hor
 
     if threads:
         torch.set_num_threads(int(threads))
-    wm, meta = load_world_model(wm_checkpoint)
+    wm, meta = load_world_model(wm_checkpoint, device=device)
     cameras = tuple(meta["model_config"]["encoder"]["views"])
     actor = make_mpc_actor(wm, horizon=horizon, execute_blocks=execute_blocks, optim_steps=optim_steps,
                            num_candidates=num_candidates, top_k=top_k, cameras=cameras, compile=compile,
@@ -207,6 +208,7 @@ def evaluate_task_protocol(
     compile: bool = False,
     planner_workers: int = 1,
     planner_precision: str = "fp32",
+    device: str = "cpu",
     skip: Collection[tuple[str, int]] = (),
     on_episode: Callable[[dict, TensorDictBase], None] | None = None,
 ) -> dict[str, Any]:
@@ -219,7 +221,8 @@ def evaluate_task_protocol(
     called as each rollout finishes (the runner writes its record and video).
 
     Returns ``{"tasks": {task: {"success", "rollouts"}}, "rollouts": [records]}`` (the rollouts run
-    now, without the skipped ones).
+    now, without the skipped ones). ``device``: where each worker's world model encodes and plans
+    (the scenes stay on the CPU).
     """
     from tclewm_rl.checkpoints import load_world_model
     from tclewm_rl.collectors.demos import make_collector, split_rollout
@@ -254,7 +257,7 @@ def evaluate_task_protocol(
             execute_blocks=execute_blocks, optim_steps=optim_steps, num_candidates=num_candidates,
             top_k=top_k, seed=seed, task_index=tid, rollouts_per_task=R, image_size=image_size,
             max_steps=max_steps, threads=threads, compile=compile, planner_workers=planner_workers,
-            planner_precision=planner_precision,
+            planner_precision=planner_precision, device=device,
         )  # fmt: skip
         collector = make_collector(env_fns, factory, backend="direct" if nw == 1 else "process",
                                    frames_per_batch=64, trajs_per_batch=nw)  # fmt: skip
@@ -296,7 +299,8 @@ def evaluate_task_protocol(
 # ----------------------------------------------------------------------------------------------
 TASK_RECORDS_NAME = "task_records.jsonl"
 _TASK_SETTINGS = ("suite", "ks", "horizon", "execute_blocks", "iterations", "candidates", "top_k",
-                  "seed", "max_steps", "compile_planner", "planner_workers", "planner_precision")  # fmt: skip
+                  "seed", "max_steps", "compile_planner", "planner_workers", "planner_precision",
+                  "device")  # fmt: skip
 
 
 def _rollout_key(rec: dict) -> tuple[str, int]:
@@ -372,7 +376,7 @@ def run_task_protocol(cfg) -> dict[str, Any]:
     ``task_records.jsonl`` (each rollout's record as it finishes: ``resume`` runs only the rollouts
     it lacks) and ``videos/`` (the first ``videos`` rollouts per task, the subgoal beside them)."""
     from tclewm_rl.checkpoints import load_world_model
-    from tclewm_rl.config import machine_info
+    from tclewm_rl.config import machine_info, resolve_device
     from tclewm_rl.planning.protocol import (
         checked_tasks,
         model_views,
@@ -383,6 +387,7 @@ def run_task_protocol(cfg) -> dict[str, Any]:
     from tclewm_rl.threads import configure_threads
 
     threads = configure_threads(cfg.threads)
+    device = str(resolve_device(cfg.device))
     out = Path(cfg.out)
     if (out / "results.json").exists() and not (cfg.overwrite or cfg.resume):
         raise FileExistsError(
@@ -433,12 +438,13 @@ def run_task_protocol(cfg) -> dict[str, Any]:
             optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
             rollouts_per_task=cfg.rollouts_per_task, workers=cfg.workers, max_steps=cfg.max_steps or None,
             seed=cfg.seed, threads=threads if cfg.workers > 1 else 0, compile=cfg.compile_planner,
-            planner_workers=cfg.planner_workers, planner_precision=cfg.planner_precision, skip=set(done),
+            planner_workers=cfg.planner_workers, planner_precision=cfg.planner_precision, device=device,
+            skip=set(done),
             on_episode=on_episode,
         )  # fmt: skip
     records = [*done.values(), *res["rollouts"]]
     records.sort(key=lambda r: (tasks.index(r["task"]), r["init_state"]))
-    results = {"config": cfg.to_dict(), "machine": machine_info("cpu"), "protocol": "task", "k": k,
+    results = {"config": cfg.to_dict(), "machine": machine_info(device), "protocol": "task", "k": k,
                "horizon": H, "execute_blocks": R, **_task_summary(records, tasks),
                "rollouts": records, "videos": [r["video"] for r in records if r.get("video")],
                "resumed_rollouts": len(done), "wall_s": round(time.perf_counter() - t0, 2)}  # fmt: skip

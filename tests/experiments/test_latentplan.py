@@ -56,6 +56,38 @@ def test_planning_stages_join_the_plan_and_every_other_key_stays_golden(case, tm
     assert fewer[(LATENTPLAN, "spatial/tc/seed0")] != plans["spatial/tc/seed0"]
 
 
+# The keys of the Raw-vs-TC planning run fixed in docs/planning.md (`compare.py --suite spatial --seeds 3
+# --precision fp32 --collect-workers 2 --planning-ks 20 40 --planning-pairs-per-task 20 --planning-only`),
+# as its --plan listed them on 05ca4d1 (2026-12-23) and 9985dcf: a change to a planning setting or to
+# PlanConfig must not orphan that run's stages
+PLANNING_RUN = dict(suite=["spatial"], seeds=3, precision="fp32", collect_workers=2, planning_ks=[20, 40],
+                    planning_pairs_per_task=20, planning_only=True, device="cpu", progress=False)  # fmt: skip
+PLANNING_RUN_KEYS = {
+    ("collect", "spatial"): "a7a95bbca555b032",
+    ("wm", "spatial/raw/seed0"): "9de0b514ec762f1e",
+    ("wm", "spatial/tc/seed0"): "63cde2efbf24a182",
+    ("wm", "spatial/raw/seed1"): "4955660d21b912f0",
+    ("wm", "spatial/tc/seed1"): "4b71e0457f4be9b4",
+    ("wm", "spatial/raw/seed2"): "c05aed397040e7e3",
+    ("wm", "spatial/tc/seed2"): "f061aaadf581b34b",
+    (LATENTPLAN, "spatial/raw/seed0"): "6e261beefafcb81c",
+    (LATENTPLAN, "spatial/tc/seed0"): "d349198ba4838c4c",
+    (LATENTPLAN, "spatial/raw/seed1"): "6708ee7d5364ea04",
+    (LATENTPLAN, "spatial/tc/seed1"): "9720c176eb2a7105",
+    (LATENTPLAN, "spatial/raw/seed2"): "9240810c2743b5ee",
+    (LATENTPLAN, "spatial/tc/seed2"): "721df17cf601b1c8",
+    (LATENTPLAN, "spatial/baselines"): "ffb2f5e8f22c6f9b",
+    ("report", "report"): "9b4a1cf8d0d81243",
+}
+
+
+@pytest.mark.parametrize("device", ["cpu", "auto"])  # where the model plans is in no key
+def test_the_fixed_planning_runs_keys_are_golden(tmp_path, device):
+    cfg = CompareConfig(out=str(tmp_path / "cmp"), plan=True, **{**PLANNING_RUN, "device": device})
+    keys = {(e["stage"], e["label"]): e["key"] for e in run_comparison(cfg)["stages"]}
+    assert keys == PLANNING_RUN_KEYS
+
+
 def test_planning_options_are_validated():
     with pytest.raises(ValueError, match="planning_ks is empty"):
         CompareConfig(suite=["smoke"], planning_only=True)

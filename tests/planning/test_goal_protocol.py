@@ -111,13 +111,19 @@ def test_mpc_actor_plans_every_R_blocks_and_carries_its_state_in_the_tensordict(
     again = make_mpc_actor(wm, horizon=3, execute_blocks=2, optim_steps=2, num_candidates=16, top_k=4)
     res2 = run_pair(env, p, again, budget=17, goal_latent=goal, keep_frames=True)
     assert torch.equal(res["frames"]["agentview"], res2["frames"]["agentview"])
+    # the goal encoded once where the model is (its device), as the protocol does
+    assert actor.device == torch.device("cpu")
+    views = [p.goal_pixels[v][None] for v in ("agentview", "wrist")]
+    torch.testing.assert_close(actor.encode(*views)[0], goal)
+    with pytest.raises(ValueError, match="load it there"):  # planning elsewhere than the model is refused
+        make_mpc_actor(wm, horizon=3, device="meta")
 
 
 def test_plan_example_end_to_end(tiny_wm, tmp_path):
     out = tmp_path / "plan"
     cmd = [sys.executable, str(ROOT / "examples" / "plan.py"), "--wm-checkpoint", str(tiny_wm),
            "--suite", "smoke", "--tasks", "pick_place_bowl", "--ks", "8", "--pairs-per-task", "2",
-           "--iterations", "2", "--compile-planner", "--planner-workers", "2",
+           "--iterations", "2", "--compile-planner", "--planner-workers", "2", "--device", "cpu",
            "--candidates", "16", "--top-k", "4", "--videos", "1", "--out", str(out)]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -125,6 +131,7 @@ def test_plan_example_end_to_end(tiny_wm, tmp_path):
     block = results["by_k"]["8"]
     assert block["horizon"] == 2 and block["counts"]["pairs"] == 2
     assert results["config"]["compile_planner"] and results["config"]["planner_workers"] == 2
+    assert results["config"]["device"] == "cpu" and results["machine"]["gpu"] is None
     assert set(block["summary"]) == {"mpc", "noop", "random", "replay"}
     assert block["summary"]["replay"]["success"] == 1.0 or block["summary"]["replay"]["pairs"] == 0
     assert (out / "results.md").read_text().startswith("# Goal protocol")

@@ -58,10 +58,26 @@ def test_records_written_before_a_setting_existed_resume_with_its_old_value(tmp_
 
     fp32 = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
     bf16 = record_settings(PlanConfig(suite="smoke", methods=["noop"], planner_precision="bf16"))
-    old = {f: v for f, v in fp32.items() if f != "planner_precision"}  # fp32 was the only precision
+    # fp32 was the only precision, and the CPU the only device
+    old = {f: v for f, v in fp32.items() if f not in ("planner_precision", "device")}
     rec = {"k": 8, "task": "pick_place_bowl", "init_state": 0, "method": "noop", "success": False}
     path = tmp_path / RECORDS_NAME
     path.write_text(json.dumps({"settings": old}) + "\n" + json.dumps(rec) + "\n")
     assert list(read_records(path, fp32).values()) == [rec]
     with pytest.raises(ValueError, match="other settings"):
         read_records(path, bf16)
+
+
+def test_the_device_is_checked_and_its_kind_kept_in_the_records_settings(monkeypatch):
+    import torch
+
+    from tclewm_rl.planning.protocol import record_settings
+
+    with pytest.raises(ValueError, match="not a torch device"):
+        PlanConfig(suite="smoke", methods=["noop"], device="gpu0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="asked for CUDA"):  # a GPU that is not there: when it runs
+        record_settings(PlanConfig(suite="smoke", methods=["noop"], wm_checkpoint="runs/wm", device="cuda"))
+    # auto resolves to the CPU here; the settings name the kind that computed, never "auto"
+    assert record_settings(PlanConfig(suite="smoke", methods=["noop"]))["device"] == "cpu"
+    assert record_settings(PlanConfig(suite="smoke", methods=["noop"], device="cpu"))["device"] == "cpu"
