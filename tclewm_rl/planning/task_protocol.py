@@ -388,6 +388,11 @@ def run_task_protocol(cfg) -> dict[str, Any]:
 
     threads = configure_threads(cfg.threads)
     device = str(resolve_device(cfg.device))
+    if cfg.workers > 1 and device != "cpu":
+        raise ValueError(
+            f"--protocol task with --workers {cfg.workers} plans in each collector worker process, on the "
+            f"CPU only (not on {device}); pass --workers 1 to plan on {device}, or --device cpu"
+        )
     out = Path(cfg.out)
     if (out / "results.json").exists() and not (cfg.overwrite or cfg.resume):
         raise FileExistsError(

@@ -330,3 +330,18 @@ def test_mpc_state_survives_a_torchrl_collector(tiny_wm):
     assert ep.shape[0] == 24
     # 3 plans in 24 steps (every 2 blocks of 4), plus at most one the collector makes to probe keys
     assert 3 <= actor.num_plans <= 4
+
+
+def test_whole_task_protocol_on_a_gpu_takes_one_worker(monkeypatch, tmp_path):
+    """Collector workers are processes: they plan on the CPU, so a GPU run is refused with them (before
+    anything is written)."""
+    import tclewm_rl.config
+    from tclewm_rl.planning.protocol import PlanConfig
+    from tclewm_rl.planning.task_protocol import run_task_protocol
+
+    monkeypatch.setattr(tclewm_rl.config, "resolve_device", lambda d: torch.device("cuda", 0))
+    cfg = PlanConfig(wm_checkpoint="runs/wm", suite="smoke", protocol="task", workers=2, device="cuda",
+                     out=str(tmp_path / "task"))  # fmt: skip
+    with pytest.raises(ValueError, match="--workers 1 to plan on cuda:0, or --device cpu"):
+        run_task_protocol(cfg)
+    assert not (tmp_path / "task").exists()
