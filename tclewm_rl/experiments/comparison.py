@@ -668,11 +668,13 @@ def _group_jobs(
         for lab, sd in ordered(base_jobs)
     ] if cfg.runs("bc") else []  # fmt: skip
     jobs += bc_jobs if rev else []  # first: the other process starts with the world models
+    wm_jobs = []
     if last >= STAGES.index("wm") and shared is None:
-        jobs += [
+        wm_jobs = [
             Job((G, "wm", lab, sd), (c,), later(_method_wm, by_label[lab], sd, f"{G}/{lab}/seed{sd}"))
             for lab, sd in ordered(method_jobs)
         ]  # fmt: skip
+        jobs += wm_jobs
     if cfg.runs("bc"):
         jobs += [
             Job((G, "bc", lab, sd), (c, (G, "wm", lab, sd)), later(_method_bc, G, lab, sd, union))
@@ -697,7 +699,14 @@ def _group_jobs(
         ]
         if cfg.planning_baselines:
             plan_jobs.append(Job((G, LATENTPLAN, "baselines"), (c,), later(_planning_baselines_job, G)))
-        jobs += ordered(plan_jobs)
+        plan_jobs = ordered(plan_jobs)
+        if wm_jobs:  # each world model's planning stage right after it (run_jobs takes the first ready
+            # job from the top): a world model is planned with before the next one trains, so a run
+            # cut off loses at most the world models it had not planned with yet, not all of them
+            after = {j.deps[1]: j for j in plan_jobs if len(j.deps) > 1}  # keyed by its world model
+            jobs = [x for j in jobs for x in ((j, after[j.id]) if j.id in after else (j,))]
+            plan_jobs = [j for j in plan_jobs if j not in after.values()]  # the baselines
+        jobs += plan_jobs
     return jobs
 
 

@@ -88,6 +88,21 @@ def test_the_fixed_planning_runs_keys_are_golden(tmp_path, device):
     assert keys == PLANNING_RUN_KEYS
 
 
+@pytest.mark.parametrize("order", ["forward", "reverse"])
+def test_each_world_model_is_planned_with_before_the_next_one_trains(tmp_path, order):
+    # run_jobs takes the first ready job from the top: a world model's planning stage comes right after
+    # it, so a run cut off between sittings keeps every world model it had planned with; the baselines
+    # (collection only) come last in either order
+    cfg = CompareConfig(out=str(tmp_path / "cmp"), plan=True, **{**PLANNING_RUN, "order": order})
+    seq = [(e["stage"], e["label"]) for e in run_comparison(cfg)["stages"]]
+    wms = [f"spatial/{m}/seed{s}" for s in range(3) for m in ("raw", "tc")]
+    wms = wms if order == "forward" else wms[::-1]
+    assert seq == [
+        ("collect", "spatial"), *((st, w) for w in wms for st in ("wm", LATENTPLAN)),
+        (LATENTPLAN, "spatial/baselines"), ("report", "report"),
+    ]  # fmt: skip
+
+
 def test_planning_options_are_validated():
     with pytest.raises(ValueError, match="planning_ks is empty"):
         CompareConfig(suite=["smoke"], planning_only=True)
