@@ -58,7 +58,7 @@ def test_planning_stages_join_the_plan_and_every_other_key_stays_golden(case, tm
 
 # The keys of the Raw-vs-TC planning run fixed in docs/planning.md (`compare.py --suite spatial --seeds 3
 # --precision fp32 --collect-workers 2 --planning-ks 20 40 --planning-pairs-per-task 20 --planning-only`),
-# as its --plan listed them on 05ca4d1 (2026-12-23) and 9985dcf: a change to a planning setting or to
+# as its --plan listed them on 05ca4d1 (2026-12-23), 9985dcf and b94b0e1: a change to a planning setting or to
 # PlanConfig must not orphan that run's stages
 PLANNING_RUN = dict(suite=["spatial"], seeds=3, precision="fp32", collect_workers=2, planning_ks=[20, 40],
                     planning_pairs_per_task=20, planning_only=True, device="cpu", progress=False)  # fmt: skip
