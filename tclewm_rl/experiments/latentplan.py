@@ -119,7 +119,7 @@ def latentplan_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict
     def work(d: Path, resumed: bool) -> dict:
         # resume: an unfinished attempt's per-pair records (records.jsonl) are kept, the rest run
         run = dataclasses.replace(base, out=str(d), overwrite=True, resume=True, threads=cfg.threads)
-        res = evaluate_goals(run)
+        res = _resumed(evaluate_goals, run, d)
         return {
             "results": "results.json",
             "by_k": _by_k(res, ["mpc"]),
@@ -128,6 +128,26 @@ def latentplan_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict
         }
 
     return cache.run(LATENTPLAN, conf, {"data": data, "wm": wm}, work, label=label)
+
+
+def _resumed(evaluate, run, d: Path):
+    """``evaluate(run)`` in stage directory ``d``, whose unfinished attempt's records must have been
+    made with ``run``'s settings: where one that is in no stage key differs (the device's kind: a GPU's
+    plans differ from the CPU's by rounding), the error says how to resume or restart the stage with
+    compare.py's own options, not plan.py's."""
+    from tclewm_rl.planning.protocol import OtherSettingsError
+
+    try:
+        return evaluate(run)
+    except OtherSettingsError as e:
+        then = e.changed.get("device", (None,))[0]
+        how = f"run compare.py with --device {then} to resume it where it began, or " if then else ""
+        raise OtherSettingsError(
+            e.path,
+            e.changed,
+            f"they are this planning stage's unfinished attempt: {how}move {str(d)!r} out of stages/ to "
+            "start the stage over (its finished pairs are planned again; nothing else is lost)",
+        ) from None
 
 
 def _r2(ckpt: str, data: str) -> dict[str, Any]:
@@ -157,7 +177,7 @@ def baselines_stage(cache: StageCache, cfg: CompareConfig, data: dict, label: st
 
     def work(d: Path, resumed: bool) -> dict:
         run = dataclasses.replace(base, out=str(d), overwrite=True, resume=True, threads=cfg.threads)
-        res = evaluate_goals(run)
+        res = _resumed(evaluate_goals, run, d)
         return {"results": "results.json", "by_k": _by_k(res, cfg.planning_baselines)}
 
     return cache.run(LATENTPLAN, conf, {}, work, label=label)

@@ -35,7 +35,7 @@ from tclewm_rl.config import config_field as _f
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PlanConfig", "evaluate_goals", "wilson_interval"]
+__all__ = ["OtherSettingsError", "PlanConfig", "evaluate_goals", "wilson_interval"]
 
 METHODS = ("mpc", "noop", "random", "replay")
 
@@ -376,6 +376,16 @@ def _pair_key(rec: dict) -> tuple:
     return int(rec["k"]), rec["task"], int(rec["init_state"]), rec["method"]
 
 
+class OtherSettingsError(ValueError):
+    """A records file holds an unfinished run of other settings (:func:`read_records`): ``path``, and
+    ``changed``, each differing setting as ``(stored, this run's)``."""
+
+    def __init__(self, path: Path, changed: dict[str, tuple], hint: str):
+        self.path, self.changed = Path(path), dict(changed)
+        diff = ", ".join(f"{f}: {a!r} there, {b!r} here" for f, (a, b) in self.changed.items())
+        super().__init__(f"{path} holds the records of a run with other settings ({diff}); {hint}")
+
+
 def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]:
     """The records of an unfinished run in ``path`` by ``key(record)`` (a goal pair's: k, task,
     init state, method); the file's first line holds that run's settings, and records of other
@@ -394,9 +404,10 @@ def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]
         if "settings" in rec:
             stored = {**{f: v for f, v in _SETTING_DEFAULTS.items() if f in settings}, **rec["settings"]}
             if stored != settings:
-                raise ValueError(
-                    f"{path} holds the records of a run with other settings ({rec['settings']}); pass "
-                    "--overwrite to start over, or the same settings to resume it"
+                changed = {f: (stored.get(f), settings.get(f)) for f in sorted({*stored, *settings})
+                           if stored.get(f) != settings.get(f)}  # fmt: skip
+                raise OtherSettingsError(
+                    path, changed, "pass --overwrite to start over, or the same settings to resume it"
                 )
             continue
         out[key(rec)] = rec

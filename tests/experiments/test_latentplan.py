@@ -103,6 +103,32 @@ def test_each_world_model_is_planned_with_before_the_next_one_trains(tmp_path, o
     ]  # fmt: skip
 
 
+def test_a_planning_stage_begun_on_another_device_says_how_to_resume_it_with_compare(tmp_path):
+    from tclewm_rl.experiments.latentplan import _resumed
+    from tclewm_rl.planning.protocol import (
+        RECORDS_NAME,
+        OtherSettingsError,
+        PlanConfig,
+        read_records,
+        record_settings,
+    )  # fmt: skip
+
+    d = tmp_path / "stages" / f"{LATENTPLAN}-0123456789abcdef"
+    d.mkdir(parents=True)
+    cpu = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
+    (d / RECORDS_NAME).write_text(json.dumps({"settings": {**cpu, "device": "cuda"}}) + "\n")
+    with pytest.raises(OtherSettingsError) as e:
+        _resumed(lambda run: read_records(d / RECORDS_NAME, cpu), None, d)
+    msg = str(e.value)
+    assert "device: 'cuda' there, 'cpu' here" in msg and "compare.py with --device cuda" in msg
+    assert f"move {str(d)!r} out of stages/" in msg and "--overwrite" not in msg  # not plan.py's option
+    # another setting (the world model's bytes, after it was recomputed): no --device advice
+    (d / RECORDS_NAME).write_text(json.dumps({"settings": {**cpu, "wm_sha256": "ab"}}) + "\n")
+    with pytest.raises(OtherSettingsError, match="unfinished attempt: move") as e:
+        _resumed(lambda run: read_records(d / RECORDS_NAME, cpu), None, d)
+    assert "--device" not in str(e.value)
+
+
 def test_planning_options_are_validated():
     with pytest.raises(ValueError, match="planning_ks is empty"):
         CompareConfig(suite=["smoke"], planning_only=True)

@@ -81,3 +81,16 @@ def test_the_device_is_checked_and_its_kind_kept_in_the_records_settings(monkeyp
     # auto resolves to the CPU here; the settings name the kind that computed, never "auto"
     assert record_settings(PlanConfig(suite="smoke", methods=["noop"]))["device"] == "cpu"
     assert record_settings(PlanConfig(suite="smoke", methods=["noop"], device="cpu"))["device"] == "cpu"
+
+
+def test_records_of_other_settings_name_the_settings_that_differ(tmp_path):
+    from tclewm_rl.planning.protocol import OtherSettingsError, read_records, record_settings
+
+    cpu = record_settings(PlanConfig(suite="smoke", methods=["noop"]))
+    path = tmp_path / RECORDS_NAME
+    path.write_text(json.dumps({"settings": {**cpu, "device": "cuda", "seed": 3}}) + "\n")
+    before = path.read_bytes()
+    with pytest.raises(OtherSettingsError, match="device: 'cuda' there, 'cpu' here, seed: 3 there") as e:
+        read_records(path, cpu)
+    assert e.value.changed == {"device": ("cuda", "cpu"), "seed": (3, cpu["seed"])}
+    assert "--overwrite" in str(e.value) and path.read_bytes() == before  # nothing on disk changes
