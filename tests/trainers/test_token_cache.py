@@ -223,6 +223,18 @@ class Pausing(TokenCache):
             print("b_finished_during_pause", wait_for(sync / "b_done", 4.0), flush=True)
         return out
 
+    # the two moments the lock orders: A reading its entry back, B publishing its own (both inside it)
+    def _read(self, d, key_parts):
+        value = super()._read(d, key_parts)
+        if role == "A" and self.paused:
+            (sync / "a_read_back").touch()
+        return value
+
+    def _publish(self, tmp, d):
+        super()._publish(tmp, d)
+        if role == "B":
+            (sync / "b_published").touch()
+
 
 cache = Pausing(cache_dir)
 if role == "B":
@@ -264,6 +276,8 @@ def test_two_processes_sharing_a_name_never_evict_an_entry_before_it_is_read_bac
         assert f"ok {r}" in out[r][0]
     # B could not run its miss while A was between publishing and reading back
     assert "b_finished_during_pause False" in out["A"][0]
-    assert (sync / "a_done").stat().st_mtime_ns <= (sync / "b_done").stat().st_mtime_ns
+    # A read its entry back before B published (and evicted): the order the lock guarantees (a_done and
+    # b_done, touched after the lock is released, may come in either order)
+    assert (sync / "a_read_back").stat().st_mtime_ns <= (sync / "b_published").stat().st_mtime_ns
     # and the cache ends with B's entry alone (A's was evicted after A had read it)
     assert [d.name.rsplit("-", 1)[0] for d in TokenCache(tmp_path / "cache").entries()] == ["spatial-wm"]
