@@ -45,6 +45,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms, wilson_interval
 
 __all__ = [
@@ -58,6 +60,7 @@ __all__ = [
     "load_results",
     "marked_block",
     "pair_counts",
+    "planning_by_start_distance",
     "planning_statistics",
     "planning_tables",
     "replace_marked_block",
@@ -269,6 +272,11 @@ def results_tables(rec: Mapping[str, Any]) -> str:
     training seeds, 95 % CI, per seed, successes / rollouts) and every comparison's Δ with its
     95 % CI and p, per stratum and on average, from :mod:`tclewm_rl.analysis.stats`. The
     single-task setting (or more than 4 strata) has one row per stratum instead of a column."""
+    if not rec.get("arms"):
+        raise ValueError(
+            f"{rec.get('experiment', 'this record')} has no BC arms (a --planning-only comparison?): "
+            "its tables are planning_tables(rec), or marked_block(rec) for whatever it holds"
+        )
     arms = arms_from_results(rec)
     strata = list(rec["strata"])
     display = {a["label"]: a.get("display", a["label"]) for a in rec["arms"]}
@@ -467,7 +475,10 @@ def planning_tables(rec: Mapping[str, Any]) -> str:
                   "| --- | --- |" + " --- |" * (2 * len(ks))]  # fmt: skip
         for lab, row in r2.items():
             for g, e in row.items():
-                cells = [f"{x['mean']:.3f} ± {x['std']:.3f}" for x in [*e["r2"], *e["r2_copy"]]]
+                cells = [
+                    f"{x['mean']:.3f} ± {x['std']:.3f}".replace("-", _MINUS)
+                    for x in [*e["r2"], *e["r2_copy"]]
+                ]
                 lines.append(f"| {display.get(lab, lab)} | {g} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -754,3 +765,58 @@ def replace_marked_block(text: str, rec: Mapping[str, Any]) -> tuple[str, bool]:
     if i < 0 or j < i:
         return text, False
     return text[:i] + marked_block(rec) + text[j + len(end) :], True
+
+
+def planning_by_start_distance(
+    rec_dir: str | os.PathLike, *, field: str = "start_ee_dist", bins: int = 4
+) -> str:
+    """A post-hoc description of an exported planning run (``results/<experiment>``): per k, its
+    pairs split into ``bins`` quantile bins of the start's distance to the goal (``field`` of the
+    per-pair records: ``start_ee_dist`` or ``start_object_dist``, metres; the same bins for every
+    arm, since every arm sees the same pairs; tied quantiles, e.g. many zeros, merge into one bin)
+    and each arm's success in each bin, pooled over its training seeds and leaving out the pairs
+    solved at the start. Pooled counts, not a test: a description."""
+    rec = load_results(rec_dir)
+    pl, root = rec.get("planning"), Path(rec_dir)
+    if not pl:
+        raise ValueError(f"{rec_dir}: no planning results (compare.py --planning-ks): nothing to split")
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    display = {a["label"]: a.get("display", a["label"]) for a in pl["arms"]}
+    lines = [
+        f"Success by the start's distance to the goal (`{field}`, quantile bins over the pairs; "
+        "successes / pairs, pooled over training seeds and groups; a description, not a test):",
+        "",
+    ]
+    for k in map(str, pl["ks"]):
+        rows: dict[str, list[tuple[float, bool]]] = {lab: [] for lab in display}
+        for files in pl["records"].values():
+            for name, rel in files.items():
+                lab = name.split("/")[0]
+                if lab not in rows:
+                    continue  # the baselines
+                for r in json.loads((root / rel).read_text())["by_k"][k]["records"]:
+                    if r["method"] == "mpc" and not r["solved_at_start"]:
+                        if field not in r:
+                            raise ValueError(
+                                f"{root / rel}: no {field!r} in its records; "
+                                "use start_ee_dist or start_object_dist"
+                            )
+                        rows[lab].append((float(r[field]), bool(r["success"])))
+        every = np.array([d for v in rows.values() for d, _ in v])
+        edges = np.unique(np.quantile(every, np.linspace(0, 1, bins + 1)))  # tied quantiles merge
+        if len(edges) < 2:
+            edges = np.array([edges[0], edges[0]])
+        nb = len(edges) - 1
+        heads = [f"{100 * edges[i]:.1f}–{100 * edges[i + 1]:.1f} cm" for i in range(nb)]
+        lines += [f"k = {k}:", "", "| arm | " + " | ".join(heads) + " |", "| --- |" + " --- |" * nb]
+        for lab, v in rows.items():
+            d, s = np.array([x for x, _ in v]), np.array([y for _, y in v])
+            idx = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, nb - 1)
+            cells = []
+            for i in range(nb):
+                n, won = int((idx == i).sum()), int(s[idx == i].sum())
+                cells.append(f"{_pct(won / n)} % ({won}/{n})" if n else "–")
+            lines.append(f"| {display[lab]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)

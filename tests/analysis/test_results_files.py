@@ -103,10 +103,21 @@ def test_script_prints_checks_and_writes_the_marked_block(tmp_path, capsys):
 
 
 def test_readme_tables_match_the_results_files():
-    """The front page's and the manual's result tables are those the committed files give."""
+    """The front page's and the manual's result tables are those the committed files give: every
+    marked block of every page, for every experiment under results/ a page marks."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
     for page in (ROOT / "README.md", ROOT / "docs" / "experiments.md"):
         assert "<!-- results-tables: decisive-2026-12-17 -->" in page.read_text(), page
-        assert _main()([str(DECISIVE), "--check", str(page)]) == 0, page
+    readme = (ROOT / "README.md").read_text()
+    for name in ("single-task-long-2026-12-24", "planning-spatial-2026-12-25"):
+        assert f"<!-- results-tables: {name} -->" in readme, name
+    checked = 0
+    for exp in sorted(p.parent for p in (ROOT / "results").glob("*/results.json")):
+        for page in pages:
+            if f"<!-- results-tables: {exp.name} -->" in page.read_text():
+                assert _main()([str(exp), "--check", str(page)]) == 0, (exp.name, page)
+                checked += 1
+    assert checked >= 4
 
 
 def test_the_figure_is_drawn_from_the_results_file(tmp_path):
@@ -120,7 +131,12 @@ def test_every_committed_record_loads_and_renders():
     assert {d.name for d in dirs} >= {"decisive-2026-12-17", "pilot-2026-12-17"}
     for d in dirs:
         rec = load_results(d)
-        assert rec["experiment"] == d.name and results_tables(rec)
+        assert rec["experiment"] == d.name and marked_block(rec).count("|") > 20
+        if rec["arms"]:
+            assert results_tables(rec)
+        else:  # a --planning-only comparison: no BC tables, a clear refusal
+            with pytest.raises(ValueError, match="no BC arms"):
+                results_tables(rec)
 
 
 def test_the_pilot_record_is_rollouts_only_with_the_readmes_fisher_p():
@@ -305,3 +321,66 @@ def test_representation_table_pools_the_units_and_bad_values_are_refused():
     rec["representation"]["values"]["long"] = {}
     with pytest.raises(ValueError, match="stratum 'long'"):
         check_results(rec)
+
+
+PLANNING = ROOT / "results" / "planning-spatial-2026-12-25"
+
+
+def test_the_planning_record_recounts_from_its_pairs_and_holds_what_the_readme_reports():
+    """The Raw-vs-TC planning run on spatial (docs/planning.md): every seed's successes recounted
+    from the committed per-pair records, the pairs solved at the start left out, the replay check
+    passed, and the README's Δ per k with a p that agrees with its interval."""
+    from tclewm_rl.analysis.results_files import planning_statistics, planning_tables
+
+    rec = load_results(PLANNING)
+    pl = rec["planning"]
+    assert pl["ks"] == [20, 40] and pl["groups"] == ["spatial"]
+    for k in ("20", "40"):
+        for lab in ("raw", "tc"):
+            for s in pl["counts"][k][lab]["spatial"]:
+                recs = json.loads((PLANNING / pl["records"]["spatial"][f"{lab}/seed{s['seed']}"]).read_text())
+                rows = [
+                    r for r in recs["by_k"][k]["records"] if r["method"] == "mpc" and not r["solved_at_start"]
+                ]
+                assert (sum(r["success"] for r in rows), len(rows)) == (s["successes"], s["pairs"])
+                assert s["pairs"] == 200 - pl["pairs"][k]["spatial"]["solved_at_start"]
+        replay = pl["baselines"][k]["spatial"]["replay"]
+        assert replay["successes"] >= 0.95 * replay["pairs"]  # the protocol's validity check
+    stats = planning_statistics(rec)
+    cells = {k: stats[k]["comparisons"][0]["spatial"] for k in ("20", "40")}
+    for e in cells.values():
+        assert (e["p"] < 0.05) == (e["ci"][0] > 0 or e["ci"][1] < 0)
+    md = planning_tables(rec)
+    assert "| 20 | spatial | −5.9 [−11.5, −0.3], p = 0.044; half-width 5.6 |" in md
+    assert "| 40 | spatial | −0.8 [−4.4, +2.7], p = 0.55; half-width 3.5 |" in md
+    assert "−0.385 ± 0.249" in md  # R² cells sign with the minus the other cells use
+
+
+def test_planning_by_start_distance_splits_the_same_pairs_for_every_arm(tmp_path):
+    """scripts/planning_by_distance.py: every arm's bins hold the same pairs, and each arm's bins
+    add up to its pooled successes and pairs of results.json; bad inputs are refused."""
+    from tclewm_rl.analysis.results_files import planning_by_start_distance
+
+    md = _main(ROOT / "scripts" / "planning_by_distance.py")([str(PLANNING)])
+    assert md == planning_by_start_distance(PLANNING)
+    pl = load_results(PLANNING)["planning"]
+    tables = md.split("k = ")[1:]
+    assert len(tables) == 2
+    for k, table in zip(("20", "40"), tables, strict=True):
+        rows = {
+            r.split(" | ")[0]: re.findall(r"\((\d+)/(\d+)\)", r)
+            for r in table.splitlines()
+            if r.startswith("| ")
+        }
+        raw, tc = rows["| Raw LeWM"], rows["| TC-LeWM"]
+        assert [n for _, n in raw] == [n for _, n in tc] and len(raw) == 4  # the same pairs per bin
+        for lab, cells in (("raw", raw), ("tc", tc)):
+            seeds = pl["counts"][k][lab]["spatial"]
+            assert sum(int(w) for w, _ in cells) == sum(s["successes"] for s in seeds)
+            assert sum(int(n) for _, n in cells) == sum(s["pairs"] for s in seeds)
+    with pytest.raises(ValueError, match="use start_ee_dist or start_object_dist"):
+        planning_by_start_distance(PLANNING, field="steps_dist")
+    with pytest.raises(ValueError, match="no planning results"):
+        planning_by_start_distance(DECISIVE)
+    with pytest.raises(ValueError, match="bins must be >= 1"):
+        planning_by_start_distance(PLANNING, bins=0)
