@@ -21,8 +21,8 @@ context, 300 candidates x 30 iterations x 5 blocks unless changed):
    whatever the round's thread count), and the bare loop compiled; ``--no-compile`` leaves them out;
 7. with ``--bf16 yes`` (default ``auto``: where the CPU has bf16 matrix units, such as AMX), the
    planner and the bare loop with the predictor under bf16 autocast (``precision="bf16"`` of the
-   latent env), eager and (unless ``--no-compile``) compiled with the candidates split over
-   ``--workers`` threads;
+   latent env), eager and (unless ``--no-compile``) compiled at the round's torch threads (not on
+   worker threads: compiled bf16 there hangs at its first call, a known deadlock);
 8. the CPU kind, and the machine's load average before and after each thread count (other
    processes share the cores).
 
@@ -285,12 +285,17 @@ def main(argv=None) -> dict:
         calls["torchrl_bf16"] = lambda: planner_b(start_b.clone(False))
         calls["bare_bf16"] = lambda: bare_cem_plan(env_b, start_b, **kw)
         if not args.no_compile:
-            env_bw = _env_copy(env, copy.deepcopy(env.predictor), "bf16")
-            env_bw.predictor.compile_planning(threads=1)
-            planner_bw = LatentCEMPlanner(
-                env_bw, args.horizon, args.iterations, args.candidates, args.top_k, workers=args.workers
-            )
-            calls["torchrl_bf16_compiled_workers"] = lambda: planner_bw(start_b.clone(False))
+            # compiled at the round's torch threads, on one Python thread: compiled bf16 on worker
+            # threads hangs at its first call (a known deadlock; LatentCEMPlanner refuses it)
+            env_bc = _env_copy(env, copy.deepcopy(env.predictor), "bf16")
+            planner_bc = LatentCEMPlanner(env_bc, args.horizon, args.iterations, args.candidates, args.top_k)
+            prepare_fp32 = prepare
+
+            def prepare(threads):  # noqa: F811  (the fp32 rows' and the bf16 row's kernels)
+                prepare_fp32(threads)
+                env_bc.predictor.compile_planning(threads=threads)
+
+            calls["torchrl_bf16_compiled"] = lambda: planner_bc(start_b.clone(False))
     cpu_name = _cpu_name()
     print(f"machine: {cpu_name}, {os.cpu_count()} CPUs, load {_loadavg()}")
     print(f"model: {source}; h={h}, D={D}, A={A}; CEM {args.candidates} x {args.iterations} x {args.horizon}")
@@ -346,9 +351,8 @@ def main(argv=None) -> dict:
             line = (f"  bf16 autocast: TorchRL planner {s['torchrl_bf16']:.3f} s "
                     f"({r['bf16_over_fp32_calls_per_s']['torchrl']:.2f}x fp32's calls/s), bare loop "
                     f"{s['bare_bf16']:.3f} s")  # fmt: skip
-            if "torchrl_bf16_compiled_workers" in s:
-                t = s["torchrl_bf16_compiled_workers"]
-                line += f"; compiled, {args.workers} worker threads {t:.3f} s (goal <= 1.5 s on 2 cores)"
+            if "torchrl_bf16_compiled" in s:
+                line += f"; compiled {s['torchrl_bf16_compiled']:.3f} s (goal <= 1.5 s on 2 cores)"
             print(line + ("" if cpu_supports_bf16() else " [no bf16 matrix units: emulated]"))
         sh = r["share_of_matmul"]
         print(f"  achieved FLOP/s as a share of a 2048^2 fp32 matmul ({r['matmul_gflops']:.0f} GFLOP/s): "

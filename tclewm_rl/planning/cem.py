@@ -221,6 +221,12 @@ class LatentCEMPlanner(CEMPlanner):
         W = min(self.workers, N)
         if W == 1:
             return self._step_loop(start, actions, done_keys)
+        if getattr(self.env, "precision", "fp32") == "bf16" and _compiled(self.env):
+            raise RuntimeError(
+                f"workers={self.workers} with a compiled predictor under bf16 hangs at its first call (a "
+                "known deadlock between dynamo's tracing and autocast across threads, docs/planning.md "
+                "Speed): use workers=1, which is as fast on the compiled path, or the eager predictor"
+            )
         bounds = [N * w // W for w in range(W + 1)]
         chunks = [(start[..., a:b], actions[..., a:b, :, :]) for a, b in zip(bounds, bounds[1:])]
         parts = list(_pool(W).map(lambda c: self._step_loop(*c, done_keys), chunks))
@@ -328,3 +334,9 @@ def bare_cem_plan(
         best = actions[top]
         mean, std = best.mean(0, keepdim=True), best.std(0, keepdim=True)
     return torch.maximum(torch.minimum(mean[0], high), low)
+
+
+def _compiled(env) -> bool:
+    """Whether the env's predictor runs its planning path compiled (``compile_planning()``)."""
+    pred = getattr(env.predictor, "predictor", env.predictor)
+    return getattr(pred, "_compiled", None) is not None

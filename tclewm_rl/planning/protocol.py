@@ -158,6 +158,12 @@ class PlanConfig:
             raise ValueError(
                 f"planner_precision={self.planner_precision!r}: choose one of {list(PRECISIONS)}"
             )
+        if self.compile_planner and self.planner_precision == "bf16" and self.planner_workers > 1:
+            raise ValueError(
+                f"--compile-planner with --planner-precision bf16 and --planner-workers "
+                f"{self.planner_workers} hangs at its first call (a known deadlock, docs/planning.md "
+                "Speed): use --planner-workers 1, which is as fast on the compiled path"
+            )
         if self.device != "auto":  # a device that is not one; an absent GPU is refused when the run starts
             try:
                 torch.device(self.device)

@@ -183,3 +183,39 @@ def test_bf16_autocast_reaches_the_worker_threads(small_predictor, monkeypatch):
     assert bool(plan.isfinite().all()) and bool((plan.abs() <= 2).all())
     assert len(seen) == 2 * 2 * 5 and all(on for _, on in seen)  # iterations x workers x steps
     assert {name for name, _ in seen} != {threading.current_thread().name}  # on the workers
+
+
+def test_compiled_bf16_planner_on_worker_threads_is_refused_before_it_can_hang(small_predictor):
+    """bf16 + compiled + worker threads hung at its first call (2026-12-25, docs/planning.md Speed):
+    the planner refuses it before any thread starts, and so does the protocol's config; one worker,
+    or the eager predictor, still plans."""
+    from tclewm_rl.planning.protocol import PlanConfig
+
+    env = LatentPlanningEnv(small_predictor, -2 * torch.ones(28), 2 * torch.ones(28), horizon=5,
+                            precision="bf16")  # fmt: skip
+    start = env.reset(make_start(torch.randn(3, 16), torch.randn(2, 28), torch.randn(16), history=3))
+    small_predictor.predictor.compile_planning(threads=1)
+    try:
+        with pytest.raises(RuntimeError, match="use workers=1"):
+            LatentCEMPlanner(env, 5, optim_steps=2, num_candidates=40, top_k=6, workers=2)(start.clone())
+    finally:
+        small_predictor.predictor.compile_planning(False)
+    plan = LatentCEMPlanner(env, 5, optim_steps=2, num_candidates=40, top_k=6, workers=2)(start.clone())[
+        "plan"
+    ]
+    assert bool(plan.isfinite().all())  # eager bf16 on workers: allowed
+    with pytest.raises(ValueError, match="--planner-workers 1"):
+        PlanConfig(
+            wm_checkpoint="runs/wm",
+            suite="smoke",
+            compile_planner=True,
+            planner_precision="bf16",
+            planner_workers=2,
+        )
+    PlanConfig(
+        wm_checkpoint="runs/wm",
+        suite="smoke",
+        compile_planner=True,
+        planner_precision="bf16",
+        planner_workers=1,
+    )

@@ -47,4 +47,4 @@ def test_planning_benchmark_quick(tmp_path):
     assert "bf16 autocast: TorchRL planner" in res.stdout and r["settings"]["bf16"] is True
     for x in r["by_threads"]:
         assert set(x["bf16_over_fp32_calls_per_s"]) == {"torchrl", "bare"}
-        assert x["seconds_per_call"]["torchrl_bf16_compiled_workers"] > 0
+        assert x["seconds_per_call"]["torchrl_bf16_compiled"] > 0
