@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms, wilson_interval
+from tclewm_rl.safe_io import inside
 
 __all__ = [
     "MANY_STRATA",
@@ -788,21 +789,24 @@ def planning_by_start_distance(
         "successes / pairs, pooled over training seeds and groups; a description, not a test):",
         "",
     ]
+    stages = []  # (arm, its planning stage's per-pair records): each file read once, not per k
+    for g, files in pl["records"].items():
+        for name, rel in files.items():
+            lab = name.split("/")[0]
+            if lab in display:  # not the baselines
+                path = inside(root, rel, what=f"{root / RESULTS_NAME}: planning.records.{g}.{name}")
+                stages.append((lab, _read_json(path, "planning records")))
     for k in map(str, pl["ks"]):
         rows: dict[str, list[tuple[float, bool]]] = {lab: [] for lab in display}
-        for files in pl["records"].values():
-            for name, rel in files.items():
-                lab = name.split("/")[0]
-                if lab not in rows:
-                    continue  # the baselines
-                for r in json.loads((root / rel).read_text())["by_k"][k]["records"]:
-                    if r["method"] == "mpc" and not r["solved_at_start"]:
-                        if field not in r:
-                            raise ValueError(
-                                f"{root / rel}: no {field!r} in its records; "
-                                "use start_ee_dist or start_object_dist"
-                            )
-                        rows[lab].append((float(r[field]), bool(r["success"])))
+        for lab, recs in stages:
+            for r in recs["by_k"][k]["records"]:
+                if r["method"] == "mpc" and not r["solved_at_start"]:
+                    if field not in r:
+                        raise ValueError(
+                            f"{rec_dir}: no {field!r} in {lab}'s planning records; "
+                            "use start_ee_dist or start_object_dist"
+                        )
+                    rows[lab].append((float(r[field]), bool(r["success"])))
         every = np.array([d for v in rows.values() for d, _ in v])
         edges = np.unique(np.quantile(every, np.linspace(0, 1, bins + 1)))  # tied quantiles merge
         if len(edges) < 2:

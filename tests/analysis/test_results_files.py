@@ -384,3 +384,16 @@ def test_planning_by_start_distance_splits_the_same_pairs_for_every_arm(tmp_path
         planning_by_start_distance(DECISIVE)
     with pytest.raises(ValueError, match="bins must be >= 1"):
         planning_by_start_distance(PLANNING, bins=0)
+    # a record path that leads out of the experiment's folder is refused, unread
+    import shutil
+
+    from tclewm_rl.errors import UnsafeFileError
+
+    bad = tmp_path / "planning-bad"
+    shutil.copytree(PLANNING, bad)
+    rec = json.loads((bad / "results.json").read_text())
+    rec["experiment"] = bad.name
+    rec["planning"]["records"]["spatial"]["raw/seed0"] = "../../etc/passwd"
+    (bad / "results.json").write_text(json.dumps(rec))
+    with pytest.raises(UnsafeFileError, match="planning.records.spatial.raw/seed0"):
+        planning_by_start_distance(bad)
