@@ -257,7 +257,7 @@ def main(argv=None) -> dict:
     calls = {"torchrl": torchrl_call, "bare": bare_call, "torchrl_env_rollout": torchrl_rollout_call,
              "torchrl_per_row": torchrl_per_row_call, "bare_per_row": bare_per_row_call,
              "naive": naive_call}  # fmt: skip
-    prepare = None
+    at_round_threads = []  # the envs whose compiled kernels take each round's thread count
     if not args.no_compile:
         import copy
 
@@ -269,9 +269,7 @@ def main(argv=None) -> dict:
         )
         env_w.predictor.compile_planning(threads=1)
 
-        def prepare(threads):  # the round's thread count in the compiled kernels of env_c
-            env_c.predictor.compile_planning(threads=threads)
-
+        at_round_threads.append(env_c)
         calls["torchrl_compiled"] = lambda: planner_c(start.clone(False))
         calls["torchrl_compiled_workers"] = lambda: planner_w(start.clone(False))
         calls["bare_compiled"] = lambda: bare_cem_plan(env_c, start, **kw)
@@ -289,12 +287,7 @@ def main(argv=None) -> dict:
             # threads hangs at its first call (a known deadlock; LatentCEMPlanner refuses it)
             env_bc = _env_copy(env, copy.deepcopy(env.predictor), "bf16")
             planner_bc = LatentCEMPlanner(env_bc, args.horizon, args.iterations, args.candidates, args.top_k)
-            prepare_fp32 = prepare
-
-            def prepare(threads):  # noqa: F811  (the fp32 rows' and the bf16 row's kernels)
-                prepare_fp32(threads)
-                env_bc.predictor.compile_planning(threads=threads)
-
+            at_round_threads.append(env_bc)
             calls["torchrl_bf16_compiled"] = lambda: planner_bc(start_b.clone(False))
     cpu_name = _cpu_name()
     print(f"machine: {cpu_name}, {os.cpu_count()} CPUs, load {_loadavg()}")
@@ -305,6 +298,11 @@ def main(argv=None) -> dict:
     print(f"FLOPs per call: incremental {flops_inc / 1e9:.1f} GFLOP (per-row path without the shared "
           f"context {flops_per_row / 1e9:.1f}, {1 - flops_inc / flops_per_row:.1%} fewer), naive "
           f"{flops_naive / 1e9:.1f} GFLOP ({flops_naive / flops_inc:.2f}x)")  # fmt: skip
+
+    def prepare(threads):  # the compiled kernels' thread count is fixed when they compile
+        for e in at_round_threads:
+            e.predictor.compile_planning(threads=threads)
+
     runs = [_time_at(t, calls, args, prepare) for t in args.threads]
     for r in runs:
         s, peak = r["seconds_per_call"], r["matmul_gflops"] * 1e9

@@ -202,7 +202,7 @@ class ARPredictor(nn.Module):
                 )
             mods = [m.reshape(-1, depth, 6 * D) for m in mod]
             mod = None
-            if getattr(self, "_compiled", None) is None:  # eager: one window tensor
+            if not self.planning_compiled:  # eager: one window tensor
                 mod, mods = torch.stack(mods, dim=1), None
         elif tuple(mod.shape) != (*batch, T, depth, 6 * D):
             raise ValueError(
@@ -294,6 +294,11 @@ class ARPredictor(nn.Module):
         self._compiled = {} if enable else None
         self._compile_threads = int(threads)
         return self
+
+    @property
+    def planning_compiled(self) -> bool:
+        """Whether :meth:`compile_planning` is on (the planning path runs compiled)."""
+        return getattr(self, "_compiled", None) is not None
 
     def __getstate__(self):
         # pickling and deepcopy drop the compiled graphs (they hold this instance's bound methods);

@@ -339,4 +339,4 @@ def bare_cem_plan(
 def _compiled(env) -> bool:
     """Whether the env's predictor runs its planning path compiled (``compile_planning()``)."""
     pred = getattr(env.predictor, "predictor", env.predictor)
-    return getattr(pred, "_compiled", None) is not None
+    return bool(getattr(pred, "planning_compiled", False))

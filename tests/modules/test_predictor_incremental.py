@@ -213,7 +213,7 @@ def test_the_compiled_planning_path_equals_the_eager_one():
         eager = {"full": net.predict_next(z, mod), "shared": net.predict_next(z, mod, shared=1),
                  "short": net.predict_next(z, mod, torch.full((B,), 2)),
                  "masked": net.predict_next(z, mod, torch.tensor([1, 2, 3, 3, 2, 1]))}  # fmt: skip
-        assert net.compile_planning() is net and pred._compiled == {}
+        assert net.compile_planning() is net and pred._compiled == {} and pred.planning_compiled
         cmod = net.action_modulations(a)
         torch.testing.assert_close(cmod, mod, rtol=1e-5, atol=1e-6)
         compiled = {"full": net.predict_next(z, cmod), "shared": net.predict_next(z, cmod, shared=1),
@@ -242,6 +242,7 @@ def test_the_compiled_planning_path_equals_the_eager_one():
         torch.testing.assert_close(back.predict_next(z, cmod), eager["full"], rtol=1e-5, atol=1e-5)
         net.compile_planning(False)
         assert pred._compiled is None and torch.equal(net.predict_next(z, mod), eager["full"])
+        assert not pred.planning_compiled
 
 
 @pytest.mark.parametrize("Tk", [1, 2, 3, 4, 6])
