@@ -88,7 +88,8 @@ class BenchmarkSpec:
             raise ValueError(f"BenchmarkSpec: control_hz={self.control_hz!r} must be > 0")
         if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
             raise ValueError(
-                f"BenchmarkSpec: gripper_index={self.gripper_index!r} must be in [0, {self.action_dim}) or None"
+                f"BenchmarkSpec: gripper_index={self.gripper_index!r} must be None "
+                f"or in [0, {self.action_dim})"
             )
 
 
