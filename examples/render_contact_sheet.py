@@ -17,11 +17,13 @@ import numpy as np
 import torch
 
 from tclewm_rl.cli import command, finish, run
+from tclewm_rl.collectors.video import text_lines
 from tclewm_rl.envs import list_suites, list_tasks, make_env, make_expert
 from tclewm_rl.envs.core import SUPPORTED_IMAGE_SIZES
 from tclewm_rl.envs.init_states import init_state_path
 
 logger = logging.getLogger("render_contact_sheet")
+VIEWS = ("agentview", "wrist")
 
 
 def initial_frames(suite: str, task: str, size: int) -> np.ndarray:
@@ -30,28 +32,55 @@ def initial_frames(suite: str, task: str, size: int) -> np.ndarray:
     kw = {"init_state_index": 0} if init_state_path(suite, task).exists() else {}
     td = env.reset(**kw)
     env.close()
-    views = [td["pixels", c].permute(1, 2, 0).numpy() for c in ("agentview", "wrist")]
+    views = [td["pixels", c].permute(1, 2, 0).numpy() for c in VIEWS]
     return np.concatenate(views, axis=1)
 
 
-def label(img: np.ndarray, text: str) -> np.ndarray:
-    bar = np.full((18, img.shape[1], 3), 255, np.uint8)
-    cv2.putText(bar, text[:48], (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+def label(img: np.ndarray, text: str, n_lines: int) -> np.ndarray:
+    """``img`` under a caption: ``text`` wrapped to the tile's width in ``n_lines`` lines (never cut
+    mid-name: two long tasks used to read the same), and each view's name over its half."""
+    scale = 0.42
+    line_h = 15
+    width = img.shape[1]
+    lines = text_lines(text, width - 6, scale)
+    bar = np.full((n_lines * line_h + line_h + 6, width, 3), 255, np.uint8)
+    for i, ln in enumerate(lines):
+        cv2.putText(bar, ln, (3, 12 + i * line_h), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    y = 12 + n_lines * line_h + 2
+    half = width // len(VIEWS)
+    for i, view in enumerate(VIEWS):
+        w = cv2.getTextSize(view, cv2.FONT_HERSHEY_SIMPLEX, 0.36, 1)[0][0]
+        cv2.putText(
+            bar,
+            view,
+            (i * half + (half - w) // 2, y),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.36,
+            (90, 90, 90),
+            1,
+            cv2.LINE_AA,
+        )
     return np.concatenate([bar, img], axis=0)
 
 
 def contact_sheet(suites: list[str], size: int, cols: int, max_tasks: int | None = None) -> np.ndarray:
-    tiles = []
+    frames = []
     for suite in suites:
         for task in list_tasks(suite)[:max_tasks]:
-            tiles.append(label(initial_frames(suite, task, size), f"{suite}/{task}"))
+            frames.append((f"{suite}/{task}", initial_frames(suite, task, size)))
             logger.info("rendered %s/%s", suite, task)
-    if not tiles:
+    if not frames:
         raise SystemExit(f"no tasks registered in suites {suites}")
+    width = frames[0][1].shape[1]
+    n_lines = max(len(text_lines(name, width - 6, 0.42)) for name, _ in frames)
+    tiles = [label(img, name, n_lines) for name, img in frames]
+    gap = np.full((tiles[0].shape[0], 4, 3), 255, np.uint8)  # white gutters: tiles do not run together
+    tiles = [np.concatenate([t, gap], axis=1) for t in tiles]
     blank = np.full_like(tiles[0], 255)
     tiles += [blank] * (-len(tiles) % cols)
     rows = [np.concatenate(tiles[i : i + cols], axis=1) for i in range(0, len(tiles), cols)]
-    return np.concatenate(rows, axis=0)
+    sep = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
+    return np.concatenate([x for r in rows for x in (r, sep)][:-1], axis=0)
 
 
 def expert_video(suite: str, task: str, size: int, path: Path, seed: int = 0) -> bool:

@@ -13,8 +13,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.ticker import NullFormatter
 
+from tclewm_rl.analysis.anova import FACTORS
 from tclewm_rl.analysis.latent_stats import latent_norms
 from tclewm_rl.analysis.variance import normalized_progress
 
@@ -25,7 +27,23 @@ __all__ = [
     "plot_task_pca",
     "plot_attention_overlay",
     "plot_comparison",
+    "plot_summary",
 ]
+
+
+def _wrap(text: str, width: int) -> str:
+    """``text`` broken after ``_``, ``/`` or spaces into lines of at most ``width`` characters (task
+    names are long; cut at a fixed length, two of them read the same)."""
+    import re
+
+    lines, line = [], ""
+    for token in re.findall(r"[^_/ ]*[_/ ]?", text):
+        if line and len(line) + len(token) > width:
+            lines.append(line.rstrip())
+            line = ""
+        line += token
+    lines.append(line.rstrip())
+    return "\n".join(ln for ln in lines if ln) or text
 
 
 def _new_figure(figsize) -> Figure:
@@ -75,8 +93,9 @@ def plot_mc_heatmap(result, path) -> Path:
     ax.set_ylabel("var(ε)")
     lam = f"{result.config.lam:.2g}"
     ax.set_title(r"$L_\mathrm{Raw} = \mathrm{var}(\varepsilon) + " + lam + r"\,\mathrm{EP}(x)$")
-    ax.legend(loc="upper right", fontsize=7)
-    cb = fig.colorbar(im, ax=ax, label=r"$L_\mathrm{Raw}$")
+    # below the axes: inside, it covered the map's upper right corner
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, frameon=False)
+    cb = fig.colorbar(im, ax=ax, label=r"$L_\mathrm{Raw}$ (log colour scale)")
     cb.set_ticks(
         np.geomspace(norm.vmin, norm.vmax, 6),
         labels=[f"{v:.2f}" for v in np.geomspace(norm.vmin, norm.vmax, 6)],
@@ -169,10 +188,14 @@ def plot_task_pca(
         pcs[:, :k] = PCA(n_components=k).fit_transform(z[sel])
         sc = ax.scatter(pcs[:, 0], pcs[:, 1], pcs[:, 2], c=progress[sel], cmap="viridis", s=3, vmin=0, vmax=1)
         title = task_names.get(int(tid), f"task {tid}") if task_names else f"task {tid}"
-        ax.set_title(title, fontsize=8)
+        ax.set_title(_wrap(title, 34), fontsize=8)
         ax.set_xticklabels([])
         ax.set_yticklabels([])
         ax.set_zticklabels([])
+        # the projection has no units worth a tick; the axes still need names (labelpad: no ticks)
+        for axis, name in zip((ax.xaxis, ax.yaxis, ax.zaxis), ("PC1", "PC2", "PC3")):
+            axis.set_label_text(name, fontsize=7)
+            axis.labelpad = -12
     if sc is not None:
         fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="normalised progress")
     return _save(fig, path)
@@ -193,17 +216,21 @@ def plot_attention_overlay(
     from tclewm_rl.analysis.attention import upsample_map
 
     names = list(images)
-    fig = _new_figure((3.2 * len(names), 3.3))
+    fig = _new_figure((3.2 * len(names) + 0.8, 3.3))
     axes = np.atleast_1d(fig.subplots(1, len(names)))
+    heat_im = None
     for ax, name in zip(axes, names):
         img = np.asarray(images[name])
         if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:
             img = img.transpose(1, 2, 0)
         heat = upsample_map(maps[name], img.shape[:2])
+        heat = heat / max(float(heat.max()), 1e-12)  # one scale for every view: its own maximum = 1
         ax.imshow(img)
-        ax.imshow(heat, cmap="jet", alpha=alpha, extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
+        extent = (-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5)
+        heat_im = ax.imshow(heat, cmap="jet", alpha=alpha, extent=extent, vmin=0.0, vmax=1.0)
         ax.set_title(name)
         ax.axis("off")
+    fig.colorbar(heat_im, ax=list(axes), shrink=0.8, label="attention rollout (view max = 1)")
     return _save(fig, path)
 
 
@@ -251,9 +278,21 @@ def plot_comparison(results: Mapping, path) -> Path:
     arms = results["statistics"]["arms"]
     labels = [lab for lab in display if lab in arms]
     comps = results["statistics"]["comparisons"]
-    fig = _new_figure((14, 5.2) if many else (11, 4.2))
-    ax, axd = fig.subplots(1, 2, width_ratios=[1.6 if many else 1.25, 1])
+    fig = _new_figure((14, 5.0) if many else (12, 4.6))
+    ax, axd = fig.subplots(1, 2, width_ratios=[1.6 if many else 1.2, 1])
+    _success_bars(ax, arms, labels, display, cols, col_names, many)
+    _difference_rows(axd, comps, display, cols, col_names, many)
+    return _save(fig, path)
+
+
+def _nice_top(value: float) -> float:
+    """The y limit of a success axis: the next multiple of 10 above ``value`` (percent), at most 100."""
+    return float(min(100.0, 10.0 * np.ceil((value + 2.0) / 10.0)))
+
+
+def _success_bars(ax, arms, labels, display, cols, col_names, many) -> None:
     width = 0.8 / max(len(labels), 1)
+    top = 0.0
     for i, lab in enumerate(labels):
         color = _arm_color(lab, i)
         for j, col in enumerate(cols):
@@ -261,58 +300,173 @@ def plot_comparison(results: Mapping, path) -> Path:
             if not e:
                 continue
             x = j + (i - (len(labels) - 1) / 2) * width
-            ax.bar(
-                x,
-                100 * e["mean"],
-                width * 0.9,
-                color=color,
-                alpha=0.75,
-                label=display[lab] if j == 0 else None,
-            )
+            bar_label = display[lab] if j == 0 else None
+            ax.bar(x, 100 * e["mean"], width * 0.9, color=color, alpha=0.75, label=bar_label)
             pts = 100 * np.asarray(e["per_seed"], dtype=float)
-            ax.scatter(np.full(pts.shape, x), pts, s=12, color="black", zorder=3)
+            # clip_on=False: a seed at 0 % stays visible on the axis line instead of half hidden
+            ax.scatter(np.full(pts.shape, x), pts, s=10, color="black", zorder=3, clip_on=False)
+            top = max(top, float(pts.max(initial=0.0)), 100 * e["mean"])
     ax.set_xticks(range(len(cols)), col_names)
     ax.set_ylabel("success rate (%)")
-    ax.set_title("success per arm (bar: mean over seeds, dots: seeds)", fontsize=10)
-    top = max((100 * max(e["per_seed"]) for lab in labels for e in arms[lab].values() if e), default=100)
-    if many:  # the legend below the axis: the bars may reach the top in any column
-        ax.set_ylim(0, 100)
-        ax.set_xlabel("task (T0, T1, ...: the tables' order)")
-        ax.legend(
-            fontsize=8, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=len(labels)
-        )
-    else:
-        ax.set_ylim(0, min(100, 1.3 * top + 2))  # room for the legend above the bars
-        ax.legend(fontsize=8, frameon=False, loc="upper left", ncol=2)
-    ax.grid(axis="y", alpha=0.3)
-    rows = [(c, col, name) for c in comps for col, name in zip(cols, col_names) if c.get(col)]
+    ax.set_title("success per arm (bar: mean over seeds; dot: one seed)", fontsize=10)
+    upper = _nice_top(top)
+    ax.set_ylim(-0.02 * upper, upper)  # the axis only as high as the data: small rates stay readable
     if many:
-        rows = [r for r in rows if r[0] is comps[0] and r[1] != "avg"] + [r for r in rows if r[1] == "avg"]
-    for k, (c, col, _name) in enumerate(rows):
-        e = c[col]
+        ax.set_xlabel("task (T0, T1, ...: the tables' order)")
+    # below the axis, outside it: inside, the legend covered bars and their seed dots
+    ax.legend(
+        fontsize=8,
+        frameon=False,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16 if many else -0.09),
+        ncol=len(labels),
+    )
+    ax.grid(axis="y", alpha=0.3)
+
+
+def _difference_rows(axd, comps, display, cols, col_names, many) -> None:
+    """Every difference with its 95 % interval and p, one colour per comparison (the legend names
+    them; the first is the primary one). With many columns (single-task: two seeds per task) the
+    per-task differences are drawn as points without an interval or p: a t interval on 1–2 degrees
+    of freedom says nothing, and only the average is tested."""
+    rows = []  # (comparison index, column, column name, with interval)
+    for ci, c in enumerate(comps):
+        for col, name in zip(cols, col_names):
+            if not c.get(col):
+                continue
+            if many and col != "avg":
+                if ci == 0:
+                    rows.append((ci, col, name, False))
+            else:
+                rows.append((ci, col, name, True))
+    if many:  # the primary's tasks first, then every comparison's average
+        rows = [r for r in rows if not r[3]] + [r for r in rows if r[3]]
+    holm = any(c[col].get("p_holm") is not None for c in comps for col in cols if c.get(col))
+    colors = [_COMPARISON_COLORS[i % len(_COMPARISON_COLORS)] for i in range(len(comps))]
+    xs = []
+    for k, (ci, col, _name, with_interval) in enumerate(rows):
+        e = comps[ci][col]
         y = len(rows) - 1 - k
-        lo, hi = (100 * v for v in e["ci"])
-        axd.plot([lo, hi], [y, y], lw=4, color=_arm_color(c["a"], 0), solid_capstyle="butt")
-        right = hi
-        if e.get("welch"):
-            wl, wh = (100 * v for v in e["welch"]["ci"])
-            axd.plot([wl, wh], [y, y], lw=1, color="black")
-            right = max(hi, wh)
-        axd.plot(100 * e["delta"], y, "o", color="black", ms=4)
-        axd.annotate(
-            f"p={e['p']:.2g}", (right, y), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7
-        )
-    ticks = [f"{display[c['a']]} − {display[c['b']]}, {name}" for c, _, name in rows]
-    axd.set_yticks(range(len(rows)), ticks[::-1], fontsize=7)
+        d = 100 * e["delta"]
+        xs.append(d)
+        if with_interval:
+            lo, hi = (100 * v for v in e["ci"])
+            axd.plot([lo, hi], [y, y], lw=4, color=colors[ci], solid_capstyle="butt")
+            right = hi
+            if e.get("welch"):
+                wl, wh = (100 * v for v in e["welch"]["ci"])
+                axd.plot([wl, wh], [y, y], lw=1, color="black")
+                right = max(hi, wh)
+            xs += [lo, right]
+            p = e.get("p_holm") if ci > 0 and e.get("p_holm") is not None else e["p"]
+            axd.annotate(
+                f"p={p:.2g}", (right, y), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7
+            )
+        axd.plot(d, y, "o", color="black" if with_interval else colors[ci], ms=4)
+    names = [name if with_interval or not many else name for _, _, name, with_interval in rows]
+    axd.set_yticks(range(len(rows)), names[::-1], fontsize=8)
     axd.axvline(0, color="black", lw=0.8, ls="--")
     axd.set_xlabel("Δ success (percentage points)")
-    # two short lines: the long tick labels push this axis right, and one long line ran off the figure
-    methods = {c[col].get("method") for c, col, _ in rows}
-    titles = {"seed level": "seed level: t over training seeds", "rollouts only": "rollouts only (one seed)"}
-    # results format <= 5 entries have no method: their CI was the stratified bootstrap
-    what = titles.get(next(iter(methods), None), "thick: stratified bootstrap; thin: Welch t over seeds")
+    if xs:
+        lo, hi = min(xs + [0.0]), max(xs + [0.0])
+        pad = 0.08 * (hi - lo) + 1.0
+        axd.set_xlim(lo - pad, hi + 0.3 * (hi - lo) + 3.0)  # room right of the intervals for the p-values
+    methods = {comps[ci][col].get("method") for ci, col, _, w in rows if w}
+    titles = {"seed level": "seed-level t over training seeds", "rollouts only": "rollouts only (one seed)"}
+    what = titles.get(next(iter(methods), None), "stratified bootstrap (thin: Welch t over seeds)")
     what = what if len(methods) <= 1 else "seed level where >= 2 seeds, else rollouts only"
-    axd.set_title(f"Δ with 95 % intervals and p\n{what}", fontsize=9)
+    extra = ["per task: Δ of the means only (no interval on 2 seeds)"] if many else []
+    if len(comps) > 1:
+        extra.append("p of the other rows Holm-adjusted" if holm else "p unadjusted")
+    axd.set_title("\n".join(["Δ with 95 % intervals and p", what, "; ".join(extra)]).strip(), fontsize=9)
     axd.grid(axis="x", alpha=0.3)
-    axd.margins(x=0.25)  # room for the p-values right of the intervals
+    handles = [Line2D([], [], color=colors[i], lw=4) for i in range(len(comps))]
+    names = [
+        f"{display[c['a']]} − {display[c['b']]}" + (" (primary)" if i == 0 and len(comps) > 1 else "")
+        for i, c in enumerate(comps)
+    ]
+    axd.legend(
+        handles,
+        names,
+        fontsize=7,
+        frameon=False,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16 if many else -0.12),
+        ncol=1 if len(comps) > 2 else len(comps),
+    )
+
+
+_COMPARISON_COLORS = ("#c44e52", "#4c72b0", "#dd8452", "#55a868", "#8172b3", "#937860")
+
+
+def plot_summary(details: Mapping[str, dict], path) -> Path:
+    """Bar charts of the report's main numbers, checkpoints side by side (paper Fig. 3(a-c)).
+
+    (a) residual share var(r)/var(z) of the variance allocation, (b) content-attribution shares,
+    (c) held-out decodability per quantity and derivative order.
+
+    Args:
+        details: label -> the ``details[label]`` entry of ``report.json`` (:func:`analyze_latents`).
+        path: output PNG.
+    """
+    labels = list(details)
+    fig = _new_figure((13.0, 4.0))
+    ax_a, ax_b, ax_c = fig.subplots(1, 3, width_ratios=[1.0, 1.4, 2.6])
+    width = 0.8 / max(1, len(labels))
+
+    def bars(ax, groups, value, title, ylabel):
+        x = np.arange(len(groups))
+        for i, lab in enumerate(labels):
+            v = [value(details[lab], g) for g in groups]
+            ax.bar(x + (i - (len(labels) - 1) / 2) * width, np.nan_to_num(v), width, label=lab, color=f"C{i}")
+        # more than two groups: slanted, or the longer names ("trajectory", "unexplained") touch
+        slant = len(groups) > 2
+        ax.set_xticks(
+            x,
+            groups,
+            rotation=35 if slant else 0,
+            ha="right" if slant else "center",
+            rotation_mode="anchor",
+            fontsize=8,
+        )
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel(ylabel)
+
+    va_groups = [
+        g
+        for g in ("consecutive", "training_stride")
+        if all(g in d["variance_allocation"] for d in details.values())
+    ]
+    bars(
+        ax_a,
+        [g.replace("_", " ") for g in va_groups],
+        lambda d, g: d["variance_allocation"][g.replace(" ", "_")]["residual_share"],
+        "(a) residual share",
+        "var(r) / var(z)",
+    )
+    bars(
+        ax_b,
+        list(FACTORS),
+        lambda d, g: d["content_attribution"]["shares"][g],
+        "(b) content attribution",
+        "variance share",
+    )
+    first = details[labels[0]]["decodability"]
+    dec_groups = [f"{t}/{o}" for t in first for o in first[t]]
+    bars(
+        ax_c, dec_groups, lambda d, g: d["decodability"][g.split("/")[0]][g.split("/")[1]]["pearson"],
+        "(c) linear decodability (held out)", "Pearson r",
+    )  # fmt: skip
+    # one legend for the three panels (the same checkpoints in each), above them
+    handles, names = ax_a.get_legend_handles_labels()
+    fig.legend(
+        handles, names, loc="outside upper center", ncol=max(1, len(labels)), fontsize=8, frameon=False
+    )
     return _save(fig, path)
+
+
+def _save_fig(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    return path

@@ -104,7 +104,7 @@ from tclewm_rl.analysis.attention import attention_rollout
 from tclewm_rl.analysis.decodability import ORDERS, linear_decodability
 from tclewm_rl.analysis.latent_stats import latent_ep, latent_norms
 from tclewm_rl.analysis.object_poses import encode_features
-from tclewm_rl.analysis.plots import plot_attention_overlay, plot_norm_histograms, plot_task_pca
+from tclewm_rl.analysis.plots import plot_attention_overlay, plot_norm_histograms, plot_summary, plot_task_pca
 from tclewm_rl.analysis.variance import variance_allocation
 from tclewm_rl.config import config_field as _f
 
@@ -559,72 +559,6 @@ def analyze_latents(
         "latent_norms": {"dim_normalised": _summary(dim_norm), "mean_normalised": _summary(mean_norm)},
     }
     return details, notes
-
-
-def plot_summary(details: Mapping[str, dict], path) -> Path:
-    """Bar charts of the report's main numbers, checkpoints side by side (paper Fig. 3(a-c)).
-
-    (a) residual share var(r)/var(z) of the variance allocation, (b) content-attribution shares,
-    (c) held-out decodability per quantity and derivative order.
-
-    Args:
-        details: label -> the ``details[label]`` entry of ``report.json`` (:func:`analyze_latents`).
-        path: output PNG.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    labels = list(details)
-    fig = Figure(figsize=(13.0, 3.6), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax_a, ax_b, ax_c = fig.subplots(1, 3, width_ratios=[1.0, 1.4, 2.6])
-    width = 0.8 / max(1, len(labels))
-
-    def bars(ax, groups, value, title, ylabel):
-        x = np.arange(len(groups))
-        for i, lab in enumerate(labels):
-            v = [value(details[lab], g) for g in groups]
-            ax.bar(x + (i - (len(labels) - 1) / 2) * width, np.nan_to_num(v), width, label=lab)
-        ax.set_xticks(
-            x, groups, rotation=30 if len(groups) > 4 else 0, ha="right" if len(groups) > 4 else "center"
-        )
-        ax.set_title(title, fontsize=10)
-        ax.set_ylabel(ylabel)
-        ax.legend(fontsize=7)
-
-    va_groups = [
-        g
-        for g in ("consecutive", "training_stride")
-        if all(g in d["variance_allocation"] for d in details.values())
-    ]
-    bars(
-        ax_a,
-        va_groups,
-        lambda d, g: d["variance_allocation"][g]["residual_share"],
-        "(a) residual share",
-        "var(r) / var(z)",
-    )
-    bars(
-        ax_b,
-        list(FACTORS),
-        lambda d, g: d["content_attribution"]["shares"][g],
-        "(b) content attribution",
-        "variance share",
-    )
-    first = details[labels[0]]["decodability"]
-    dec_groups = [f"{t}/{o}" for t in first for o in first[t]]
-    bars(
-        ax_c, dec_groups, lambda d, g: d["decodability"][g.split("/")[0]][g.split("/")[1]]["pearson"],
-        "(c) linear decodability (held out)", "Pearson r",
-    )  # fmt: skip
-    return _save_fig(fig, path)
-
-
-def _save_fig(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    return path
 
 
 def _metric_rows(targets: Sequence[str]) -> list[dict]:

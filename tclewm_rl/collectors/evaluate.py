@@ -27,7 +27,6 @@ import functools
 import json
 import logging
 import math
-import os
 import shutil
 import statistics
 import time
@@ -45,6 +44,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from tclewm_rl import keys
+from tclewm_rl.collectors.video import episode_frames, write_video
 from tclewm_rl.config import config_field as _f
 
 log = logging.getLogger(__name__)
@@ -545,49 +545,6 @@ def results_markdown(summary: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_video(
-    path: str | os.PathLike,
-    views: Sequence[torch.Tensor],
-    success: torch.Tensor,
-    *,
-    fps: int = 20,
-    scale: int = 3,
-    label: str = "",
-) -> Path:
-    """Write an mp4 of the camera ``views`` (each uint8 [T, 3, H, W]) side by side, with the
-    per-frame success flag ``success`` [T] (and ``label``) drawn on the frames.
-
-    Examples:
-        >>> import tempfile
-        >>> v = torch.zeros(4, 3, 16, 16, dtype=torch.uint8)
-        >>> p = write_video(tempfile.mkdtemp() + "/x.mp4", [v, v], torch.tensor([0, 0, 1, 1]).bool())
-        >>> p.stat().st_size > 0
-        True
-    """
-    import cv2
-    import imageio.v2 as imageio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames = torch.cat([v.permute(0, 2, 3, 1) for v in views], dim=2).cpu().numpy()  # [T, H, V·W, 3]
-    T, H, W, _ = frames.shape
-    flags = success.reshape(T, -1).any(-1).tolist()
-    writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1)
-    try:
-        for t in range(T):
-            img = cv2.resize(frames[t], (W * scale, H * scale), interpolation=cv2.INTER_NEAREST)
-            img = np.ascontiguousarray(img)
-            ok = flags[t]
-            text = f"{label} t={t} {'SUCCESS' if ok else 'running' if t < T - 1 else 'FAIL'}".strip()
-            color = (40, 220, 40) if ok else (230, 230, 230) if t < T - 1 else (230, 40, 40)
-            cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, color, 1, cv2.LINE_AA)
-            writer.append_data(img)
-    finally:
-        writer.close()
-    return path
-
-
 # ----------------------------------------------------------------------------------------------
 # The evaluation
 # ----------------------------------------------------------------------------------------------
@@ -608,17 +565,6 @@ def _episode_record(ep: TensorDictBase, task: str, rollouts: int, lift_stage: bo
         "grasped": grasped,
         "steps": n,
     }
-
-
-def _episode_video(ep: TensorDictBase, cameras: Sequence[str]) -> tuple[list[torch.Tensor], torch.Tensor]:
-    views = []
-    for c in cameras:
-        obs = ep.get((keys.PIXELS, c))  # [T, 3, H, W]: observation at each step
-        last = ep.get((keys.NEXT, keys.PIXELS, c))[-1:]  # the final observation
-        views.append(torch.cat([obs, last]))
-    success = ep.get((keys.NEXT, keys.SUCCESS)).reshape(ep.shape[0], -1).any(-1)
-    success = torch.cat([success[:1].new_zeros(1), success])
-    return views, success
 
 
 # what must agree between an evaluation and the earlier one whose rollouts it reuses
@@ -802,11 +748,16 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                         pending.discard(rec["slot"])
                         records.append(rec)
                         if rec["slot"] < cfg.videos and cameras:
-                            views, flags = _episode_video(ep, cameras)
+                            views, flags = episode_frames(ep, cameras)
                             outcome = "success" if rec["success"] else "fail"
                             name = f"{task}_init{rec['init_state']:02d}_{outcome}.mp4"
                             write_video(
-                                out / "videos" / name, views, flags, scale=cfg.video_scale, label=task
+                                out / "videos" / name,
+                                views,
+                                flags,
+                                scale=cfg.video_scale,
+                                label=f"{cfg.suite}/{task}",
+                                view_names=list(cameras),
                             )
                             videos.append(str(Path("videos") / name))
                         bar.update(1)

@@ -245,7 +245,7 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
 
 def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device) -> dict[str, Any]:
     """:func:`evaluate_goals`' loop over k, tasks, pairs and methods (``done``: the kept records)."""
-    from tclewm_rl.collectors.evaluate import write_video
+    from tclewm_rl.collectors.video import write_video
     from tclewm_rl.config import machine_info
     from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
     from tclewm_rl.planning.mpc import make_mpc_actor
@@ -438,5 +438,6 @@ def _video(out: Path, write_video, pair, res, cameras, scale) -> str:
         flags[-1] = True
     outcome = "success" if res["success"] else "fail"
     name = f"{pair.task}_k{pair.k}_init{pair.init_state:02d}_{outcome}.mp4"
-    write_video(out / "videos" / name, views, flags, scale=scale, label=f"{pair.task} | goal right")
+    names = [*cameras, *(f"goal {c}" for c in cameras)]
+    write_video(out / "videos" / name, views, flags, scale=scale, label=pair.task, view_names=names)
     return str(Path("videos") / name)

@@ -309,16 +309,22 @@ def _rollout_key(rec: dict) -> tuple[str, int]:
 
 def _task_video(out: Path, ep: TensorDictBase, rec: dict, subgoals: dict, cameras, k: int, scale: int) -> str:
     """Both views of the rollout with the subgoal the planner was given beside them, frame by frame."""
-    from tclewm_rl.collectors.evaluate import _episode_video, write_video
+    from tclewm_rl.collectors.video import episode_frames, write_video
 
-    views, flags = _episode_video(ep, cameras)
+    views, flags = episode_frames(ep, cameras)
     goal_frames = subgoals["frames"][cameras[0]]  # [n, 3, H, W]
     n, T = goal_frames.shape[0], views[0].shape[0]
     idx = torch.tensor([subgoal_index(min(t, T - 2), k, n) for t in range(T)])
     outcome = "success" if rec["success"] else "fail"
     name = f"{rec['task']}_init{rec['init_state']:02d}_{outcome}.mp4"
-    write_video(out / "videos" / name, [*views, goal_frames[idx]], flags, scale=scale,
-                label=f"{rec['task']} | subgoal right")  # fmt: skip
+    write_video(
+        out / "videos" / name,
+        [*views, goal_frames[idx]],
+        flags,
+        scale=scale,
+        label=rec["task"],
+        view_names=[*cameras, f"subgoal {cameras[0]}"],
+    )
     return str(Path("videos") / name)
 
 

@@ -54,7 +54,8 @@ def test_attention_overlay(tmp_path):
 
 def test_comparison_figure_with_ten_tasks_names_them_t0_to_t9(tmp_path, monkeypatch):
     """The single-task setting's ten strata: columns T0..T9 and the average (the tables' order, as the
-    paper's Table 1), and on the right the first comparison per task with every comparison's average."""
+    paper's Table 1), and on the right the first comparison per task, as points without an interval
+    (two seeds per task), with every comparison's average and its interval; the legend names them."""
     import copy
     from pathlib import Path
 
@@ -73,8 +74,11 @@ def test_comparison_figure_with_ten_tasks_names_them_t0_to_t9(tmp_path, monkeypa
     (bars, forest), (bars2, forest2) = (f.axes[:2] for f in figs)
     assert [t.get_text() for t in bars.get_xticklabels()] == [*(f"T{i}" for i in range(10)), "average"]
     rows = [t.get_text() for t in forest.get_yticklabels()][::-1]  # top to bottom
-    assert rows[:10] == [f"TC-LeWM − Raw LeWM, T{i}" for i in range(10)] and len(rows) == 10 + 3
-    assert all(r.endswith(", average") for r in rows[10:])
+    assert rows == [*(f"T{i}" for i in range(10)), "average", "average", "average"]
+    intervals = [ln for ln in forest.get_lines() if ln.get_linewidth() == 4]
+    assert len(intervals) == 3  # the three averages only: no per-task interval
+    legend = [t.get_text() for t in forest.get_legend().get_texts()]
+    assert legend[0] == "TC-LeWM − Raw LeWM (primary)" and len(legend) == 3
     # the tables' rows carry the same T0..T9 (their order is the figure's)
     from tclewm_rl.analysis.results_files import results_tables
 
@@ -83,3 +87,4 @@ def test_comparison_figure_with_ten_tasks_names_them_t0_to_t9(tmp_path, monkeypa
     # two suites keep their names and every comparison per column
     assert [t.get_text() for t in bars2.get_xticklabels()] == ["spatial", "goal", "average"]
     assert len(forest2.get_yticklabels()) == 3 * 3
+    assert len([ln for ln in forest2.get_lines() if ln.get_linewidth() == 4]) == 3 * 3

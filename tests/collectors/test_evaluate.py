@@ -52,7 +52,8 @@ def test_truncated_expert_fails_and_video_is_written(tmp_path):
     import imageio.v2 as imageio
 
     frames = [f for f in imageio.get_reader(str(video))]  # list() would ask len() = inf
-    assert len(frames) == 13 and frames[0].shape[1] == 2 * frames[0].shape[0]  # both cameras side by side
+    # both cameras side by side (scaled 3x from 64 px), under the caption bar
+    assert len(frames) == 13 and frames[0].shape[1] == 2 * 3 * 64 and frames[0].shape[0] > 3 * 64
 
 
 def test_init_state_schedule_transform():

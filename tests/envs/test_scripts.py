@@ -24,7 +24,9 @@ def test_contact_sheet_end_to_end(tmp_path):
     import imageio.v2 as imageio
 
     sheet = imageio.imread(tmp_path / "contact_sheet.png")
-    assert sheet.shape[1] == 2 * 2 * 64 and sheet.std() > 10
+    assert sheet.shape[1] == 2 * (2 * 64 + 4) and sheet.std() > 10  # 2 tiles of 2 views, 4 px gutters
+    caption = sheet[:30, : 2 * 64]
+    assert (caption < 100).any(axis=-1).mean() > 0.01  # the task's name and the views' names, in dark text
 
 
 def test_benchmark_end_to_end(tmp_path):
