@@ -122,3 +122,26 @@ def test_planning_sits_above_modules_and_collectors_and_below_experiments():
         "tclewm_rl.modules", "tclewm_rl.losses", "tclewm_rl.collectors.evaluate", "tclewm_rl.checkpoints"
     )
     assert [m for m in below if m.startswith("tclewm_rl.planning")] == []
+
+
+def test_model_loss_and_planning_parts_name_no_simulator_in_their_imports():
+    # A GPU machine without MuJoCo or dm_control imports these (scripts/gpu_check.sh, issue 42):
+    # none of the modules they load may import tclewm_rl.envs, mujoco or dm_control at import time
+    # (inside a function is fine: only the simulator's users call it). torchrl itself imports MuJoCo
+    # where it is installed and skips it where not, so that is checked here on our side, and for
+    # real without the simulator in tests/test_gpu_bundle.py's slow test.
+    loaded = _modules_after_import(
+        "tclewm_rl.modules", "tclewm_rl.losses", "tclewm_rl.planning", "tclewm_rl.planning.mpc",
+        "tclewm_rl.checkpoints", "tclewm_rl.modules.sync_batchnorm",
+    )  # fmt: skip
+    assert "tclewm_rl.planning.latent_env" in loaded and "tclewm_rl.losses.lewm" in loaded
+    assert [m for m in loaded if m.startswith("tclewm_rl.envs")] == []
+    offenders = []
+    for mod in loaded:
+        path = PACKAGE.parent / (mod.replace(".", "/") + ".py")
+        path = path if path.is_file() else path.with_suffix("") / "__init__.py"
+        for node in ast.parse(path.read_text()).body:  # module level only
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{mod}: {n}" for n in names if n.split(".")[0] in ("mujoco", "dm_control")]
+    assert offenders == []
