@@ -158,23 +158,30 @@ def _wm_losses(device: str, tf32: bool):
 
 
 def check_cpu_equals_cuda(cuda: bool) -> dict:
+    import torch
+
+    saved = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
     ref = _wm_losses("cpu", tf32=False)
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
     print("  CPU reference: " + ", ".join(f"{k} {v:.6g}" for k, v in ref.items()))
     rec = {"cpu": ref}
     if not cuda:
         return rec | {"status": "skipped", "why": f"{NO_CUDA}: only the CPU reference was computed"}
     ok = True
-    for tf32, rtol in ((False, 1e-4), (True, 2e-2)):
-        got = _wm_losses("cuda", tf32=tf32)
-        rels = {k: abs(got[k] - v) / max(abs(v), 1e-12) for k, v in ref.items()}
-        rec[f"cuda_tf32_{'on' if tf32 else 'off'}"] = got | {"max_rel": max(rels.values()), "rtol": rtol}
-        for k, v in ref.items():
-            good = rels[k] <= rtol
-            ok &= good
-            print(
-                f"  world model {k:<11} cpu {v:.6g}  cuda(tf32={tf32}) {got[k]:.6g}  rel {rels[k]:.1e} "
-                f"(tolerance {rtol:g}) {'ok' if good else 'FAIL'}"
-            )
+    try:
+        for tf32, rtol in ((False, 1e-4), (True, 2e-2)):
+            got = _wm_losses("cuda", tf32=tf32)
+            rels = {k: abs(got[k] - v) / max(abs(v), 1e-12) for k, v in ref.items()}
+            rec[f"cuda_tf32_{'on' if tf32 else 'off'}"] = got | {"max_rel": max(rels.values()), "rtol": rtol}
+            for k, v in ref.items():
+                good = rels[k] <= rtol
+                ok &= good
+                print(
+                    f"  world model {k:<11} cpu {v:.6g}  cuda(tf32={tf32}) {got[k]:.6g}  rel {rels[k]:.1e} "
+                    f"(tolerance {rtol:g}) {'ok' if good else 'FAIL'}"
+                )
+    finally:  # check 5's fp32 planning times run in this process: with torch's TF32 defaults
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
     return rec | {"status": "ok" if ok else "FAILED"}
 
 
