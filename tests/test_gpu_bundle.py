@@ -17,6 +17,7 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -247,6 +248,21 @@ def _build(dest: Path, python_version: str) -> dict:
     return json.loads((dest / "manifest.json").read_text())
 
 
+def _python312() -> str | None:
+    """A CPython 3.12 that runs here, if any (a pyenv shim on PATH may name one that is not selected)."""
+    found = [
+        shutil.which("python3.12"),
+        *sorted(map(str, Path.home().glob(".pyenv/versions/3.12*/bin/python3.12"))),
+    ]
+    for cand in filter(None, found):
+        res = subprocess.run(
+            [cand, "-c", "import sys; print(sys.version_info[:2])"], capture_output=True, text=True
+        )
+        if res.returncode == 0 and res.stdout.strip() == "(3, 12)":
+            return cand
+    return None
+
+
 @pytest.mark.slow
 @pytest.mark.network
 def test_gpu_check_runs_from_the_bundle_in_a_venv_with_only_torch_and_numpy(tmp_path):
@@ -260,6 +276,35 @@ def test_gpu_check_runs_from_the_bundle_in_a_venv_with_only_torch_and_numpy(tmp_
         assert {e["name"] for e in manifest["wheels"]} >= {"torchrl", "tensordict", "pyvers", "hoptorch"}
         assert not {"torch", "numpy", "mujoco", "dm-control"} & {e["name"] for e in manifest["wheels"]}
     bundle = tmp_path / f"bundle-{HERE}"
+    # the GPU machines' bundle installs with a real CPython 3.12's pip, where one is here (no torch
+    # needed to install; importing torchrl would need it)
+    py312 = _python312()
+    if py312 is None:
+        print("no CPython 3.12 on this machine: the 3.12 bundle was built and sized, not installed")
+    else:
+        site312 = tmp_path / "site-3.12"
+        res = _run(
+            [
+                str(py312),
+                str(SCRIPT),
+                "install",
+                "--bundle",
+                str(tmp_path / "bundle-3.12"),
+                "--site",
+                str(site312),
+            ],
+            env=_clean_env(),
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert len(list(site312.glob("torchrl/_torchrl.cpython-312-*.so"))) == 1
+        assert {p.name.split("-")[0] for p in site312.glob("*.dist-info")} == {
+            "torchrl",
+            "tensordict",
+            "pyvers",
+            "hoptorch",
+            "cloudpickle",
+            "packaging",
+        }
 
     python = make_torch_numpy_venv(tmp_path / "venv")
     env = _clean_env(PATH=f"{python.parent}{os.pathsep}{os.environ['PATH']}", MUJOCO_GL="egl")
