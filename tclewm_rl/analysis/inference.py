@@ -35,6 +35,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections.abc import Sequence
@@ -50,6 +51,7 @@ __all__ = [
     "leave_one_out",
     "minimum_detectable_effect",
     "newcombe_interval",
+    "primary_result",
     "stratified_permutation_p",
     "unit_successes",
 ]
@@ -312,3 +314,43 @@ def minimum_detectable_effect(
         lo, hi = (lo, mid) if detect(mid) >= power else (mid, hi)
     return {"mde": hi, "power": power, "replicates": replicates, "seed_sd": sd,
             "power_at_mde": detect(hi), "reachable": True}  # fmt: skip
+
+
+def primary_result(
+    a: Arm,
+    b: Arm,
+    names: Sequence[str] | None = None,
+    *,
+    replicates: int = MDE_REPLICATES,
+    n_perm: int = N_PERM,
+    seed: int = 0,
+) -> dict:
+    """Everything reported beside a setting's primary Δ(a − b): the seed-level result on average
+    (:func:`~tclewm_rl.analysis.stats.compare_arms`), the stratified permutation p, the
+    leave-one-out range (None where nothing can be left out) and the minimum detectable effect.
+
+    A pure function of the counts and options, so it is remembered per input in this process: the
+    README and docs/results.md render the same record more than once."""
+    key = (
+        tuple((c.tobytes(), c.shape, n.tobytes()) for arm in (a, b) for c, n in zip(arm.successes, arm.rollouts)),
+        tuple(names) if names is not None else None,
+        replicates,
+        n_perm,
+        seed,
+    )
+    if key not in _PRIMARY_CACHE:
+        _PRIMARY_CACHE[key] = _primary_result(a, b, names, replicates=replicates, n_perm=n_perm, seed=seed)
+    return copy.deepcopy(_PRIMARY_CACHE[key])
+
+
+_PRIMARY_CACHE: dict = {}
+
+
+def _primary_result(a: Arm, b: Arm, names, *, replicates: int, n_perm: int, seed: int) -> dict:
+    d = compare_arms(a, b)["avg"]
+    return {
+        **d,
+        "permutation": stratified_permutation_p(unit_successes(a), unit_successes(b), n_perm=n_perm, seed=seed),
+        "leave_one_out": leave_one_out(a, b, names),
+        "mde": minimum_detectable_effect(a, b, replicates=replicates, seed=seed),
+    }

@@ -31,8 +31,8 @@ Examples:
     ...                                   {"seed": 1, "successes": 110, "rollouts": 200}]},
     ...                   "raw": {"goal": [{"seed": 0, "successes": 100, "rollouts": 200},
     ...                                    {"seed": 1, "successes": 96, "rollouts": 200}]}}}
-    >>> print(results_tables(check_results(rec)).splitlines()[-1])
-    | TC − Raw | +8.5 [−6.7, +23.7], p = 0.14 |
+    >>> print(results_tables(check_results(rec), replicates=200).splitlines()[-3])
+    | TC − Raw | **+8.5 [−6.7, +23.7], p = 0.14** (primary) |
 """
 
 from __future__ import annotations
@@ -233,9 +233,67 @@ def _arm_cell(e: dict, with_seeds: bool) -> str:
     return f"{_pct(e['mean'])}{std} % [{_pct(lo)}, {_pct(hi)}] ({seeds}{e['successes']}/{e['rollouts']})"
 
 
-def _delta_cell(e: dict) -> str:
+def _task_cell(e: dict) -> str:
+    """One task's row in the single-task setting: the mean of its units, each unit's value and the
+    pooled counts with their Wilson interval (rollouts only: a description, no seed variance)."""
+    lo, hi = wilson_interval(e["successes"], e["rollouts"])
+    seeds = ", ".join(_pct(x) for x in e["per_seed"])
+    return f"{_pct(e['mean'])} % ({seeds}; {e['successes']}/{e['rollouts']} [{_pct(lo)}, {_pct(hi)}])"
+
+
+def _delta_cell(e: dict, p: bool = True) -> str:
     lo, hi = e["ci"]
-    return f"{_signed(e['delta'])} [{_signed(lo)}, {_signed(hi)}], p = {_p(e['p'])}"
+    return f"{_signed(e['delta'])} [{_signed(lo)}, {_signed(hi)}]" + (f", p = {_p(e['p'])}" if p else "")
+
+
+def _newcombe_cell(a: dict, b: dict) -> str:
+    """Δ of one task's pooled counts with Newcombe's score interval (rollouts only, descriptive)."""
+    from tclewm_rl.analysis.inference import newcombe_interval
+
+    lo, hi = newcombe_interval(a["successes"], a["rollouts"], b["successes"], b["rollouts"])
+    return f"{_signed(a['mean'] - b['mean'])} [{_signed(lo)}, {_signed(hi)}]"
+
+
+def _avg_delta_cells(comps: list) -> list[str]:
+    """The average's Δ [CI], p of every comparison: the first (the primary, named before the
+    result) as it is, the others with their Holm-adjusted p over all of the setting's comparisons
+    and labelled exploratory."""
+    from tclewm_rl.analysis.inference import holm
+
+    adj = holm([d["avg"]["p"] for *_, d in comps])
+    cells = []
+    for k, (*_, d) in enumerate(comps):
+        cell = _delta_cell(d["avg"])
+        if d["method"] != "seed level":
+            cells.append(cell)
+        elif k == 0:
+            cells.append(f"**{cell}** (primary)")
+        else:
+            cells.append(f"{cell}; Holm p = {_p(adj[k])} (exploratory)")
+    return cells
+
+
+def primary_line(res: dict, display_a: str, display_b: str, unit: str) -> str:
+    """The line beside a primary result: its permutation p, leave-one-out range and the design's
+    minimum detectable effect (:func:`tclewm_rl.analysis.inference.primary_result`)."""
+    perm = res["permutation"]
+    how = f"exact over its {perm['splits']:,} splits" if perm["exact"] else f"{perm['n_perm']:,} random splits"
+    parts = [f"stratified permutation p = {_p(perm['p'])} ({how}; the smallest it can give: {_p(perm['min_p'])})"]
+    loo = res["leave_one_out"]
+    if loo:
+        lo, hi = loo["range"]
+        parts.append(
+            f"leaving out one {'task' if loo['unit'] == 'task' or unit.startswith('(task') else 'suite'} "
+            f"at a time Δ ranges over [{_signed(lo)}, {_signed(hi)}] (largest p {_p(loo['max_p'])})"
+        )
+    m = res["mde"]
+    parts.append(
+        f"minimum detectable effect {_signed(m['mde'])} points for a gain of {display_a} (80 % power at α = 0.05, {m['replicates']:,} "
+        f"simulated runs of this design, seed SD {_pct(m['seed_sd'])} points)"
+        if m["reachable"]
+        else "no effect reaches 80 % power in this design"
+    )
+    return f"Primary, {display_a} {_MINUS} {display_b}: " + "; ".join(parts) + "."
 
 
 def figure_input(rec: Mapping[str, Any]) -> dict[str, Any]:
@@ -268,11 +326,19 @@ def figure_input(rec: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def results_tables(rec: Mapping[str, Any]) -> str:
-    """The result tables of one experiment as markdown: every arm's success (mean ± std over
-    training seeds, 95 % CI, per seed, successes / rollouts) and every comparison's Δ with its
-    95 % CI and p, per stratum and on average, from :mod:`tclewm_rl.analysis.stats`. The
-    single-task setting (or more than 4 strata) has one row per stratum instead of a column."""
+def results_tables(rec: Mapping[str, Any], *, replicates: int | None = None) -> str:
+    """The result tables of one experiment as markdown, from :mod:`tclewm_rl.analysis.stats`.
+
+    Every arm's success per stratum and on average, then every comparison's Δ: the first
+    comparison is the setting's primary (Δ [95 % CI], p, and below the table its permutation p,
+    leave-one-out range and minimum detectable effect, :func:`tclewm_rl.analysis.inference.primary_result`
+    with ``replicates`` simulated runs), the others carry their Holm-adjusted p and are exploratory.
+    Only the average has a p. The single-task setting (or more than 4 strata) has one row per
+    stratum: each arm's per-seed values and pooled counts with a Wilson interval, and each Δ with
+    Newcombe's interval of the pooled counts, both of rollouts only and descriptive. An average's
+    spread is the SD over the units it averages."""
+    from tclewm_rl.analysis.inference import MDE_REPLICATES, primary_result
+
     if not rec.get("arms"):
         raise ValueError(
             f"{rec.get('experiment', 'this record')} has no BC arms (a --planning-only comparison?): "
@@ -297,20 +363,30 @@ def results_tables(rec: Mapping[str, Any]) -> str:
 
     seeds = sorted({s["seed"] for lab in arms for st in strata for s in rec["counts"][lab][st]})
     method = next(iter(summ.values()))["method"]
-    unit = "(task, training seed)" if rec.get("setting") == "single-task" else "training seed"
-    ci_name = (
-        "95 % CI: t over training seeds"
-        if method == "seed level"
-        else "95 % CI: bootstrap of rollouts; rollouts only"
-    )
-    head = (
-        f"mean ± std over training seeds [{ci_name}]; per seed {', '.join(map(str, seeds))}"
-        if len(seeds) > 1
-        else f"training seed {seeds[0]} [{ci_name}]"
-    )
-    lines = [f"Success ({head}; successes / rollouts):", ""]
-    transpose = rec.get("setting") == "single-task" or len(strata) > MANY_STRATA
+    single = rec.get("setting") == "single-task"
+    unit = "(task, training seed)" if single else "training seed"
+    units = "units" if single else "(suite, training seed) units"
+    transpose = single or len(strata) > MANY_STRATA
     labels = list(arms)
+    seed_level = method == "seed level"
+    if not seed_level:
+        head = (
+            f"training seed {seeds[0]} [95 % CI: Wilson score interval of the rollouts; rollouts only]; "
+            "successes / rollouts"
+        )
+    elif transpose:
+        head = (
+            f"per {'task' if single else 'stratum'}: the mean of its training seeds (per seed "
+            f"{', '.join(map(str, seeds))}; pooled successes / rollouts [Wilson 95 % interval of those "
+            "rollouts: rollouts only, descriptive]); average: mean ± SD over the "
+            f"{units} [95 % CI: t over the {units}]"
+        )
+    else:
+        head = (
+            f"mean ± SD over training seeds [95 % CI: t over training seeds]; per seed {', '.join(map(str, seeds))}; "
+            f"successes / rollouts; the average: mean ± SD over the {units} [t interval]"
+        )
+    lines = [f"Success ({head}):", ""]
     if not transpose:
         lines += ["| Method | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(cols)]
         for lab in labels:
@@ -323,32 +399,51 @@ def results_tables(rec: Mapping[str, Any]) -> str:
         lines += ["| Stratum | " + " | ".join(display[lab] for lab in labels) + " |",
                   "| --- |" + " --- |" * len(labels)]  # fmt: skip
         for c, name in zip(cols, names):
-            lines.append(
-                f"| {name} | " + " | ".join(_arm_cell(arm_entry(lab, c), False) for lab in labels) + " |"
-            )
-    test = (
-        f"the seed-level t test and interval (the {unit} as the unit; Welch–Satterthwaite df; p < 0.05 "
-        "exactly when the CI excludes 0)"
-        if comps and comps[0][2]["method"] == "seed level"
-        else "rollouts only: bootstrap CI of rollouts and Fisher's exact p on pooled rollouts, "
-        "no seed variance"
-    )
-    lines += ["", f"Differences in percentage points: Δ [95 % CI], p — {test}:", ""]
+            cells = [
+                _arm_cell(arm_entry(lab, c), False) if c == "avg" or not seed_level else _task_cell(arm_entry(lab, c))
+                for lab in labels
+            ]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if seed_level:
+        per = (
+            f"per {'task' if single else 'stratum'}: Δ of the pooled counts [Newcombe 95 % interval: rollouts "
+            "only, descriptive, no p]"
+            if transpose
+            else "per suite: Δ [95 % CI, t over training seeds], no p"
+        )
+        test = (
+            f"{per}; average: Δ [95 % CI], p — the seed-level t test and interval (the {unit} as the unit; "
+            "Welch–Satterthwaite df; p < 0.05 exactly when the CI excludes 0); the first comparison is the "
+            "primary one, named before the result, the others are exploratory, with Holm's adjustment over "
+            f"the {len(comps)} comparisons"
+        )
+    else:
+        test = "rollouts only: Newcombe's score interval and Fisher's exact p on pooled rollouts, no seed variance"
+    lines += ["", f"Differences in percentage points ({test}):", ""]
+    avg_cells = _avg_delta_cells(comps)
     if not transpose:
         lines += ["| Difference | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(cols)]
-        for a, b, d in comps:
-            lines.append(
-                f"| {display[a]} {_MINUS} {display[b]} | "
-                + " | ".join(_delta_cell(comp_entry(d, c)) for c in cols)
-                + " |"
-            )
+        for (a, b, d), avg in zip(comps, avg_cells):
+            cells = [
+                avg if c == "avg" or len(cols) == 1 else _delta_cell(comp_entry(d, c), p=not seed_level)
+                for c in cols
+            ]
+            lines.append(f"| {display[a]} {_MINUS} {display[b]} | " + " | ".join(cells) + " |")
     else:
         heads = [f"{display[a]} {_MINUS} {display[b]}" for a, b, _ in comps]
         lines += ["| Stratum | " + " | ".join(heads) + " |", "| --- |" + " --- |" * len(comps)]
         for c, name in zip(cols, names):
-            lines.append(
-                f"| {name} | " + " | ".join(_delta_cell(comp_entry(d, c)) for _, _, d in comps) + " |"
-            )
+            if c == "avg":
+                cells = avg_cells
+            elif seed_level:
+                cells = [_newcombe_cell(arm_entry(a, c), arm_entry(b, c)) for a, b, _ in comps]
+            else:
+                cells = [_delta_cell(comp_entry(d, c)) for _, _, d in comps]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if seed_level and comps:
+        a, b, _ = comps[0]
+        res = primary_result(arms[a], arms[b], strata, replicates=replicates or MDE_REPLICATES)
+        lines += ["", primary_line(res, display[a], display[b], unit)]
     return "\n".join(lines) + "\n"
 
 
@@ -370,6 +465,15 @@ def _planning_arm(seeds: list[dict]) -> tuple[list[list[int]], list[list[int]]]:
     return [[s["successes"]] for s in seeds], [[s["pairs"]] for s in seeds]
 
 
+def _planning_arms(pl: Mapping[str, Any], k: str) -> dict[str, Arm]:
+    """Per planning arm at ``k`` an :class:`Arm` over the groups (per task counts)."""
+    arms = {}
+    for a in pl["arms"]:
+        got = [_planning_arm(pl["counts"][k][a["label"]][g]) for g in pl["groups"]]
+        arms[a["label"]] = Arm.from_counts([x[0] for x in got], [x[1] for x in got])
+    return arms
+
+
 def planning_statistics(rec: Mapping[str, Any]) -> dict[str, dict]:
     """Per k (a string) each planning arm's success per group and on average (``arm_summary``) and
     every planning comparison's Δ (``compare_arms``): with >= 2 training seeds per arm the
@@ -379,10 +483,7 @@ def planning_statistics(rec: Mapping[str, Any]) -> dict[str, dict]:
     groups = list(pl["groups"])
     out = {}
     for k in map(str, pl["ks"]):
-        arms = {}
-        for a in pl["arms"]:
-            got = [_planning_arm(pl["counts"][k][a["label"]][g]) for g in groups]
-            arms[a["label"]] = Arm.from_counts([x[0] for x in got], [x[1] for x in got])
+        arms = _planning_arms(pl, k)
         summ = {}
         for lab, arm in arms.items():
             s = arm_summary(arm)
@@ -404,11 +505,15 @@ def _wilson_cell(c: Mapping[str, int] | None) -> str:
     return f"{_pct(c['successes'] / c['pairs'])} % [{_pct(lo)}, {_pct(hi)}] ({c['successes']}/{c['pairs']})"
 
 
-def planning_tables(rec: Mapping[str, Any]) -> str:
+def planning_tables(rec: Mapping[str, Any], *, replicates: int | None = None) -> str:
     """The planning result tables of one experiment as markdown: per k (and per group, with the
     average where there are several) each arm's success over the pairs not solved at the start, the
     baselines with Wilson intervals, every Δ with its 95 % CI, p and the CI's half-width, and the
-    open-loop R² of every arm beside copying the last latent."""
+    open-loop R² of every arm beside copying the last latent. Each k's first comparison (the
+    primary) also gets its permutation p, leave-one-task-out range and minimum detectable effect
+    (``replicates`` simulated runs), and Holm's adjustment over the k is shown beside each p."""
+    from tclewm_rl.analysis.inference import MDE_REPLICATES, primary_result
+
     pl = rec["planning"]
     stats = planning_statistics(rec)
     groups = list(pl["groups"])
@@ -457,15 +562,34 @@ def planning_tables(rec: Mapping[str, Any]) -> str:
             f"Differences in percentage points: Δ [95 % CI], p, and the CI's half-width — {test}:",
             "",
         ]
+        from tclewm_rl.analysis.inference import holm
+
         heads = [f"{display[a]} {_MINUS} {display[b]}" for a, b in pl["comparisons"]]
+        seed_level = {d["method"] for _, d in comps} == {"seed level"}
+        # each k is read on its own, as the protocol fixed; Holm's adjustment over the k beside it
+        adj = holm([d["avg"]["p"] for _, d in comps]) if seed_level and len(stats) > 1 else None
         lines += ["| k | group | " + " | ".join(heads) + " |", "| --- | --- |" + " --- |" * len(heads)]
+        n = 0
         for k, st in stats.items():
             for c in cols:
                 cells = []
                 for d in st["comparisons"]:
                     e = d[c]
-                    cells.append(f"{_delta_cell(e)}; half-width {_pct((e['ci'][1] - e['ci'][0]) / 2)}")
+                    cell = f"{_delta_cell(e)}; half-width {_pct((e['ci'][1] - e['ci'][0]) / 2)}"
+                    if adj is not None and (c == "avg" or len(cols) == 1):
+                        cell += f"; Holm p over the {len(stats)} k = {_p(adj[n])}"
+                    cells.append(cell)
                 lines.append(f"| {k} | {names[c]} | " + " | ".join(cells) + " |")
+            n += len(st["comparisons"])
+        if seed_level:
+            lines.append("")
+            for k in stats:
+                a, b = pl["comparisons"][0]
+                arms = _planning_arms(pl, k)
+                res = primary_result(arms[a], arms[b], groups, replicates=replicates or MDE_REPLICATES)
+                lines.append(f"k = {k}. " + primary_line(res, display[a], display[b], "training seed"))
+                lines.append("")
+            lines.pop()
     r2 = pl.get("r2") or {}
     if r2:
         ks = next(iter(next(iter(r2.values())).values()))["k"]

@@ -37,10 +37,12 @@ pools their dispersion). The floor costs nothing from a seed SD of 5 points on a
 interval 10 % wider (more conservative) at 0.
 
 **Rollouts only** (a stratum with a single training seed, as in the budget pilot): there is no
-seed-level variance to estimate. The interval is the percentile bootstrap of rollouts within
-(task, seed) (``n_boot`` seeded resamples; with more seeds it also resamples seeds, rliable's
-stratified bootstrap), and the p-value Fisher's exact test on the pooled 2 x 2 table. Both speak
-about these policies' rollouts, not about the method, and are labelled ``"rollouts only"``.
+seed-level variance to estimate. An arm's interval is Wilson's score interval of its pooled
+rollouts, a difference's Newcombe's score interval (:func:`tclewm_rl.analysis.inference.newcombe_interval`)
+and its p-value Fisher's exact test on the pooled 2 x 2 table. All three speak about these
+policies' rollouts, not about the method, and are labelled ``"rollouts only"``. (Until results
+format 7 the intervals were the rollout bootstrap's, which collapses to a point at 0/100 against
+0/100; it is kept for an average over suites of unequal rollouts.)
 
 Examples:
     >>> n = [[[100, 100], [100, 100]]]  # 1 suite, 2 training seeds x 2 tasks, 100 rollouts each
@@ -91,8 +93,8 @@ _SEED_LEVEL_TEXT = (
     "exactly when the 95 % CI excludes 0"
 )
 _ROLLOUTS_ONLY_TEXT = (
-    "rollouts only (a stratum with one training seed): bootstrap of rollouts within (task, seed); "
-    "Fisher exact two-sided on pooled counts"
+    "rollouts only (a stratum with one training seed): Newcombe's score interval of the difference "
+    "of pooled counts; Fisher exact two-sided on pooled counts"
 )
 
 
@@ -278,6 +280,12 @@ def seed_level_mean(a: Sequence, confidence: float = CONFIDENCE, *, floor=None) 
 # ----------------------------------------------------------------------------------------------
 # Rollouts only: bootstrap and Fisher's exact test
 # ----------------------------------------------------------------------------------------------
+def _z(confidence: float) -> float:
+    from scipy.stats import norm
+
+    return float(norm.ppf((1 + confidence) / 2))
+
+
 def _check_confidence(confidence: float) -> None:
     if not 0 < confidence < 1:
         raise ValueError(f"{confidence=} must be in (0, 1)")
@@ -375,14 +383,13 @@ def _mean_std(x: np.ndarray) -> dict:
     }
 
 
-def _per_seed_over_suites(arm: Arm) -> np.ndarray | None:
-    """[S] per training-seed index, the mean success over suites (None if suites differ in S).
+def _units(arm: Arm) -> np.ndarray:
+    """[sum of S over strata] every unit's success: each (stratum, training seed) pipeline once.
 
-    Descriptive only (the average's "mean ± std over seeds"); no interval pairs seeds across suites.
+    The spread of an average is the SD over these, the units it averages; no seed of one stratum
+    is paired with a seed of another (they are independent runs).
     """
-    if len({x.shape[0] for x in arm.successes}) != 1:
-        return None
-    return np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0)
+    return np.concatenate([arm.seed_success(i) for i in range(arm.num_suites)])
 
 
 def _seed_level(*arms: Arm) -> bool:
@@ -396,6 +403,15 @@ def _t_fields(r: dict, i=()) -> dict:
         "se": float(r["se"][i]),
         "df": None if np.isnan(df) else df,
     }
+
+
+def _in_unit_range(fields: dict) -> dict:
+    """A success rate's interval intersected with [0, 1], where its parameter lies: the t interval
+    of a rate near 0 can reach below it, and the intersection covers the true rate whenever the
+    interval does (``truncated`` says it happened)."""
+    lo, hi = fields["ci"]
+    clipped = [max(0.0, lo), min(1.0, hi)]
+    return {**fields, "ci": clipped, "truncated": clipped != [lo, hi]}
 
 
 def _floors(a: Arm, b: Arm) -> tuple[list, list]:
@@ -415,9 +431,13 @@ def arm_summary(arm: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: fl
     ``ci`` is the seed-level t interval of the mean when every suite has >= 2 training seeds
     (``method: "seed level"``, with ``se`` and ``df``); otherwise the percentile interval of the
     stratified bootstrap (``n_boot`` resamples, ``seed`` seeds its generator; ``method: "rollouts
-    only"``). ``avg`` is the mean over suites; its ``std`` and ``per_seed`` take, per training-seed
-    index, the mean over suites (a description; present when the suites have the same number of
-    seeds), its interval is that of the mean of the suites' means. Its ``rollouts`` are the total.
+    only"``). ``avg`` is the mean over suites; its ``std`` is the SD over the units it averages
+    (every (suite, training seed) once: ``n_units`` of them, their values in ``per_seed``), its
+    interval that of the mean of the suites' means. Its ``rollouts`` are the total. Seed-level
+    intervals are intersected with [0, 1] (``truncated``: a rate's interval never leaves it).
+    Rollouts only, the interval is Wilson's score interval of the entry's pooled rollouts (where
+    the suites differ in rollouts, the average's is the percentile bootstrap of the mean of the
+    suites' rates): it does not collapse to a point at 0 or all successes as a bootstrap does.
     """
     suites = []
     for i in range(arm.num_suites):
@@ -428,13 +448,21 @@ def arm_summary(arm: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: fl
                 "successes": int(arm.successes[i].sum()),
             }
         )
-    per_seed = _per_seed_over_suites(arm)
+    units = _units(arm)
+    same_s = len({x.shape[0] for x in arm.successes}) == 1
     avg = {
-        **(
-            _mean_std(per_seed)
-            if per_seed is not None
-            else {"mean": float(np.mean([s["mean"] for s in suites]))}
+        # the mean of the suites' means (computed per seed index where the suites have equal seeds:
+        # the same number, and the same float rounding as results format 6 printed)
+        "mean": float(
+            np.mean(np.mean([arm.seed_success(i) for i in range(arm.num_suites)], axis=0))
+            if same_s
+            else np.mean([s["mean"] for s in suites])
         ),
+        # the SD over the units the average is over (each (stratum, seed) once; 0 for one unit)
+        "std": float(units.std(ddof=1)) if units.size > 1 else 0.0,
+        "n_units": int(units.size),
+        "n_seeds": int(units.size),
+        "per_seed": units.tolist(),  # every unit's success (named as per stratum, for the figures)
         "rollouts": sum(s["rollouts"] for s in suites),
         "successes": sum(s["successes"] for s in suites),
     }
@@ -447,16 +475,20 @@ def arm_summary(arm: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: fl
         ]
         r = seed_level_mean([arm.seed_success(i) for i in range(arm.num_suites)], confidence, floor=floor)
         for entry, ri in zip(suites, r["strata"]):
-            entry.update(_t_fields(ri), method=SEED_LEVEL)
-        avg.update(_t_fields(r["avg"]), method=SEED_LEVEL)
+            entry.update(_in_unit_range(_t_fields(ri)), method=SEED_LEVEL)
+        avg.update(_in_unit_range(_t_fields(r["avg"])), method=SEED_LEVEL)
     else:
         _check_bootstrap(n_boot, confidence)
-        rng = np.random.default_rng(seed)
-        q = [(1 - confidence) / 2, (1 + confidence) / 2]
-        reps = [bootstrap_success(arm, i, n_boot, rng) for i in range(arm.num_suites)]
-        for entry, rep in zip(suites, reps):
-            entry.update(ci=_percentile_interval(rep, q), method=ROLLOUTS_ONLY)
-        avg.update(ci=_percentile_interval(np.mean(reps, axis=0), q), method=ROLLOUTS_ONLY)
+        z = _z(confidence)
+        for entry in suites:
+            entry.update(ci=list(wilson_interval(entry["successes"], entry["rollouts"], z)), method=ROLLOUTS_ONLY)
+        if len({s["rollouts"] for s in suites}) == 1:  # the pooled rate is the mean of the suites'
+            avg.update(ci=list(wilson_interval(avg["successes"], avg["rollouts"], z)), method=ROLLOUTS_ONLY)
+        else:
+            rng = np.random.default_rng(seed)
+            q = [(1 - confidence) / 2, (1 + confidence) / 2]
+            reps = [bootstrap_success(arm, i, n_boot, rng) for i in range(arm.num_suites)]
+            avg.update(ci=_percentile_interval(np.mean(reps, axis=0), q), method=ROLLOUTS_ONLY)
     return {"suites": suites, "avg": avg, "method": SEED_LEVEL if _seed_level(arm) else ROLLOUTS_ONLY}
 
 
@@ -477,7 +509,7 @@ def compare_arms(
         "rollouts": [a, b]}``. With >= 2 training seeds per arm in every suite (``method: "seed
         level"``) ``ci`` and ``p`` come from the seed-level t test (entries add ``se`` and ``df``):
         ``p < 1 − confidence`` exactly when ``ci`` excludes 0. Otherwise (``"rollouts only"``)
-        ``ci`` is the stratified bootstrap's and ``p`` Fisher's exact test on the entry's pooled
+        ``ci`` is Newcombe's score interval and ``p`` Fisher's exact test on the entry's pooled
         counts, neither with seed-to-seed variance.
     """
     if a.num_suites != b.num_suites:
@@ -512,17 +544,24 @@ def compare_arms(
     else:
         method, text = ROLLOUTS_ONLY, _ROLLOUTS_ONLY_TEXT
         _check_bootstrap(n_boot, confidence)
-        rng = np.random.default_rng(seed)
-        q = [(1 - confidence) / 2, (1 + confidence) / 2]
-        reps = [
-            bootstrap_success(a, i, n_boot, rng) - bootstrap_success(b, i, n_boot, rng)
-            for i in range(a.num_suites)
-        ]
-        reps.append(np.mean(reps, axis=0))
-        for d, rep, (succ, roll) in zip([*deltas, float(np.mean(deltas))], reps, [*counts, total]):
+        from tclewm_rl.analysis.inference import newcombe_interval
+
+        cis = [list(newcombe_interval(c[0], r[0], c[1], r[1], confidence)) for c, r in counts]
+        equal = all(len({c[1][k] for c in counts}) == 1 for k in (0, 1))
+        if equal:  # equal rollouts per suite: the pooled difference is the mean of the suites'
+            cis.append(list(newcombe_interval(total[0][0], total[1][0], total[0][1], total[1][1], confidence)))
+        else:
+            rng = np.random.default_rng(seed)
+            q = [(1 - confidence) / 2, (1 + confidence) / 2]
+            reps = [
+                bootstrap_success(a, i, n_boot, rng) - bootstrap_success(b, i, n_boot, rng)
+                for i in range(a.num_suites)
+            ]
+            cis.append(_percentile_interval(np.mean(reps, axis=0), q))
+        for d, ci, (succ, roll) in zip([*deltas, float(np.mean(deltas))], cis, [*counts, total]):
             p = fisher_exact_p(succ[0], roll[0], succ[1], roll[1])
             # "welch": None tells readers of results format <= 5 that no interval over seeds exists
-            out.append({"delta": d, "ci": _percentile_interval(rep, q), "p": p, "method": method,
+            out.append({"delta": d, "ci": ci, "p": p, "method": method,
                         "successes": succ, "rollouts": roll, "welch": None})  # fmt: skip
     return {
         "suites": out[:-1],
