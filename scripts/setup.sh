@@ -12,9 +12,12 @@ for lib in libEGL.so.1 libEGL_mesa.so.0 libOSMesa.so.8; do
   ldconfig -p | grep -q "$lib" || need_apt=1
 done
 command -v ffmpeg >/dev/null || need_apt=1
+# the docs spell the interpreter `python`; Debian's python3 alone has no such command
+py_pkg=""
+command -v python >/dev/null || { need_apt=1; py_pkg="python-is-python3"; }
 if [ "$need_apt" = 1 ]; then
   $SUDO apt-get update -q
-  $SUDO apt-get install -y -q --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 ffmpeg
+  $SUDO apt-get install -y -q --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 ffmpeg $py_pkg
 fi
 
 # torch first and pinned, so that the CPU wheel is taken and nothing pulls a multi-GB CUDA build.

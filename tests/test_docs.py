@@ -37,7 +37,7 @@ README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 EXAMPLES = sorted(p.stem for p in (ROOT / "examples").glob("*.py"))
 OLD_README = "25482cc"  # the README before it became a front page (issue 24)
-MAX_README_LINES = 320
+MAX_README_LINES = 150
 
 
 # ----------------------------------------------------------------------------------------------

@@ -637,14 +637,14 @@ def representation_table(rec: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def marked_block(rec: Mapping[str, Any]) -> str:
+def marked_block(rec: Mapping[str, Any], *, replicates: int | None = None) -> str:
     """The experiment's tables (:func:`results_tables` for its BC arms, :func:`representation_table`
     where it has analyses, then :func:`planning_tables` where it has planning results) between its
     README markers (what ``--write`` puts in, and ``--check`` compares)."""
     name = rec["experiment"]
-    parts = [results_tables(rec)] if rec["arms"] else []
+    parts = [results_tables(rec, replicates=replicates)] if rec["arms"] else []
     parts += [representation_table(rec)] if (rec.get("representation") or {}).get("values") else []
-    parts += [planning_tables(rec)] if rec.get("planning") else []
+    parts += [planning_tables(rec, replicates=replicates)] if rec.get("planning") else []
     body = "\n".join(parts)
     return f"<!-- results-tables: {name} -->\n{body}<!-- /results-tables: {name} -->"
 
@@ -882,14 +882,16 @@ def _export_planning(run_dir: Path, pl: dict, arms: list[dict], stage_record, fi
     }
 
 
-def replace_marked_block(text: str, rec: Mapping[str, Any]) -> tuple[str, bool]:
+def replace_marked_block(
+    text: str, rec: Mapping[str, Any], *, replicates: int | None = None
+) -> tuple[str, bool]:
     """``text`` with the experiment's marked block replaced by a fresh one; and whether it had one."""
     name = rec["experiment"]
     start, end = f"<!-- results-tables: {name} -->", f"<!-- /results-tables: {name} -->"
     i, j = text.find(start), text.find(end)
     if i < 0 or j < i:
         return text, False
-    return text[:i] + marked_block(rec) + text[j + len(end) :], True
+    return text[:i] + marked_block(rec, replicates=replicates) + text[j + len(end) :], True
 
 
 def planning_by_start_distance(

@@ -112,21 +112,17 @@ def test_script_prints_checks_and_writes_the_marked_block(tmp_path, capsys):
 
 
 def test_readme_tables_match_the_results_files():
-    """The front page's and the manual's result tables are those the committed files give: every
-    marked block of every page, for every experiment under results/ a page marks."""
+    """The front page's headline and the manual's result tables are those the committed files give:
+    every marked block of every page, for every experiment under results/ a page marks."""
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-    for page in (ROOT / "README.md", ROOT / "docs" / "experiments.md"):
-        assert "<!-- results-tables: decisive-2026-12-17 -->" in page.read_text(), page
-    readme = (ROOT / "README.md").read_text()
-    for name in ("single-task-long-2026-12-24", "planning-spatial-2026-12-25"):
-        assert f"<!-- results-tables: {name} -->" in readme, name
-    checked = 0
-    for exp in sorted(p.parent for p in (ROOT / "results").glob("*/results.json")):
-        for page in pages:
-            if f"<!-- results-tables: {exp.name} -->" in page.read_text():
-                assert _main()([str(exp), "--check", str(page)]) == 0, (exp.name, page)
-                checked += 1
-    assert checked >= 4
+    results_md = (ROOT / "docs" / "results.md").read_text()
+    for name in ("decisive-2026-12-17", "pilot-2026-12-17", "single-task-long-2026-12-24", "planning-spatial-2026-12-25"):
+        assert f"<!-- results-tables: {name} -->" in results_md, name
+    assert "<!-- results-headline -->" in (ROOT / "README.md").read_text()
+    exps = sorted(p.parent for p in (ROOT / "results").glob("*/results.json"))
+    marked = [e for e in exps if any(f": {e.name} -->" in p.read_text() for p in pages)]
+    assert len(marked) >= 4
+    assert _main()([*map(str, marked), "--check", *map(str, pages)]) == 0
 
 
 def test_the_figure_is_drawn_from_the_results_file(tmp_path):
