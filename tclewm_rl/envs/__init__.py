@@ -3,7 +3,7 @@
 Public API (fixed names, docs/design.md): :func:`list_suites`, :func:`list_tasks`, :func:`make_env`,
 :func:`make_expert`. Framework for writing tasks: :mod:`.tasks.base` (``TaskSpec``, layouts),
 :mod:`.objects`, :mod:`.predicates`, :mod:`.experts`; simulator: :mod:`.core`; evaluation init
-states: :mod:`.init_states`. See ``.helper_status/env_core.md`` for the guide.
+states: :mod:`.init_states`. See ``docs/benchmark.md`` for the guide.
 
 Rendering is headless: unless the user chose a backend, ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``)
 default to ``egl`` here, before MuJoCo or dm_control are imported.
