@@ -14,6 +14,12 @@ and the methods are :mod:`tclewm_rl.analysis.stats_calibration`; ``seed_t`` is t
         --base 0.3 --methods seed_t fisher   # the single-task setting: every (task, seed) a unit
     python benchmarks/stats_calibration.py --seed-sd 10 --seed-sd-b 2  # unequal spread between arms
     python benchmarks/stats_calibration.py --json out.json        # also write every row
+    python benchmarks/stats_calibration.py --design all           # the three designs of results/:
+        # suite-wise, single-task, planning (each its strata, units, rollouts, rates, seed SDs, effects)
+
+``--design NAME`` (``suite``, ``single-task``, ``planning`` or ``all``) takes the design from
+:data:`tclewm_rl.analysis.stats_calibration.DESIGNS` and ignores the options that describe one
+(``--base --suites --seeds --tasks --rollouts --seed-sd --effect``).
 
 Single-threaded numpy; on 2 shared cores the 4,000-replicate study takes a few minutes.
 """
@@ -29,7 +35,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from tclewm_rl.analysis.stats_calibration import METHODS, calibration_table  # noqa: E402
+from tclewm_rl.analysis.stats_calibration import DESIGNS, METHODS, calibration_table, design_table  # noqa: E402
 from tclewm_rl.cli import run  # noqa: E402
 
 
@@ -76,6 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--n-boot", type=int, default=1000, help="resamples of the bootstrap methods")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the rows to this file")
+    p.add_argument("--design", choices=[*DESIGNS, "all"], default=None,
+                   help="one of this project's designs (or all three) instead of those options")  # fmt: skip
     args = p.parse_args(argv)
     if args.replicates < 10:
         raise ValueError(f"--replicates {args.replicates} is too few for a rate; use >= 10")
@@ -90,6 +98,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"--seed-sd-b {args.seed_sd_b} must be >= 0")
     if not all(0 <= b <= 1 for b in base):
         raise ValueError(f"--base {base}: success rates must be in [0, 1]")
+    if args.design is not None:
+        return _designs(args)
     t0 = time.perf_counter()
     rows = calibration_table(
         replicates=args.replicates,
@@ -112,6 +122,24 @@ def main(argv: list[str] | None = None) -> dict:
         + f"; {wall:.1f} s\n"
     )
     print(format_table(rows))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": vars(args), "wall_s": wall, "rows": rows}, f, indent=1)
+    return {"rows": rows, "wall_s": wall}
+
+
+def _designs(args) -> dict:
+    names = list(DESIGNS) if args.design == "all" else [args.design]
+    rows, t0 = [], time.perf_counter()
+    for name in names:
+        t = time.perf_counter()
+        got = design_table(name, replicates=args.replicates, methods=args.methods, n_boot=args.n_boot,
+                           seed=args.seed)  # fmt: skip
+        print(f"{name}: {DESIGNS[name]['what']}; {args.replicates} replicates per point; "
+              f"{time.perf_counter() - t:.1f} s\n")  # fmt: skip
+        print(format_table(got))
+        rows += got
+    wall = time.perf_counter() - t0
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "wall_s": wall, "rows": rows}, f, indent=1)

@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--figure", metavar="PNG", help="also draw the (first) experiment's figure here")
     p.add_argument("--aggregate-figure", metavar="PNG", help="also draw the rliable-style figure of them all")
     p.add_argument("--replicates", type=int, default=MDE_REPLICATES,
-                   help=f"simulated runs per minimum detectable effect (default {MDE_REPLICATES})")  # fmt: skip
+                   help=f"simulated runs per detectable effect (default {MDE_REPLICATES})")  # fmt: skip
     p.add_argument("--n-boot", type=int, default=N_BOOT,
                    help=f"bootstrap resamples of the secondary summaries (default {N_BOOT})")  # fmt: skip
     args = p.parse_args(argv)
@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     pages = [Path(t) for t in targets]
     for path in pages:
         if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist; give the pages (README.md, docs/*.md) to --check / --write")
+            raise FileNotFoundError(
+                f"{path} does not exist; give the pages (README.md, docs/*.md) to --check / --write"
+            )
     seen: set[str] = set()
     changed = []
     for path in pages:
@@ -115,11 +117,13 @@ def main(argv: list[str] | None = None) -> int:
             "<!-- /results-tables: NAME --> where the tables go"
         )
     if args.write:
-        sys.stdout.write(f"rewrote {len(changed)} of {len(pages)} page(s): {' '.join(map(str, changed)) or '-'}\n")
+        sys.stdout.write(
+            f"rewrote {len(changed)} of {len(pages)} page(s): {' '.join(map(str, changed)) or '-'}\n"
+        )
         return 0
     if changed:
         sys.stderr.write(
-            f"error: the result tables of {' '.join(map(str, changed))} differ from the files under results/; "
+            f"error: the result tables of {' '.join(map(str, changed))} differ from results/; "
             f"run python scripts/readme_tables.py {' '.join(args.experiments)} --write {' '.join(targets)}\n"
         )
         raise SystemExit(1)

@@ -61,7 +61,9 @@ def test_the_readme_is_one_screen_then_one_table_and_within_its_length():
     assert "bash scripts/setup.sh && python examples/train_wm.py" in head
     assert "python -m pytest" in head
     for kind in ("AVX-512", "AVX2", "AMX"):
-        assert re.search(rf"\| [^|\n]*{kind}[^|\n]* \| [^|\n]*\d+ min[^|\n]* \| [^|\n]*\d+[^|\n]*min", head), kind
+        assert re.search(
+            rf"\| [^|\n]*{kind}[^|\n]* \| [^|\n]*\d+ min[^|\n]* \| [^|\n]*\d+[^|\n]*min", head
+        ), kind
     # the quick next steps, each with its time
     for script in ("train_bc.py", "evaluate.py", "plan.py"):
         line = next((x for x in lines if f"examples/{script}" in x and "#" in x), "")
@@ -85,13 +87,17 @@ def test_no_success_rate_interval_leaves_0_to_100_anywhere():
 
 
 def test_the_scan_catches_what_it_must():
-    bad = "| T3 | 12.0 ± 11.3 % [-89.6, 113.6] (12/100) | 0.0 ± 0.0 % [−8.9, 8.9] (0/100) | 3/100 [−1.0, 8.5] |"
+    bad = (
+        "| T3 | 12.0 ± 11.3 % [-89.6, 113.6] (12/100) | 0.0 ± 0.0 % [−8.9, 8.9] (0/100) | 3/100 [−1.0, 8.5] |"
+    )
     assert [(lo, hi) for _, lo, hi in rate_intervals(bad)] == [(-89.6, 113.6), (-8.9, 8.9), (-1.0, 8.5)]
     assert rate_intervals("+5.0 [−8.8, +18.8], p = 0.33; −5.9 points [−11.5, −0.3]") == []
 
 
 def _section(text: str, experiment: str) -> str:
-    m = re.search(rf"<!-- results-tables: {experiment} -->(.*?)<!-- /results-tables: {experiment} -->", text, re.S)
+    m = re.search(
+        rf"<!-- results-tables: {experiment} -->(.*?)<!-- /results-tables: {experiment} -->", text, re.S
+    )
     assert m, f"docs/results.md has no tables of {experiment}"
     return m.group(1)
 
@@ -141,7 +147,11 @@ def test_each_primary_has_its_permutation_p_leave_one_out_and_mde_and_the_rest_a
         line = next(x for x in planning.splitlines() if x.startswith(f"k = {k}. Primary"))
         assert "exact over its 20 splits" in line and "minimum detectable effect" in line
     head = re.search(r"<!-- results-headline -->(.*?)<!-- /results-headline -->", README.read_text(), re.S)
-    rows = [r for r in head.group(1).splitlines() if r.startswith("| ") and not r.startswith(("| setting", "| ---"))]
+    rows = [
+        r
+        for r in head.group(1).splitlines()
+        if r.startswith("| ") and not r.startswith(("| setting", "| ---"))
+    ]
     assert len(rows) == 4  # suite-wise, single-task, planning at k = 20 and 40
     for r in rows:
         cells = [c.strip() for c in r.strip("|").split(" | ")]

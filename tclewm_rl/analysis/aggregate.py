@@ -116,7 +116,9 @@ def score_lists(arm: Arm) -> tuple[list[np.ndarray], str]:
     """The arm's run scores per task: per task column where every stratum has several, else per
     stratum (a suite's pooled success per seed, or the single-task setting's one task); and which."""
     if all(c.shape[1] > 1 for c in arm.successes):
-        return [c[:, k] / n[:, k] for c, n in zip(arm.successes, arm.rollouts) for k in range(c.shape[1])], "task"
+        return [
+            c[:, k] / n[:, k] for c, n in zip(arm.successes, arm.rollouts) for k in range(c.shape[1])
+        ], "task"
     return [arm.seed_success(h) for h in range(arm.num_suites)], "stratum"
 
 
@@ -133,12 +135,19 @@ def aggregate_summary(
         prof = stratified_bootstrap(performance_profile, sc, n_boot=n_boot, seed=seed + 3 * j)
         out_arms[lab] = {
             "iqm": stratified_bootstrap(iqm, sc, n_boot=n_boot, seed=seed + 3 * j + 1),
-            "mean": stratified_bootstrap(lambda s: float(np.mean(_flat(s))), sc, n_boot=n_boot,
-                                         seed=seed + 3 * j + 2),  # fmt: skip
-            "profile": {"taus": TAUS.tolist(), "value": prof["value"].tolist(),
-                        "lo": prof["ci"][0].tolist(), "hi": prof["ci"][1].tolist()},  # fmt: skip
+            "mean": stratified_bootstrap(
+                lambda s: float(np.mean(_flat(s))), sc, n_boot=n_boot, seed=seed + 3 * j + 2
+            ),  # fmt: skip
+            "profile": {
+                "taus": TAUS.tolist(),
+                "value": prof["value"].tolist(),
+                "lo": prof["ci"][0].tolist(),
+                "hi": prof["ci"][1].tolist(),
+            },  # fmt: skip
             "runs": int(sum(np.asarray(s).size for s in sc)),
         }
-    poi = stratified_bootstrap(probability_of_improvement, scores[a], scores[b], n_boot=n_boot, seed=seed + 99)
+    poi = stratified_bootstrap(
+        probability_of_improvement, scores[a], scores[b], n_boot=n_boot, seed=seed + 99
+    )
     return {"arms": out_arms, "poi": {"a": a, "b": b, **poi}, "tasks": tasks, "n_boot": n_boot,
             "n_tasks": len(scores[a])}  # fmt: skip

@@ -60,7 +60,9 @@ def plot_aggregates(inputs: Sequence[dict], path: str | Path) -> Path:
         ax_poi.plot([lo, hi], [-j, -j], lw=5, color="#555555", solid_capstyle="butt", alpha=0.6)
         ax_poi.plot([poi["value"]], [-j], "|", ms=12, mew=2, color="black")
     ax_poi.axvline(0.5, color="black", lw=0.8, ls="--")
-    ax_poi.set_yticks([-j for j in range(n)], [st["name"].replace(", ", "\n", 1) for st in inputs], fontsize=8)
+    ax_poi.set_yticks(
+        [-j for j in range(n)], [st["name"].replace(", ", "\n", 1) for st in inputs], fontsize=8
+    )
     ax_poi.set_xlim(0, 1)
     ax_poi.set_ylim(-n + 0.5, 0.5)
     ax_poi.set_xlabel("P(a TC-LeWM unit beats a Raw LeWM unit on a task), 95 % interval", fontsize=9)

@@ -275,7 +275,9 @@ def minimum_detectable_effect(
     H = a.num_suites
     strata = []  # per stratum: rates [K], per arm (uniforms [R, S, K, nmax], mask, offsets [R, S, 1])
     for h in range(H):
-        pooled = (a.successes[h].sum(0) + b.successes[h].sum(0)) / (a.rollouts[h].sum(0) + b.rollouts[h].sum(0))
+        pooled = (a.successes[h].sum(0) + b.successes[h].sum(0)) / (
+            a.rollouts[h].sum(0) + b.rollouts[h].sum(0)
+        )
         arms = []
         for arm in (a, b):
             n = arm.rollouts[h]  # [S, K]
@@ -290,7 +292,7 @@ def minimum_detectable_effect(
         ya, yb, fa, fb = [], [], [], []
         for pooled, arms in strata:
             counts = []
-            for j, (u, mask, off, n) in enumerate(arms):
+            for j, (u, mask, off, _n) in enumerate(arms):
                 p = np.clip(pooled + off + (delta if j == 0 else 0.0), 0.0, 1.0)  # [R, S, K]
                 c = ((u < p[..., None].astype(np.float32)) & mask).sum(-1)  # [R, S, K]
                 counts.append(c)
@@ -332,7 +334,9 @@ def primary_result(
     A pure function of the counts and options, so it is remembered per input in this process: the
     README and docs/results.md render the same record more than once."""
     key = (
-        tuple((c.tobytes(), c.shape, n.tobytes()) for arm in (a, b) for c, n in zip(arm.successes, arm.rollouts)),
+        tuple(
+            (c.tobytes(), c.shape, n.tobytes()) for arm in (a, b) for c, n in zip(arm.successes, arm.rollouts)
+        ),
         tuple(names) if names is not None else None,
         replicates,
         n_perm,
@@ -350,7 +354,9 @@ def _primary_result(a: Arm, b: Arm, names, *, replicates: int, n_perm: int, seed
     d = compare_arms(a, b)["avg"]
     return {
         **d,
-        "permutation": stratified_permutation_p(unit_successes(a), unit_successes(b), n_perm=n_perm, seed=seed),
+        "permutation": stratified_permutation_p(
+            unit_successes(a), unit_successes(b), n_perm=n_perm, seed=seed
+        ),
         "leave_one_out": leave_one_out(a, b, names),
         "mde": minimum_detectable_effect(a, b, replicates=replicates, seed=seed),
     }

@@ -277,8 +277,12 @@ def primary_line(res: dict, display_a: str, display_b: str, unit: str) -> str:
     """The line beside a primary result: its permutation p, leave-one-out range and the design's
     minimum detectable effect (:func:`tclewm_rl.analysis.inference.primary_result`)."""
     perm = res["permutation"]
-    how = f"exact over its {perm['splits']:,} splits" if perm["exact"] else f"{perm['n_perm']:,} random splits"
-    parts = [f"stratified permutation p = {_p(perm['p'])} ({how}; the smallest it can give: {_p(perm['min_p'])})"]
+    how = (
+        f"exact over its {perm['splits']:,} splits" if perm["exact"] else f"{perm['n_perm']:,} random splits"
+    )
+    parts = [
+        f"stratified permutation p = {_p(perm['p'])} ({how}; the smallest it can give: {_p(perm['min_p'])})"
+    ]
     loo = res["leave_one_out"]
     if loo:
         lo, hi = loo["range"]
@@ -288,7 +292,8 @@ def primary_line(res: dict, display_a: str, display_b: str, unit: str) -> str:
         )
     m = res["mde"]
     parts.append(
-        f"minimum detectable effect {_signed(m['mde'])} points for a gain of {display_a} (80 % power at α = 0.05, {m['replicates']:,} "
+        f"minimum detectable effect {_signed(m['mde'])} points for a gain of {display_a} "
+        f"(80 % power at α = 0.05, {m['replicates']:,} "
         f"simulated runs of this design, seed SD {_pct(m['seed_sd'])} points)"
         if m["reachable"]
         else "no effect reaches 80 % power in this design"
@@ -383,7 +388,8 @@ def results_tables(rec: Mapping[str, Any], *, replicates: int | None = None) -> 
         )
     else:
         head = (
-            f"mean ± SD over training seeds [95 % CI: t over training seeds]; per seed {', '.join(map(str, seeds))}; "
+            "mean ± SD over training seeds [95 % CI: t over training seeds]; "
+            f"per seed {', '.join(map(str, seeds))}; "
             f"successes / rollouts; the average: mean ± SD over the {units} [t interval]"
         )
     lines = [f"Success ({head}):", ""]
@@ -400,13 +406,16 @@ def results_tables(rec: Mapping[str, Any], *, replicates: int | None = None) -> 
                   "| --- |" + " --- |" * len(labels)]  # fmt: skip
         for c, name in zip(cols, names):
             cells = [
-                _arm_cell(arm_entry(lab, c), False) if c == "avg" or not seed_level else _task_cell(arm_entry(lab, c))
+                _arm_cell(arm_entry(lab, c), False)
+                if c == "avg" or not seed_level
+                else _task_cell(arm_entry(lab, c))
                 for lab in labels
             ]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if seed_level:
         per = (
-            f"per {'task' if single else 'stratum'}: Δ of the pooled counts [Newcombe 95 % interval: rollouts "
+            f"per {'task' if single else 'stratum'}: Δ of the pooled counts [Newcombe 95 % interval: "
+            "rollouts "
             "only, descriptive, no p]"
             if transpose
             else "per suite: Δ [95 % CI, t over training seeds], no p"
@@ -418,7 +427,10 @@ def results_tables(rec: Mapping[str, Any], *, replicates: int | None = None) -> 
             f"the {len(comps)} comparisons"
         )
     else:
-        test = "rollouts only: Newcombe's score interval and Fisher's exact p on pooled rollouts, no seed variance"
+        test = (
+            "rollouts only: Newcombe's score interval and Fisher's exact p on pooled rollouts, "
+            "no seed variance"
+        )
     lines += ["", f"Differences in percentage points ({test}):", ""]
     avg_cells = _avg_delta_cells(comps)
     if not transpose:

@@ -87,7 +87,9 @@ def settings(recs: Sequence[Mapping[str, Any]]) -> list[dict]:
             S = arms[a].num_seeds(0)
             n = int(arms[a].rollouts[0].sum() / S)
             suites = sorted({s.split("/")[0] for s in strata})
-            name = f"BC, single-task, {'/'.join(suites)}" if single else f"BC, suite-wise, {' + '.join(strata)}"
+            name = (
+                f"BC, single-task, {'/'.join(suites)}" if single else f"BC, suite-wise, {' + '.join(strata)}"
+            )
             design = (
                 f"{len(strata)} tasks × {S} seeds per arm × {n} rollouts"
                 if single
@@ -109,7 +111,8 @@ def settings(recs: Sequence[Mapping[str, Any]]) -> list[dict]:
                             "experiment": rec["experiment"], "arms": arms, "a": a, "b": b,
                             "display": display, "strata": list(pl["groups"]),
                             "design": f"{S} seeds per arm × {pairs} start/goal pairs",
-                            "paper": "– (the paper has no planning comparison)", "setting": "planning"})  # fmt: skip
+                            "paper": "– (the paper has no planning comparison)",
+                            "setting": "planning"})  # fmt: skip
     # the same order whatever order the records come in: BC suite-wise, single-task, then planning
     rank = {"suite": 0, "all": 0, "single-task": 1, "planning": 2}
     return sorted(out, key=lambda st: (rank.get(st["setting"], 1), st["experiment"]))
@@ -129,7 +132,9 @@ def headline_table(recs: Sequence[Mapping[str, Any]], *, replicates: int = MDE_R
         perm = res["permutation"]
         loo = res["leave_one_out"]
         left = "tasks" if loo and (loo["unit"] == "task" or st["setting"] == "single-task") else "suites"
-        loo_cell = f"[{_signed(100 * loo['range'][0])}, {_signed(100 * loo['range'][1])}] ({left})" if loo else "–"
+        loo_cell = (
+            f"[{_signed(100 * loo['range'][0])}, {_signed(100 * loo['range'][1])}] ({left})" if loo else "–"
+        )
         mde = res["mde"]
         mde_cell = f"{_signed(100 * mde['mde'])}" if mde["reachable"] else "none below 100"
         lines.append(
@@ -176,11 +181,14 @@ def aggregate_table(rec: Mapping[str, Any], *, n_boot: int | None = None) -> str
             lines.append(
                 f"| {st['name'] if j == 0 else ''} | {st['display'][lab]} | {100 * iq['value']:.1f} "
                 f"[{100 * iq['ci'][0]:.1f}, {100 * iq['ci'][1]:.1f}] | {e['runs']} ({s['n_tasks']} "
-                f"{'tasks' if s['tasks'] == 'task' or st['setting'] == 'single-task' else 'suites'}) | {poi_cell} |"
+                f"{'tasks' if s['tasks'] == 'task' or st['setting'] == 'single-task' else 'suites'}) "
+                f"| {poi_cell} |"
             )
     return "\n".join(lines) + "\n"
 
 
 def aggregate_block(rec: Mapping[str, Any], *, n_boot: int | None = None) -> str:
     name = rec["experiment"]
-    return f"<!-- {AGGREGATES}: {name} -->\n{aggregate_table(rec, n_boot=n_boot)}<!-- /{AGGREGATES}: {name} -->"
+    return (
+        f"<!-- {AGGREGATES}: {name} -->\n{aggregate_table(rec, n_boot=n_boot)}<!-- /{AGGREGATES}: {name} -->"
+    )

@@ -481,7 +481,9 @@ def arm_summary(arm: Arm, *, n_boot: int = N_BOOT, seed: int = 0, confidence: fl
         _check_bootstrap(n_boot, confidence)
         z = _z(confidence)
         for entry in suites:
-            entry.update(ci=list(wilson_interval(entry["successes"], entry["rollouts"], z)), method=ROLLOUTS_ONLY)
+            entry.update(
+                ci=list(wilson_interval(entry["successes"], entry["rollouts"], z)), method=ROLLOUTS_ONLY
+            )
         if len({s["rollouts"] for s in suites}) == 1:  # the pooled rate is the mean of the suites'
             avg.update(ci=list(wilson_interval(avg["successes"], avg["rollouts"], z)), method=ROLLOUTS_ONLY)
         else:
@@ -549,7 +551,9 @@ def compare_arms(
         cis = [list(newcombe_interval(c[0], r[0], c[1], r[1], confidence)) for c, r in counts]
         equal = all(len({c[1][k] for c in counts}) == 1 for k in (0, 1))
         if equal:  # equal rollouts per suite: the pooled difference is the mean of the suites'
-            cis.append(list(newcombe_interval(total[0][0], total[1][0], total[0][1], total[1][1], confidence)))
+            cis.append(
+                list(newcombe_interval(total[0][0], total[1][0], total[0][1], total[1][1], confidence))
+            )
         else:
             rng = np.random.default_rng(seed)
             q = [(1 - confidence) / 2, (1 + confidence) / 2]

@@ -23,7 +23,10 @@ p >= 0.10); and the methods of results format 5: Fisher's exact test on pooled r
 The study (4,000 replicates per point; the table is in the README) chose ``seed_t``: of the
 methods with a per-suite test, it alone kept its size at or below 5 % and its coverage at or above
 95 % at every point, unequal seed spreads between the arms included; see
-:mod:`tclewm_rl.analysis.stats` for the figures and the reasons against the others.
+:mod:`tclewm_rl.analysis.stats` for the figures and the reasons against the others. That study was
+of the suite-wise design; :data:`DESIGNS` holds all three that the results use (suite-wise,
+single-task, planning), and :func:`design_table` runs any of them
+(``benchmarks/stats_calibration.py --design all``).
 
 Examples:
     >>> rng = np.random.default_rng(0)
@@ -51,7 +54,16 @@ from tclewm_rl.analysis.stats import (
     t_inference,
 )
 
-__all__ = ["METHODS", "CHOSEN", "calibration_table", "evaluate_methods", "simulate", "true_success"]
+__all__ = [
+    "CHOSEN",
+    "DESIGNS",
+    "METHODS",
+    "calibration_table",
+    "design_table",
+    "evaluate_methods",
+    "simulate",
+    "true_success",
+]
 
 CHOSEN = "seed_t"
 METHODS = {
@@ -64,6 +76,31 @@ METHODS = {
     "boot2": "today: two-stage stratified bootstrap",
     "welch_paired": "today: Welch, average pairs seed i",
 }
+
+
+# The three designs this project's results use, each as it ran (the strata, units and rollouts of
+# its committed record, base rates near what its arms scored): the method must hold its size and
+# coverage in every one of them, not only in the suite-wise design it was chosen on.
+DESIGNS = {
+    "suite": {
+        "what": "suite-wise BC (the decisive comparison): 2 suites x 10 tasks, 3 seeds per arm, 20 "
+        "rollouts per (task, seed)",
+        "base": (0.3, 0.6), "seeds": 3, "tasks": 10, "rollouts_per_task": 20, "task_spread": 0.2,
+        "seed_sds": (0.0, 0.05, 0.10), "effects": (0.0, 0.10),
+    },
+    "single-task": {
+        "what": "single-task BC (the long run): 10 tasks, each its own stratum with 2 (task, seed) "
+        "units per arm, 50 rollouts each, rates near the run's (2-29 %)",
+        "base": (0.10, 0.04, 0.02, 0.09, 0.04, 0.02, 0.10, 0.29, 0.12, 0.04), "seeds": 2, "tasks": 1,
+        "rollouts_per_task": 50, "task_spread": 0.0, "seed_sds": (0.0, 0.02, 0.05), "effects": (0.0, 0.05),
+    },
+    "planning": {
+        "what": "planning (the spatial run, one k): 1 group x 10 tasks, 3 seeds per arm, 20 pairs "
+        "per (task, seed), rates near the run's (5-20 %)",
+        "base": (0.15,), "seeds": 3, "tasks": 10, "rollouts_per_task": 20, "task_spread": 0.1,
+        "seed_sds": (0.0, 0.02, 0.05), "effects": (0.0, 0.10),
+    },
+}  # fmt: skip
 
 
 def _clip_mean(m: np.ndarray, sd: float) -> np.ndarray:
@@ -395,6 +432,7 @@ def calibration_table(
     confidence: float = CONFIDENCE,
     seed: int = 0,
     seed_sd_b: float | None = None,
+    task_spread: float = 0.2,
 ) -> list[dict]:
     """One row per (method, seed SD, effect): rejection rate, coverage and mean CI half-width per
     stratum and for the average, over ``replicates`` simulated evaluations (seeded: reproducible)."""
@@ -403,7 +441,8 @@ def calibration_table(
         for eff in effects:
             rng = np.random.default_rng([seed, round(1000 * sd), round(1000 * eff)])
             sim = simulate(rng, replicates, base=base, effect=eff, seed_sd=sd, seeds=seeds, tasks=tasks,
-                           rollouts_per_task=rollouts_per_task, seed_sd_b=seed_sd_b)  # fmt: skip
+                           rollouts_per_task=rollouts_per_task, seed_sd_b=seed_sd_b,
+                           task_spread=task_spread)  # fmt: skip
             res = evaluate_methods(sim, rng, methods=methods, confidence=confidence, n_boot=n_boot)
             for m, r in res.items():
                 cols = [*(f"stratum{h}" for h in range(len(r["strata"]))), "avg"]
@@ -426,3 +465,16 @@ def calibration_table(
                     }
                 )
     return rows
+
+
+def design_table(
+    design: str, *, replicates: int = 2000, methods: Sequence[str] = tuple(METHODS), **kw
+) -> list[dict]:
+    """:func:`calibration_table` of one of :data:`DESIGNS` (its strata, units, rollouts, rates,
+    seed SDs and effects); ``kw`` overrides any of them. Each row names its ``design``."""
+    if design not in DESIGNS:
+        raise ValueError(f"unknown design {design!r}; choose from {list(DESIGNS)}")
+    d = {k: v for k, v in DESIGNS[design].items() if k != "what"}
+    d.update(kw)
+    rows = calibration_table(replicates=replicates, methods=methods, **d)
+    return [{**r, "design": design} for r in rows]

@@ -67,7 +67,10 @@ def test_tables_are_the_seed_level_statistics_and_agree_with_themselves():
     assert "| Raw LeWM − Random frozen encoder | +1.7 [" in md
     cells = re.findall(r"([+−]\d+\.\d) \[([+−]\d+\.\d), ([+−]\d+\.\d)\], p = ([\d.e-]+)", md)
     assert len(cells) == 3  # a p on the average of each of the 3 differences only, none per suite
-    assert "| TC-LeWM − Raw LeWM | +5.0 [−8.8, +18.8] | −1.0 [−9.6, +7.6] | **+2.0 [−4.5, +8.5], p = 0.48** (primary) |" in md
+    assert (
+        "| TC-LeWM − Raw LeWM | +5.0 [−8.8, +18.8] | −1.0 [−9.6, +7.6] | "
+        "**+2.0 [−4.5, +8.5], p = 0.48** (primary) |" in md
+    )
     # the secondaries: Holm over the three comparisons (0.087 x 3 = 0.26; 0.15 x 2 = 0.30, rounded 0.31
     # from the unrounded p), labelled exploratory
     assert "+6.6 [−1.3, +14.4], p = 0.087; Holm p = 0.26 (exploratory)" in md
@@ -116,7 +119,12 @@ def test_readme_tables_match_the_results_files():
     every marked block of every page, for every experiment under results/ a page marks."""
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
     results_md = (ROOT / "docs" / "results.md").read_text()
-    for name in ("decisive-2026-12-17", "pilot-2026-12-17", "single-task-long-2026-12-24", "planning-spatial-2026-12-25"):
+    for name in (
+        "decisive-2026-12-17",
+        "pilot-2026-12-17",
+        "single-task-long-2026-12-24",
+        "planning-spatial-2026-12-25",
+    ):
         assert f"<!-- results-tables: {name} -->" in results_md, name
     assert "<!-- results-headline -->" in (ROOT / "README.md").read_text()
     exps = sorted(p.parent for p in (ROOT / "results").glob("*/results.json"))
@@ -356,10 +364,14 @@ def test_the_planning_record_recounts_from_its_pairs_and_holds_what_the_readme_r
     for e in cells.values():
         assert (e["p"] < 0.05) == (e["ci"][0] > 0 or e["ci"][1] < 0)
     md = planning_tables(rec)
-    assert "| 20 | spatial | −5.9 [−11.5, −0.3], p = 0.044; half-width 5.6; Holm p over the 2 k = 0.088 |" in md
+    assert (
+        "| 20 | spatial | −5.9 [−11.5, −0.3], p = 0.044; half-width 5.6; Holm p over the 2 k = 0.088 |" in md
+    )
     assert "| 40 | spatial | −0.8 [−4.4, +2.7], p = 0.55; half-width 3.5; Holm p over the 2 k = 0.55 |" in md
     # 3 against 3 seeds in one stratum: 20 splits, so the exact permutation p cannot go below 0.10
-    assert "k = 20. Primary, TC-LeWM − Raw LeWM: stratified permutation p = 0.1 (exact over its 20 splits" in md
+    assert (
+        "k = 20. Primary, TC-LeWM − Raw LeWM: stratified permutation p = 0.1 (exact over its 20 splits" in md
+    )
     assert "leaving out one task at a time Δ ranges over [−7.3, −3.4]" in md
     assert "−0.385 ± 0.249" in md  # R² cells sign with the minus the other cells use
 

@@ -168,7 +168,9 @@ def test_summary_mean_std_over_seeds_and_rollouts():
     assert s["suites"][0]["std"] == pytest.approx(statistics.stdev([0.25, 0.5]))
     # the average's spread is over the 4 (suite, seed) units it averages, not over seed indices
     assert s["avg"]["per_seed"] == pytest.approx([0.25, 0.5, 0.05, 0.0]) and s["avg"]["rollouts"] == 80
-    assert s["avg"]["n_units"] == 4 and s["avg"]["std"] == pytest.approx(statistics.stdev([0.25, 0.5, 0.05, 0]))
+    assert s["avg"]["n_units"] == 4 and s["avg"]["std"] == pytest.approx(
+        statistics.stdev([0.25, 0.5, 0.05, 0])
+    )
     assert s["avg"]["ci"][0] >= 0 and s["suites"][1]["ci"][0] == 0.0 and s["suites"][1]["truncated"]
     d = compare_arms(arm, arm)
     assert d["avg"]["delta"] == 0 and d["avg"]["p"] == 1.0 and d["method"] == "seed level"
