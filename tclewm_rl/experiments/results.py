@@ -93,11 +93,13 @@ def _budget_lines(cfg: CompareConfig) -> list[str]:
     ]
 
 
-def _delta_cell(e: dict | None) -> str:
+def _delta_cell(e: dict | None, p: bool = True) -> str:
     if not e:
         return "–"
     lo, hi = e["ci"]
-    cell = f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], p = {e['p']:.3g}"
+    cell = f"{100 * e['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" + (
+        f", p = {e['p']:.3g}" if p else ""
+    )
     # one training seed somewhere: the CI and p see only these policies' rollouts (analysis.stats)
     return cell + " (rollouts only)" if e.get("method") == "rollouts only" else cell
 
@@ -191,11 +193,13 @@ def aggregate(cfg: CompareConfig, variants: list, per_suite: dict) -> dict:
                 row[suite] = _mean_std(vals)
         suites_done = [su for su in per_suite if su in row and row[su]["n"] == cfg.seeds]
         if len(suites_done) == len(per_suite) and suites_done:
-            # Avg.: per training seed the mean over suites, then mean ± std over seeds
-            per_seed = [
-                statistics.fmean(row[su]["per_seed"][i] for su in suites_done) for i in range(cfg.seeds)
-            ]
-            row["avg"] = _mean_std(per_seed)
+            # Avg.: the mean over suites; its spread the SD over the (suite, seed) units it averages
+            # (no seed of one suite is paired with a seed of another: they are independent runs)
+            unit_values = [x for su in suites_done for x in row[su]["per_seed"]]
+            row["avg"] = {
+                **_mean_std(unit_values),
+                "mean": statistics.fmean(row[su]["mean"] for su in suites_done),
+            }
         success[v.label] = row
     # stage-wise (paper): grasp rate and placement success given a grasp, per suite
     stagewise: dict[str, dict] = {}
@@ -332,18 +336,26 @@ def markdown(cfg: CompareConfig, variants: list, agg: dict, per_suite: dict, tim
                 "least its rollouts' binomial variance; the average's variance is the sum of the groups' "
                 "over their number squared: independent runs, no seed paired across groups)."
                 if c0["method"] == "seed level"
-                else f"Rollouts only (one training seed): CI from the bootstrap of rollouts ({c0['n_boot']} "
-                "resamples within each (task, seed)), p from Fisher's exact test on the pooled counts; "
-                "neither carries seed-to-seed variance."
+                else "Rollouts only (one training seed): Newcombe's score interval of the pooled counts, "
+                "p from Fisher's exact test on them; neither carries seed-to-seed variance."
             )
-            + " Avg.: mean of the per-group Δ.",
+            + " Avg.: mean of the per-group Δ. Only the average has a p (a group's is uninformative "
+            "with a few seeds); the first comparison is the primary one, the others are exploratory, "
+            "with Holm's adjustment over all of them.",
             "",
             "| Comparison | " + " | ".join(suites) + " | Avg. |",
             "| --- | " + " | ".join("---" for _ in suites) + " | --- |",
         ]
-        for c in st["comparisons"]:
-            cells = [_delta_cell(c.get(col)) for col in [*suites, "avg"]]
-            lines.append(f"| {display[c['a']]} − {display[c['b']]} | " + " | ".join(cells) + " |")
+        from tclewm_rl.analysis.inference import holm
+
+        seed_level = c0["method"] == "seed level"
+        adj = holm([c["avg"]["p"] for c in st["comparisons"]])
+        for k, c in enumerate(st["comparisons"]):
+            cells = [_delta_cell(c.get(col), p=not seed_level) for col in suites]
+            avg = _delta_cell(c.get("avg"))
+            if seed_level:
+                avg += " (primary)" if k == 0 else f"; Holm p = {adj[k]:.3g} (exploratory)"
+            lines.append(f"| {display[c['a']]} − {display[c['b']]} | " + " | ".join([*cells, avg]) + " |")
         lines.append("")
     lines += ["Stage-wise (%): grasp rate / placement success given a grasp", ""]
     lines += [
