@@ -1,10 +1,10 @@
 """The README's headline table and docs/results.md's tables, regenerated from ``results/``.
 
     python scripts/readme_tables.py results/decisive-2026-12-17      # print its tables (marked)
-    python scripts/readme_tables.py results/*/ --check README.md docs/*.md   # exit 1 if a page differs
-    python scripts/readme_tables.py results/*/ --write README.md docs/*.md   # replace the marked blocks
+    python scripts/readme_tables.py results/*/results.json --check README.md docs/*.md  # exit 1 on a change
+    python scripts/readme_tables.py results/*/results.json --write README.md docs/*.md  # rewrite the blocks
     python scripts/readme_tables.py results/decisive-2026-12-17 --figure docs/images/results.png
-    python scripts/readme_tables.py results/*/ --aggregate-figure docs/images/aggregates.png
+    python scripts/readme_tables.py results/*/results.json --aggregate-figure docs/images/aggregates.png
 
 Each experiment's ``results.json`` (format ``tclewm-rl/results/1``) gives its arms, strata and
 per-seed counts. A page holds any of three kinds of marked block, each between an opening and a
