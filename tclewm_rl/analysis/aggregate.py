@@ -18,8 +18,13 @@ differ in number between tasks and arms).
   resampled with replacement on their own (rliable's ``StratifiedBootstrap``).
 
 ``rliable`` itself is not a dependency: it requires ``arch`` (and with it ``statsmodels``),
-``seaborn`` and ``absl-py`` for these few array operations, so they are written here on numpy and
-scipy, following its definitions (the tests check them against hand computations).
+``seaborn`` and ``absl-py`` for these few array operations, and beside our pins its ``library``
+module (the stratified bootstrap, the profiles) does not import: arch 7.2.0 fails at import under
+pandas 3 (``deprecate_kwarg() missing ... 'new_arg_name'``; rliable 1.2.0 installed in a separate
+environment, 2026-12-25). So they are written here on numpy and scipy, following its definitions;
+in that environment ``rliable.metrics`` gave the same IQM and probability of improvement as these
+on the single-task and planning records (0.064 and 0.6125; 0.1044 and 0.3667), and the tests check
+them against hand computations and scipy.
 
 Examples:
     >>> tc = [np.array([0.10, 0.04]), np.array([0.06, 0.08])]  # 2 tasks x 2 runs
