@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_aggregates"]
+__all__ = ["draw_aggregates", "plot_aggregates"]
 
 _COLORS = {"raw": "#1f77b4", "tc": "#d62728", "random": "#7f7f7f", "oracle": "#2ca02c"}
 
@@ -25,15 +25,21 @@ def _color(label: str, i: int) -> str:
 
 def plot_aggregates(inputs: Sequence[dict], path: str | Path) -> Path:
     """Draw the figure of ``inputs`` (one entry per setting) into ``path`` (PNG); returns it."""
-    import matplotlib
+    fig = draw_aggregates(inputs)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def draw_aggregates(inputs: Sequence[dict]):
+    """The figure of ``inputs`` as a matplotlib ``Figure`` (not attached to pyplot: nothing to close)."""
+    from matplotlib.figure import Figure
 
     if not inputs:
         raise ValueError("no settings to draw: give at least one results record with a comparison")
     n = len(inputs)
-    fig = plt.figure(figsize=(max(10.0, 3.0 * n), 7.6), layout="constrained")
+    fig = Figure(figsize=(max(10.0, 3.0 * n), 7.6), layout="constrained")
     gs = fig.add_gridspec(2, 2 * n, height_ratios=[1.25, 1])
     ax_iqm = fig.add_subplot(gs[0, :n])
     ax_poi = fig.add_subplot(gs[0, n:])
@@ -94,8 +100,4 @@ def plot_aggregates(inputs: Sequence[dict], path: str | Path) -> Path:
     fig.suptitle(
         "Secondary summaries over the units (rliable's definitions; descriptive, not tests)", fontsize=10
     )
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig

@@ -84,7 +84,17 @@ def test_the_aggregate_table_and_figure_come_from_the_records(tmp_path):
                      "planning, spatial, k = 40"]  # fmt: skip
     table = aggregate_table(recs[2], n_boot=100)
     assert table.count("| planning, spatial, k = ") == 2 and "P(TC > Raw)" in table
-    png = plot_aggregates(aggregate_inputs(recs, n_boot=100), tmp_path / "aggregates.png")
+    inputs = aggregate_inputs(recs, n_boot=100)
+    png = plot_aggregates(inputs, tmp_path / "aggregates.png")
     assert png.stat().st_size > 20_000
+    # read at a glance: nothing cut by the canvas, no label over another or a legend over data
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from tclewm_rl.analysis.aggregate_plots import draw_aggregates
+    from tclewm_rl.analysis.figure_layout import layout_problems
+
+    fig = draw_aggregates(inputs)
+    FigureCanvasAgg(fig)
+    assert layout_problems(fig) == []
     with pytest.raises(ValueError, match="no settings"):
         plot_aggregates([], tmp_path / "empty.png")
