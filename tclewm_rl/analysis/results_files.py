@@ -585,11 +585,12 @@ def planning_tables(rec: Mapping[str, Any], *, replicates: int | None = None) ->
         for k, st in stats.items():
             for c in cols:
                 cells = []
-                for d in st["comparisons"]:
+                for j, d in enumerate(st["comparisons"]):
                     e = d[c]
                     cell = f"{_delta_cell(e)}; half-width {_pct((e['ci'][1] - e['ci'][0]) / 2)}"
                     if adj is not None and (c == "avg" or len(cols) == 1):
-                        cell += f"; Holm p over the {len(stats)} k = {_p(adj[n])}"
+                        family = f"the {len(stats)} k" if len(adj) == len(stats) else f"the {len(adj)} tests"
+                        cell += f"; Holm p over {family} = {_p(adj[n + j])}"
                     cells.append(cell)
                 lines.append(f"| {k} | {names[c]} | " + " | ".join(cells) + " |")
             n += len(st["comparisons"])
