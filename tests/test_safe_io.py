@@ -233,9 +233,13 @@ def test_inside_refuses_paths_that_leave_their_folder(tmp_path):
     for rel in (str(tmp_path / "outside"), "../../../outside", str(root) + "/../outside"):
         with pytest.raises(UnsafeFileError, match="leads out of"):
             inside(root, rel, what="r", base=root / "stages" / "a", absolute_ok=True)
-    # lexical: a link inside the folder is the folder owner's (what is read there is still checked)
+    # links followed, at every component: a link out of the folder is refused, one inside it is not
     (root / "link").symlink_to(tmp_path / "elsewhere")
-    assert inside(root, "link", what="r") == root / "link"
+    (root / "near").symlink_to(root / "stages")
+    for rel in ("link", "link/x.json", "stages/../link/x"):
+        with pytest.raises(UnsafeFileError, match="through a symbolic link"):
+            inside(root, rel, what="r")
+    assert inside(root, "near/a", what="r") == root / "near" / "a"
 
 
 def test_the_pyarrow_floor_has_cve_2023_47248_fixed(tmp_path):

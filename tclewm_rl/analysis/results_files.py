@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 
 from tclewm_rl.analysis.stats import Arm, arm_summary, compare_arms, wilson_interval
-from tclewm_rl.safe_io import inside
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.safe_io import Each, check_shape, inside, read_json, write_inside
 
 __all__ = [
     "MANY_STRATA",
@@ -541,12 +542,41 @@ _STAGE_FIELDS = (
 )
 
 
-def _read_json(path: Path, what: str) -> dict:
+def _read_json(path: Path, what: str, *, root: Path | None = None, shape: Any = dict) -> dict:
     if not path.is_file():
         raise FileNotFoundError(
             f"{path} does not exist ({what}); is the comparison finished (its report stage run)?"
         )
-    return json.loads(path.read_text())
+    return read_json(path, shape=shape, what=what, root=root)
+
+
+_EXPORT_HINT = (
+    "a comparison's results.json names stage directories inside its run folder (it was edited or copied "
+    "from elsewhere): export the comparison's own --out"
+)
+
+
+def _name(value: Any, where: str) -> str:
+    """``value`` if it is a plain name (a suite, an arm's label, a group, a seed: no ``/``, ``\\``,
+    ``..``), for it becomes a file or folder name under the export's ``dest``."""
+    if not isinstance(value, str) or not value or value in (".", "..") or any(c in value for c in "/\\\0"):
+        raise UnsafeFileError(
+            f"{where} is {value!r}, not a name (no '/', '\\', '..'): it becomes a file name under the export "
+            f"folder; {_EXPORT_HINT}"
+        )
+    return value
+
+
+def _unit(name: Any, where: str) -> tuple[str, int]:
+    """``(label, seed)`` of an evaluation or planning entry's name ``<label>/seed<k>``."""
+    label, sep, seed = name.rpartition("/seed") if isinstance(name, str) else ("", "", "")
+    if not sep or not seed.isdigit():
+        raise UnreadableFileError(f"{where}: entry {name!r} is not '<label>/seed<k>'; {_EXPORT_HINT}")
+    return _name(label, f"{where}: the label of {name!r}"), int(seed)
+
+
+_COMPARISON_SHAPE = {"runs": Each(dict), "variants": [{"label": str}], "suites": [str]}
+_EVAL_SHAPE = {"config": dict, "rollouts": [{"task": str, "success": (bool, int, float)}]}
 
 
 def export_comparison(
@@ -559,7 +589,9 @@ def export_comparison(
     (config, key, seconds, machine). Writes ``dest/results.json`` (format ``tclewm-rl/results/1``,
     counts per arm, suite, training seed and task, recomputed from the records), ``dest/rollouts/``,
     ``dest/stages.json`` and ``dest/comparison.json``; no checkpoints, datasets or videos.
-    Refuses a ``dest`` that already holds a ``results.json``.
+    Refuses a ``dest`` that already holds a ``results.json``. Every path the files name stays inside
+    ``run_dir`` (links followed, :func:`~tclewm_rl.safe_io.inside`), every name that becomes a file
+    under ``dest`` is a plain name, and nothing is written before everything is read and checked.
     """
     run_dir, dest = Path(run_dir), Path(dest)
     comp = _read_json(run_dir / "results.json", "the comparison's report")
@@ -567,55 +599,65 @@ def export_comparison(
         raise ValueError(
             f"{run_dir / 'results.json'} is not a comparison's results.json (no 'runs' / 'variants')"
         )
+    where = f"{run_dir / 'results.json'}"
+    check_shape(comp, _COMPARISON_SHAPE, where)
     if (dest / RESULTS_NAME).exists():
         raise FileExistsError(f"{dest / RESULTS_NAME} exists; export into a new folder under results/")
     experiment = experiment or dest.name
-    suites = list(comp["suites"])
-    arms = [{"label": v["label"], "display": v.get("display", v["label"]),
+    suites = [_name(st, f"{where}: suites[{i}]") for i, st in enumerate(comp["suites"])]
+    arms = [{"label": _name(v["label"], f"{where}: variants[{i}].label"),
+             "display": v.get("display", v["label"]),
              "kind": "method" if "method" in v and v.get("method") in ("raw", "tc") else "baseline"}
-            for v in comp["variants"]]  # fmt: skip
+            for i, v in enumerate(comp["variants"])]  # fmt: skip
     counts: dict[str, dict] = {a["label"]: {} for a in arms}
     rollouts: dict[str, dict] = {}
     stages: list[dict] = []
     seen: set[str] = set()
 
-    def stage_record(rel: str) -> dict:
-        d = run_dir / rel
-        rec = _read_json(d / "done.json", f"the marker of stage {rel}")
+    def stage_record(rel: Any, field: str = "runs") -> tuple[dict, Path]:
+        d = inside(run_dir, rel, what=f"{where}: {field}", hint=_EXPORT_HINT)
+        rec = _read_json(
+            d / "done.json", f"the marker of stage {rel}", root=run_dir, shape={"outputs?": dict}
+        )
         if rel not in seen:
             seen.add(rel)
             stages.append({"dir": rel, **{k: rec.get(k) for k in _STAGE_FIELDS}})
-        return rec
+        return rec, d
 
-    files: list[tuple[Path, dict]] = []
+    def stage_results(rel: Any, field: str, what: str, shape: Any) -> dict:
+        rec, d = stage_record(rel, field)
+        name = (rec.get("outputs") or {}).get("results", "results.json")
+        path = inside(run_dir, name, what=f"stage record {str(d / 'done.json')!r}: outputs.results",
+                      base=d, hint=_EXPORT_HINT)  # fmt: skip
+        return _read_json(path, what, root=run_dir, shape=shape)
+
+    files: list[tuple[str, dict]] = []
     for suite in suites:
-        runs = comp["runs"][suite]
-        stage_record(runs["collect"])
-        for kind in ("wm", "bc"):
-            for rel in runs.get(kind, {}).values():
-                stage_record(rel)
-        for rel in runs.get("analyze", {}).values():
-            stage_record(rel)
-        for name, rel in sorted(runs.get("eval", {}).items()):
-            label, seed_txt = name.rsplit("/seed", 1)
-            seed = int(seed_txt)
-            rec = stage_record(rel)
-            ev = _read_json(
-                run_dir / rel / rec["outputs"].get("results", "results.json"), f"evaluation {name}"
-            )
+        runs = check_shape(comp["runs"].get(suite), {"collect": str}, where, f"runs.{suite}")
+        stage_record(runs["collect"], f"runs.{suite}.collect")
+        for kind in ("wm", "bc", "analyze"):
+            for name, rel in check_shape(
+                runs.get(kind, {}), Each(str), where, f"runs.{suite}.{kind}"
+            ).items():
+                stage_record(rel, f"runs.{suite}.{kind}.{name}")
+        for name, rel in sorted(
+            check_shape(runs.get("eval", {}), Each(str), where, f"runs.{suite}.eval").items()
+        ):
+            label, seed = _unit(name, f"{where}: runs.{suite}.eval")
+            ev = stage_results(rel, f"runs.{suite}.eval.{name}", f"evaluation {name}", _EVAL_SHAPE)
             tasks: dict[str, dict] = {}
             for r in ev["rollouts"]:
                 t = tasks.setdefault(r["task"], {"successes": 0, "rollouts": 0})
                 t["successes"] += int(bool(r["success"]))
                 t["rollouts"] += 1
             order = list(ev["config"].get("tasks") or tasks)
-            tasks = {t: tasks[t] for t in order if t in tasks}
+            tasks = {t: tasks[t] for t in order if isinstance(t, str) and t in tasks}
             counts.setdefault(label, {}).setdefault(suite, []).append(
                 {"seed": seed, "successes": sum(t["successes"] for t in tasks.values()),
                  "rollouts": sum(t["rollouts"] for t in tasks.values()), "tasks": tasks}
             )  # fmt: skip
-            path = Path("rollouts") / suite / f"{label}-seed{seed}.json"
-            rollouts.setdefault(suite, {}).setdefault(label, {})[str(seed)] = str(path)
+            path = f"rollouts/{suite}/{label}-seed{seed}.json"
+            rollouts.setdefault(suite, {}).setdefault(label, {})[str(seed)] = path
             files.append(
                 (path, {"config": ev["config"], "policy": ev.get("policy"), "rollouts": ev["rollouts"]})
             )
@@ -657,19 +699,19 @@ def export_comparison(
     if rep:
         out["representation"] = {"names": comp.get("metric_names", {}), "values": rep}
     if comp.get("planning"):
-        out["planning"] = _export_planning(run_dir, comp["planning"], arms, stage_record, files)
+        out["planning"] = _export_planning(comp["planning"], arms, stage_results, files, where)
     elif not files:
         raise ValueError(
             f"{run_dir / 'results.json'} names no evaluation and no planning stage: nothing to export"
         )
     check_results(out, where=str(dest / RESULTS_NAME))
-    dest.mkdir(parents=True, exist_ok=True)
+    # every file through the path rule, results.json last (its presence marks the export whole)
+    files += [("stages.json", stages), ("comparison.json", comp)]
     for path, content in files:
-        (dest / path).parent.mkdir(parents=True, exist_ok=True)
-        (dest / path).write_text(json.dumps(content, indent=1, default=str) + "\n")
-    (dest / "stages.json").write_text(json.dumps(stages, indent=1, default=str) + "\n")
-    (dest / "comparison.json").write_text(json.dumps(comp, indent=1, default=str) + "\n")
-    (dest / RESULTS_NAME).write_text(json.dumps(out, indent=1, ensure_ascii=False, default=str) + "\n")
+        write_inside(dest, path, (json.dumps(content, indent=1, default=str) + "\n").encode(),
+                     what=f"export into {str(dest)!r}: {path}", hint=_EXPORT_HINT)  # fmt: skip
+    text = json.dumps(out, indent=1, ensure_ascii=False, default=str) + "\n"
+    write_inside(dest, RESULTS_NAME, text.encode(), what=f"export into {str(dest)!r}", hint=_EXPORT_HINT)
     return dest / RESULTS_NAME
 
 
@@ -685,23 +727,32 @@ def pair_counts(records: list[dict], method: str) -> dict[str, dict[str, int]]:
     return out
 
 
-def _export_planning(run_dir: Path, pl: dict, arms: list[dict], stage_record, files: list) -> dict:
+_PLANNING_SHAPE = {"ks": [int], "groups": [str], "runs": Each(Each(str)), "by_k": Each(dict)}
+_PLANNING_RESULTS_SHAPE = {
+    "config": dict,
+    "by_k": Each({"counts": {"pairs": int, "too_short": int, "solved_at_start": int}, "horizon": None,
+                  "records": [{"method": str, "task": str, "solved_at_start": (bool, int),
+                               "success": (bool, int, float)}]}),
+}  # fmt: skip
+
+
+def _export_planning(pl: dict, arms: list[dict], stage_results, files: list, where: str) -> dict:
     """``results.json["planning"]`` of an export, recomputed from every planning stage's per-pair
     records (which go into ``files`` as ``planning/<group>/<stage>.json``)."""
+    check_shape(pl, _PLANNING_SHAPE, where, "planning")
     ks = [str(k) for k in pl["ks"]]
-    groups = list(pl["groups"])
+    groups = [_name(g, f"{where}: planning.groups[{i}]") for i, g in enumerate(pl["groups"])]
     counts: dict[str, dict] = {k: {} for k in ks}
     pairs: dict[str, dict] = {k: {} for k in ks}
     baselines: dict[str, dict] = {k: {} for k in ks}
     records: dict[str, dict] = {}
     for g in groups:
         for name, rel in sorted(pl["runs"].get(g, {}).items()):
-            rec = stage_record(rel)
-            res = _read_json(
-                run_dir / rel / rec["outputs"].get("results", "results.json"), f"planning {name}"
-            )
-            path = Path("planning") / g / f"{name.replace('/', '-')}.json"
-            records.setdefault(g, {})[name] = str(path)
+            if name != "baselines":
+                _unit(name, f"{where}: planning.runs.{g}")
+            res = stage_results(rel, f"planning.runs.{g}.{name}", f"planning {name}", _PLANNING_RESULTS_SHAPE)
+            path = f"planning/{g}/{name.replace('/', '-')}.json"
+            records.setdefault(g, {})[name] = path
             files.append((path, {"config": res["config"], "machine": res.get("machine"),
                                  "by_k": {k: {f: b[f] for f in ("counts", "horizon", "records")}
                                           for k, b in res["by_k"].items()}}))  # fmt: skip
@@ -795,7 +846,7 @@ def planning_by_start_distance(
             lab = name.split("/")[0]
             if lab in display:  # not the baselines
                 path = inside(root, rel, what=f"{root / RESULTS_NAME}: planning.records.{g}.{name}")
-                stages.append((lab, _read_json(path, "planning records")))
+                stages.append((lab, _read_json(path, "planning records", root=root)))
     for k in map(str, pl["ks"]):
         rows: dict[str, list[tuple[float, bool]]] = {lab: [] for lab in display}
         for lab, recs in stages:

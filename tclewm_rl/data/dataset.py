@@ -39,7 +39,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from tclewm_rl import keys as K
 from tclewm_rl.errors import TclewmError, UnreadableFileError, UnsafeFileError
-from tclewm_rl.safe_io import load_memmap, torch_dtype
+from tclewm_rl.safe_io import check_inside, load_memmap, torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +60,12 @@ _VERSIONED_PACKAGES = ("tclewm-rl", "torch", "torchrl", "tensordict", "numpy", "
 
 class DatasetError(TclewmError, RuntimeError):
     """A dataset on disk is missing, inconsistent with its manifest, or cannot be written."""
+
+
+_LINK_HINT = (
+    "a dataset's files lie inside its folder; re-create it (examples/collect_demos.py or import_demos.py) "
+    "rather than open a copy whose links lead elsewhere"
+)
 
 
 class UnsafeDatasetError(DatasetError, UnsafeFileError):
@@ -390,7 +396,7 @@ class DemoDataset:
         n = manifest["num_frames"]
         rb = cls._make_rb(path, manifest["capacity"])
         if n > 0:
-            _attach(rb, _load_storage(path, manifest), n)
+            _attach(rb, _load_storage(path, manifest, writable=writable), n)
         elif writable and (path / STORAGE_DIRNAME).exists():
             # nothing was committed: whatever a killed first write left there is garbage
             shutil.rmtree(path / STORAGE_DIRNAME)
@@ -767,8 +773,12 @@ def read_manifest(path: str | os.PathLike) -> dict:
     return manifest
 
 
-def _load_storage(path: Path, manifest: dict) -> TensorDictBase:
+def _load_storage(path: Path, manifest: dict, *, writable: bool = False) -> TensorDictBase:
     storage_dir = path / STORAGE_DIRNAME
+    try:  # the storage and every file in it stay inside the dataset (links followed)
+        check_inside(path, storage_dir, what=f"dataset {path}: {STORAGE_DIRNAME}", hint=_LINK_HINT)
+    except UnsafeFileError as err:
+        raise UnsafeDatasetError(str(err)) from None
     schema = manifest["schema"] or {}
     if not (storage_dir / "meta.json").exists():
         raise DatasetError(
@@ -780,6 +790,12 @@ def _load_storage(path: Path, manifest: dict) -> TensorDictBase:
     capacity = manifest["capacity"]
     for name, spec in schema.items():
         fname = storage_dir / (name + ".memmap")
+        try:
+            check_inside(
+                storage_dir, fname, what=f"dataset {path}: storage file for {name!r}", hint=_LINK_HINT
+            )
+        except UnsafeFileError as err:
+            raise UnsafeDatasetError(str(err)) from None
         if not fname.exists():
             raise DatasetError(f"dataset {path}: storage file {fname} for key {name!r} is missing")
         itemsize = torch.empty((), dtype=torch_dtype(spec["dtype"])).element_size()
@@ -792,7 +808,9 @@ def _load_storage(path: Path, manifest: dict) -> TensorDictBase:
                 "Re-collect with --overwrite or restore the file."
             )
     try:
-        td = load_memmap(storage_dir)  # tensors only: a pickled entry is refused unread
+        # tensors only: a pickled entry is refused unread. Read-only ("r": a private map) unless the
+        # caller appends, so nothing a reader does can reach the files
+        td = load_memmap(storage_dir, mode=None if writable else "r")
     except UnsafeFileError as err:
         raise UnsafeDatasetError(
             f"dataset {path} is refused: {err}. A tclewm-rl dataset's storage holds tensors only; this "

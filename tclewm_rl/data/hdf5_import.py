@@ -44,8 +44,10 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
-from tclewm_rl.data.dataset import DatasetError, DemoDataset
+from tclewm_rl.data.dataset import DatasetError, DemoDataset, UnsafeDatasetError
 from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
+from tclewm_rl.errors import UnsafeFileError
+from tclewm_rl.safe_io import check_hdf5
 
 logger = logging.getLogger(__name__)
 
@@ -133,6 +135,11 @@ def _open_file(path: Path):
         f = h5py.File(path, "r")
     except OSError as err:
         raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from err
+    try:  # its data must be its own: no external link, external storage or virtual dataset
+        check_hdf5(f, f"HDF5 file {path}")
+    except UnsafeFileError as err:
+        f.close()
+        raise UnsafeDatasetError(str(err)) from None
     if "data" not in f:
         keys = list(f.keys())
         f.close()

@@ -35,7 +35,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -51,6 +50,7 @@ from tclewm_rl.experiments.stage_cache import (
     read_record,
     write_json_atomic,
 )
+from tclewm_rl.safe_io import check_inside, copy_inside, inside, open_inside
 
 __all__ = [
     "ARCHIVE_FORMAT",
@@ -70,6 +70,11 @@ MAX_FILE_BYTES = 8 * 2**20  # a larger "result file" is not one: it stays behind
 RESTORE_LOCK_NAME = ".restore.lock"
 ASIDE_NAME = "restored-aside"  # where reopen() moves a restored stage directory, under --out
 _STAGE_DIR = re.compile(r"^[a-z][a-z0-9_]*-[0-9a-f]{16}$")
+_ARCHIVE_HINT = (
+    "an archive's files lie inside it (it was edited or crafted): archive the comparison again with "
+    "compare.py ... --archive DIR"
+)
+_OUT_HINT = "a stage directory under --out is the comparison's own folder, not a link to another"
 
 
 def closed_stages(graph: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -100,14 +105,6 @@ def closed_stages(graph: Mapping[str, Mapping[str, Any]]) -> list[str]:
     )
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _kept_files(d: Path) -> tuple[list[Path], list[str]]:
     """The files of stage directory ``d`` an archive keeps (relative paths), and those it leaves:
     its own top-level result files; its sub-folders (a dataset, training logs, videos, figures) stay."""
@@ -130,11 +127,19 @@ def _kept_files(d: Path) -> tuple[list[Path], list[str]]:
     return kept, left
 
 
-def _copy_atomic(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".copy.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+def _copy_checked(src_dir: Path, rel: str, dst_dir: Path, sha256: str | None = None) -> str:
+    """Copy ``src_dir/rel`` to ``dst_dir/rel`` (both kept inside their folders, links followed, checked
+    again as the file is opened) and return the SHA-256 of what was copied; with ``sha256`` a copy
+    that does not match it (the file changed since its check) is not put in place."""
+    check_inside(dst_dir, dst_dir / rel, what=f"copy of {rel!r} into {str(dst_dir)!r}", hint=_OUT_HINT)
+    return copy_inside(
+        src_dir,
+        src_dir / rel,
+        dst_dir / rel,
+        what=f"{str(src_dir)!r}: file",
+        sha256=sha256,
+        hint=_ARCHIVE_HINT,
+    )
 
 
 def _read_manifest(root: Path) -> dict:
@@ -177,17 +182,19 @@ def archive_stages(
         src = stages_dir / name
         if not _STAGE_DIR.match(name) or not (src / DONE_NAME).is_file():
             raise ValueError(f"{str(src)!r} is not a finished stage directory (no {DONE_NAME})")
+        check_inside(out, src, what=f"stage {name} of {str(out)!r}", hint=_OUT_HINT)
         if name in man["stages"] and (dest / "stages" / name / DONE_NAME).is_file():
             present.append(name)
             continue
         read_record(src / DONE_NAME, out)  # a record this library wrote (paths inside --out)
         kept, left_here = _kept_files(src)
         files = {}
-        for rel in [r for r in kept if r.name != DONE_NAME]:  # done.json last: it marks the copy whole
-            _copy_atomic(src / rel, dest / "stages" / name / rel)
-            files[str(rel)] = {"bytes": (src / rel).stat().st_size, "sha256": _sha256(src / rel)}
-        _copy_atomic(src / DONE_NAME, dest / "stages" / name / DONE_NAME)
-        files[DONE_NAME] = {"bytes": (src / DONE_NAME).stat().st_size, "sha256": _sha256(src / DONE_NAME)}
+        for rel in [
+            *(str(r) for r in kept if r.name != DONE_NAME),
+            DONE_NAME,
+        ]:  # done.json last: the copy is whole
+            digest = _copy_checked(src, rel, dest / "stages" / name)  # the digest of what was copied
+            files[rel] = {"bytes": (dest / "stages" / name / rel).stat().st_size, "sha256": digest}
         man["stages"][name] = {"files": files, "left": left_here}
         archived.append(name)
         if left_here:
@@ -212,19 +219,21 @@ def _check_archived_stage(root: Path, name: str, entry: Any) -> dict[str, dict]:
     if DONE_NAME not in files:
         raise UnreadableFileError(f"{where} has no {DONE_NAME}")
     d = root / "stages" / name
+    check_inside(root, d, what=where, hint=_ARCHIVE_HINT)  # the stage directory itself may not link out
     for rel, meta in files.items():
         parts = Path(rel).parts
-        if Path(rel).is_absolute() or ".." in parts or not parts:
+        if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in parts or not parts:
             raise UnsafeFileError(f"{where}: file {rel!r} leads out of its stage directory")
         if Path(rel).suffix not in KEPT_SUFFIXES and not Path(rel).name.startswith(".attempts"):
             raise UnsafeFileError(f"{where}: file {rel!r} is not a result file ({', '.join(KEPT_SUFFIXES)})")
-        p = d / rel
+        p = inside(d, rel, what=f"{where}: file", hint=_ARCHIVE_HINT)  # no link out at any component
         if p.is_symlink() or not p.is_file():
             raise UnreadableFileError(f"{where}: {rel!r} is missing or not a regular file")
         size = p.stat().st_size
         if not isinstance(meta, Mapping) or size != meta.get("bytes") or size > MAX_FILE_BYTES:
             raise UnreadableFileError(f"{where}: {rel!r} is not the size its manifest gives (a damaged copy)")
-        if _sha256(p) != meta.get("sha256"):
+        data = open_inside(d, p, what=f"{where}: file", hint=_ARCHIVE_HINT, max_bytes=MAX_FILE_BYTES)
+        if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
             raise UnreadableFileError(f"{where}: {rel!r} does not match its SHA-256 in the manifest")
     rec = read_record(d / DONE_NAME, root)
     if f"{rec.get('stage')}-{rec.get('key')}" != name:
@@ -267,13 +276,14 @@ def _restore_checked(src: Path, out: Path, checked: dict[str, dict]) -> dict[str
                 f"stage {name} is running in another process on {str(out)!r}; restore before starting the "
                 "comparison's processes (or let it finish)"
             )
+        check_inside(out, d, what=f"restore into {str(out)!r}: stage {name}", hint=_OUT_HINT)
         for rel in [r for r in files if r != DONE_NAME]:
-            _copy_atomic(src / "stages" / name / rel, d / rel)
+            _copy_checked(src / "stages" / name, rel, d, files[rel]["sha256"])
         write_json_atomic(
             d / RESTORED_NAME,
             {"from": str(src), "restored": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
         )
-        _copy_atomic(src / "stages" / name / DONE_NAME, d / DONE_NAME)  # last: the stage is done
+        _copy_checked(src / "stages" / name, DONE_NAME, d, files[DONE_NAME]["sha256"])  # last: done
         restored.append(name)
     return {"restored": restored, "present": present}
 
