@@ -31,8 +31,9 @@ suffixes above are copied.
 from __future__ import annotations
 
 import collections
+import contextlib
 import hashlib
-import json
+import logging
 import os
 import re
 import time
@@ -40,22 +41,26 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.errors import TclewmError, UnreadableFileError, UnsafeFileError
 from tclewm_rl.experiments.stage_cache import (
     DONE_NAME,
     LOCK_NAME,
     RECORD_ONLY_READERS,
     RESTORED_NAME,
     StageLock,
+    is_restored,
     read_record,
     write_json_atomic,
 )
-from tclewm_rl.safe_io import check_inside, copy_inside, inside, open_inside
+from tclewm_rl.safe_io import check_inside, copy_inside, inside, open_inside, read_json
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "ARCHIVE_FORMAT",
     "ARCHIVE_NAME",
     "KEPT_SUFFIXES",
+    "RestoreBusyError",
     "MAX_FILE_BYTES",
     "archive_stages",
     "closed_stages",
@@ -75,6 +80,10 @@ _ARCHIVE_HINT = (
     "compare.py ... --archive DIR"
 )
 _OUT_HINT = "a stage directory under --out is the comparison's own folder, not a link to another"
+
+
+class RestoreBusyError(TclewmError, RuntimeError):
+    """A restore into an ``--out`` where another process is running one of the stages to restore."""
 
 
 def closed_stages(graph: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -144,23 +153,16 @@ def _copy_checked(src_dir: Path, rel: str, dst_dir: Path, sha256: str | None = N
 
 def _read_manifest(root: Path) -> dict:
     path = root / ARCHIVE_NAME
-    try:
-        man = json.loads(path.read_text())
-    except FileNotFoundError:
+    if not path.is_file():
         raise UnreadableFileError(
             f"{str(root)!r} is not a stage archive: it has no {ARCHIVE_NAME} (write one with compare.py "
             "... --archive DIR)"
-        ) from None
-    except (OSError, ValueError) as e:
-        raise UnreadableFileError(f"stage archive {str(path)!r} is not readable JSON ({e})") from None
-    if (
-        not isinstance(man, dict)
-        or man.get("format") != ARCHIVE_FORMAT
-        or not isinstance(man.get("stages"), dict)
-    ):
+        )
+    man = read_json(path, shape=dict, what="stage archive")
+    if man.get("format") != ARCHIVE_FORMAT or not isinstance(man.get("stages"), dict):
         raise UnreadableFileError(
             f"{str(path)!r} is not a stage archive of format {ARCHIVE_FORMAT!r} (got format "
-            f"{man.get('format') if isinstance(man, dict) else type(man).__name__!r})"
+            f"{man.get('format')!r})"
         )
     return man
 
@@ -175,28 +177,63 @@ def archive_stages(
     rewritten last. Returns ``{"archived": [...], "present": [...], "left": {stage: [files]}}``.
     """
     out, dest = Path(out), Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    # one writer at a time: two processes archiving into one folder would each rewrite archive.json
+    # from the manifest they read, and the later one would drop the other's stages
+    with folder_lock(dest, f"archive into {dest}"):
+        return _archive_locked(out, names, dest, config)
+
+
+@contextlib.contextmanager
+def folder_lock(d: Path, what: str):
+    """An exclusive ``flock`` on folder ``d`` itself (no lock file: an archive folder is committed as
+    it is), held for the block; another holder is waited for (a no-op where flock is missing)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no cross-process exclusion
+        yield
+        return
+    fd = os.open(d, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("%s: another process is writing there; waiting for it", what)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _archive_locked(out: Path, names: list[str], dest: Path, config: Mapping | None) -> dict[str, Any]:
     stages_dir = out / "stages"
     man = _read_manifest(dest) if (dest / ARCHIVE_NAME).exists() else {"format": ARCHIVE_FORMAT, "stages": {}}
-    archived, present, left = [], [], {}
+    archived, present, repaired, left = [], [], [], {}
     for name in names:
         src = stages_dir / name
         if not _STAGE_DIR.match(name) or not (src / DONE_NAME).is_file():
             raise ValueError(f"{str(src)!r} is not a finished stage directory (no {DONE_NAME})")
         check_inside(out, src, what=f"stage {name} of {str(out)!r}", hint=_OUT_HINT)
+        damaged = False
         if name in man["stages"] and (dest / "stages" / name / DONE_NAME).is_file():
-            present.append(name)
-            continue
+            try:  # the archived copy is checked, not taken on trust: a damaged one is replaced
+                _check_archived_stage(dest, name, man["stages"][name])
+                present.append(name)
+                continue
+            except (UnreadableFileError, UnsafeFileError) as err:
+                log.warning(
+                    "the archived copy of %s is damaged (%s); copying it again from %s", name, err, src
+                )
+                damaged = True
         read_record(src / DONE_NAME, out)  # a record this library wrote (paths inside --out)
         kept, left_here = _kept_files(src)
         files = {}
-        for rel in [
-            *(str(r) for r in kept if r.name != DONE_NAME),
-            DONE_NAME,
-        ]:  # done.json last: the copy is whole
+        # done.json last: it marks the copy whole
+        for rel in [*(str(r) for r in kept if r.name != DONE_NAME), DONE_NAME]:
             digest = _copy_checked(src, rel, dest / "stages" / name)  # the digest of what was copied
             files[rel] = {"bytes": (dest / "stages" / name / rel).stat().st_size, "sha256": digest}
         man["stages"][name] = {"files": files, "left": left_here}
-        archived.append(name)
+        (repaired if damaged else archived).append(name)
         if left_here:
             left[name] = left_here
     man.update(
@@ -205,7 +242,8 @@ def archive_stages(
         **({"config": dict(config)} if config is not None else {}),
     )
     write_json_atomic(dest / ARCHIVE_NAME, man)
-    return {"archived": archived, "present": present, "left": left, "archive": str(dest / ARCHIVE_NAME)}
+    return {"archived": archived, "present": present, "repaired": repaired, "left": left,
+            "archive": str(dest / ARCHIVE_NAME)}  # fmt: skip
 
 
 def _check_archived_stage(root: Path, name: str, entry: Any) -> dict[str, dict]:
@@ -252,7 +290,7 @@ def restore_stages(src: str | os.PathLike, out: str | os.PathLike) -> dict[str, 
 
     Raises:
         UnreadableFileError / UnsafeFileError: ``src`` is not an intact stage archive.
-        RuntimeError: another process is running one of the stages to restore.
+        RestoreBusyError: another process is running one of the stages to restore.
     """
     src, out = Path(src), Path(out)
     man = _read_manifest(src)
@@ -272,17 +310,21 @@ def _restore_checked(src: Path, out: Path, checked: dict[str, dict]) -> dict[str
             present.append(name)
             continue
         if StageLock.held_elsewhere(d / LOCK_NAME):
-            raise RuntimeError(
+            raise RestoreBusyError(
                 f"stage {name} is running in another process on {str(out)!r}; restore before starting the "
                 "comparison's processes (or let it finish)"
             )
         check_inside(out, d, what=f"restore into {str(out)!r}: stage {name}", hint=_OUT_HINT)
         for rel in [r for r in files if r != DONE_NAME]:
             _copy_checked(src / "stages" / name, rel, d, files[rel]["sha256"])
+        # the marker names the record it belongs to: killed before that record is written, the stage
+        # is unfinished, and a record computed here later is not taken for a restored one
+        # (stage_cache.is_restored)
         write_json_atomic(
             d / RESTORED_NAME,
-            {"from": str(src), "restored": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-        )
+            {"from": str(src), "restored": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+             "done_sha256": files[DONE_NAME]["sha256"]},
+        )  # fmt: skip
         _copy_checked(src / "stages" / name, DONE_NAME, d, files[DONE_NAME]["sha256"])  # last: done
         restored.append(name)
     return {"restored": restored, "present": present}
@@ -292,7 +334,7 @@ def reopen(d: str | os.PathLike) -> Path:
     """Move restored stage directory ``d`` aside (to ``--out/restored-aside/``), so that the stage is
     computed anew in its place; nothing is deleted. Returns where it went."""
     d = Path(d)
-    if not (d / RESTORED_NAME).is_file():
+    if not is_restored(d):
         raise ValueError(f"{str(d)!r} was not restored from an archive (no {RESTORED_NAME}); not moving it")
     aside = d.parent.parent / ASIDE_NAME / f"{d.name}.{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
     aside.parent.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ from typing import Any
 
 from tclewm_rl.config import machine_info
 from tclewm_rl.errors import UnreadableFileError
-from tclewm_rl.safe_io import inside
+from tclewm_rl.safe_io import Each, inside, read_json, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,7 @@ __all__ = [
     "StageCache",
     "StageLock",
     "stage_key",
+    "is_restored",
     "read_record",
     "stage_machines",
     "write_json_atomic",
@@ -130,18 +131,11 @@ def read_record(done: Path, root: Path) -> dict:
         UnsafeFileError: an output path leads out of ``root``.
         UnreadableFileError: the file is not a JSON record.
     """
-    try:
-        rec = json.loads(done.read_text())
-    except (OSError, ValueError) as e:  # JSONDecodeError, UnicodeDecodeError
-        raise UnreadableFileError(
-            f"stage record {str(done)!r} is not readable JSON ({type(e).__name__}: {e}); delete its stage "
-            f"directory {str(done.parent)!r} to recompute the stage"
-        ) from None
-    if not isinstance(rec, dict) or not isinstance(rec.get("outputs", {}), Mapping):
-        raise UnreadableFileError(
-            f"stage record {str(done)!r} is not a stage record (a JSON object with an 'outputs' object); "
-            f"delete its stage directory {str(done.parent)!r} to recompute the stage"
-        )
+    hint = f"delete its stage directory {str(done.parent)!r} to recompute the stage"
+    if not done.is_file():
+        raise UnreadableFileError(f"stage record {str(done)!r} is missing or not a file; {hint}")
+    # bounded JSON of a record's shape: an object whose 'outputs', if any, is an object
+    rec = read_json(done, shape={"outputs?": dict}, what="stage record", hint=hint)
     for field, path in _record_paths(rec.get("outputs", {}), "outputs"):
         inside(
             root, path, what=f"stage record {str(done)!r}: {field}", base=done.parent, absolute_ok=True,
@@ -149,6 +143,21 @@ def read_record(done: Path, root: Path) -> dict:
             f"from another comparison); delete {str(done.parent)!r} to recompute the stage",
         )  # fmt: skip
     return rec
+
+
+def is_restored(d: Path) -> bool:
+    """Whether stage directory ``d`` holds a stage restored from an archive (its record, not its
+    files): a ``restored.json`` beside the very ``done.json`` it was written for. A restore killed
+    between the two leaves the marker without a record: the stage is unfinished, and once it is
+    computed here its record is not the marker's, so it is read as the local stage it is."""
+    marker, done = d / RESTORED_NAME, d / DONE_NAME
+    if not (marker.is_file() and done.is_file()):
+        return False
+    try:
+        want = read_json(marker, shape={"done_sha256?": str}, what="restore marker").get("done_sha256")
+    except UnreadableFileError:
+        return True  # a damaged marker: say so (the reader recomputes) rather than read missing files
+    return want is None or sha256_file(done) == want  # None: a marker written before it named its record
 
 
 class StageBusy(RuntimeError):
@@ -237,8 +246,8 @@ class _AttemptClock:
 
         self.path = d / ATTEMPTS_NAME
         try:
-            self.earlier = {k: float(v) for k, v in json.loads(self.path.read_text()).items()}
-        except (FileNotFoundError, ValueError, AttributeError):
+            self.earlier = {k: float(v) for k, v in read_json(self.path, shape=Each((int, float))).items()}
+        except (FileNotFoundError, ValueError):  # a damaged clock file: this attempt's seconds only
             self.earlier = {}
         self.name = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) + f"/{os.getpid()}/{len(self.earlier)}"
         self.t0 = time.perf_counter()
@@ -352,7 +361,7 @@ class StageCache:
             else:
                 k = v if isinstance(v, str) else v["key"]
                 d = next(iter(self.stages.glob(f"*-{k}")), None) if self.stages.is_dir() else None
-            if d is not None and (d / RESTORED_NAME).is_file():
+            if d is not None and is_restored(d):
                 restored.append(d)
         if restored:
             raise RestoredInputError(what, restored)

@@ -23,6 +23,7 @@ import math
 import os
 import statistics
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +33,8 @@ import torch
 from tclewm_rl import keys
 from tclewm_rl.analysis.stats import wilson_interval
 from tclewm_rl.config import config_field as _f
+from tclewm_rl.errors import UnreadableFileError
+from tclewm_rl.safe_io import parse_json
 
 log = logging.getLogger(__name__)
 
@@ -229,6 +232,7 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
+    refuse_unfinished(out / RECORDS_NAME, cfg)
     tasks = checked_tasks(cfg)
     if cfg.wm_checkpoint:
         wm, meta = load_world_model(cfg.wm_checkpoint, device=device)
@@ -273,6 +277,8 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                 for j, pair in enumerate(pairs):
                     goal_latent = None
                     kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
+                    for m in cfg.methods:
+                        check_claimed_pair(out / RECORDS_NAME, kept[m], pair.record())
                     if actor is not None and kept["mpc"] is None:
                         goal_latent = actor.encode(*(pair.goal_pixels[v][None] for v in cameras))[0]
                     solved0 = None
@@ -392,30 +398,83 @@ class OtherSettingsError(ValueError):
         super().__init__(f"{path} holds the records of a run with other settings ({diff}); {hint}")
 
 
-def read_records(path: Path, settings: dict, key=_pair_key) -> dict[tuple, dict]:
+# what a kept goal-protocol record must hold (and of which type) before it stands in for a pair's run
+GOAL_RECORD_SHAPE = {"k": int, "task": str, "init_state": int, "t0": int, "method": str,
+                     "success": (bool, int), "solved_at_start": (bool, int), "steps": int,
+                     "wall_s": (int, float)}  # fmt: skip
+_DISTRUST_HINT = (
+    "its records cannot be checked against this run's settings, so none is trusted: pass --overwrite to "
+    "start over (or another --out)"
+)
+
+
+def refuse_unfinished(path: Path, cfg: Any) -> None:
+    """Refuse to start in a folder holding the records ``path`` of a run that never finished (a killed
+    run writes no results.json) unless ``cfg.resume`` (keep them) or ``cfg.overwrite`` (drop them)."""
+    if path.exists() and not (cfg.overwrite or cfg.resume):
+        raise FileExistsError(
+            f"{path.parent} holds the records of an unfinished run ({path.name}); pass --resume to "
+            "continue it, --overwrite to start over, or another --out"
+        )
+
+
+def check_claimed_pair(path: Path, rec: dict | None, pair: Mapping[str, Any]) -> None:
+    """A kept record stands in for the run of ``pair`` only if it is that pair's: the same task, init
+    state, t0 and k (a record of another run's pairs, copied in under these settings, is refused)."""
+    if rec is None:
+        return
+    diff = {f: (rec.get(f), pair[f]) for f in ("task", "init_state", "t0", "k") if rec.get(f) != pair[f]}
+    if diff:
+        got = ", ".join(f"{f} {a!r} there, {b!r} in this run" for f, (a, b) in diff.items())
+        raise UnreadableFileError(
+            f"{path}: the {rec.get('method')} record of task {pair['task']!r}, init state "
+            f"{pair['init_state']} is not of this run's pair ({got}); the file holds another run's "
+            "records: pass --overwrite to start over"
+        )
+
+
+def read_records(
+    path: Path, settings: dict, key=_pair_key, *, shape: Any = GOAL_RECORD_SHAPE
+) -> dict[tuple, dict]:
     """The records of an unfinished run in ``path`` by ``key(record)`` (a goal pair's: k, task,
-    init state, method); the file's first line holds that run's settings, and records of other
-    settings are refused. A line cut short by a kill is dropped (its record is made again). A setting
-    added since the file was written (``_SETTING_DEFAULTS``) is read there as its old value."""
+    init state, method). The file is trusted only when its first line is a settings line that parses
+    and matches ``settings``; records of other settings are refused, and so is a file whose first
+    line is missing or damaged (its records could be any run's). Every record must have ``shape``
+    (:func:`~tclewm_rl.safe_io.check_shape`). Only a last line cut short by a kill (no newline after
+    it) is dropped (its record is made again); any other damaged line is refused. A setting added
+    since the file was written (``_SETTING_DEFAULTS``) is read there as its old value."""
     if not path.is_file():
         return {}
-    lines = []
-    for x in path.read_text().splitlines():
-        try:
-            lines.append(json.loads(x))
-        except json.JSONDecodeError:
-            continue
+    data = path.read_bytes()
+    if not data.strip():
+        return {}
+    lines = data.split(b"\n")
+    cut_short = not data.endswith(b"\n")  # the last line was being written when the run was killed
+    try:
+        head = parse_json(lines[0], where=f"{path} line 1 (the settings line)", shape={"settings": dict})
+    except UnreadableFileError as e:
+        raise UnreadableFileError(f"{e}; {_DISTRUST_HINT}") from None
+    stored = {**{f: v for f, v in _SETTING_DEFAULTS.items() if f in settings}, **head["settings"]}
+    if stored != settings:
+        changed = {f: (stored.get(f), settings.get(f)) for f in sorted({*stored, *settings})
+                   if stored.get(f) != settings.get(f)}  # fmt: skip
+        raise OtherSettingsError(
+            path, changed, "pass --overwrite to start over, or the same settings to resume it"
+        )
     out = {}
-    for rec in lines:
-        if "settings" in rec:
-            stored = {**{f: v for f, v in _SETTING_DEFAULTS.items() if f in settings}, **rec["settings"]}
-            if stored != settings:
-                changed = {f: (stored.get(f), settings.get(f)) for f in sorted({*stored, *settings})
-                           if stored.get(f) != settings.get(f)}  # fmt: skip
-                raise OtherSettingsError(
-                    path, changed, "pass --overwrite to start over, or the same settings to resume it"
-                )
+    for i, line in enumerate(lines[1:], 2):
+        if not line.strip():
             continue
+        try:
+            rec = parse_json(line, where=f"{path} line {i}", shape=shape)
+        except UnreadableFileError as e:
+            if cut_short and i == len(lines):
+                continue
+            raise UnreadableFileError(
+                f"{e}; pass --overwrite to start over (or delete that line to run its pair again)"
+            ) from None
+        if "settings" in rec:
+            raise UnreadableFileError(f"{path} line {i} is a second settings line; {_DISTRUST_HINT}")
         out[key(rec)] = rec
     return out
 

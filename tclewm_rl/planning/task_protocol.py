@@ -30,6 +30,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
 from tclewm_rl import keys
+from tclewm_rl.safe_io import read_json
 
 log = logging.getLogger(__name__)
 
@@ -303,6 +304,11 @@ _TASK_SETTINGS = ("suite", "ks", "horizon", "execute_blocks", "iterations", "can
                   "device")  # fmt: skip
 
 
+# what a kept whole-task record must hold before it stands in for a rollout (read_records checks it)
+TASK_RECORD_SHAPE = {"task": str, "init_state": int, "success": (bool, int), "steps": int, "plans": int,
+                     "expert_success": (bool, int, float)}  # fmt: skip
+
+
 def _rollout_key(rec: dict) -> tuple[str, int]:
     return rec["task"], int(rec["init_state"])
 
@@ -388,6 +394,7 @@ def run_task_protocol(cfg) -> dict[str, Any]:
         model_views,
         read_records,
         record_settings,
+        refuse_unfinished,
         restart_records,
     )
     from tclewm_rl.threads import configure_threads
@@ -404,6 +411,7 @@ def run_task_protocol(cfg) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
+    refuse_unfinished(out / TASK_RECORDS_NAME, cfg)
     tasks = checked_tasks(cfg)
     _, meta = load_world_model(cfg.wm_checkpoint)
     image_size, cameras, frame_skip = model_views(meta)
@@ -414,7 +422,7 @@ def run_task_protocol(cfg) -> dict[str, Any]:
     # what a rollout depends on: not the rollouts per task, nor the workers (its init state alone)
     settings = {**record_settings(cfg, _TASK_SETTINGS), "protocol": "task"}
     path = out / TASK_RECORDS_NAME
-    kept = read_records(path, settings, key=_rollout_key) if cfg.resume else {}
+    kept = read_records(path, settings, key=_rollout_key, shape=TASK_RECORD_SHAPE) if cfg.resume else {}
     # every kept record stays in the file (a run of fewer tasks or init states loses none); these
     # tasks' first N init states are this run's
     done = {key: r for key, r in kept.items() if key[0] in tasks and key[1] < cfg.rollouts_per_task}
@@ -485,7 +493,8 @@ def compare_task_runs(a: dict | str | os.PathLike, b: dict | str | os.PathLike, 
             path = Path(r) / "results.json" if Path(r).is_dir() else Path(r)
             if not path.is_file():
                 raise FileNotFoundError(f"{r}: no results.json of examples/plan.py --protocol task")
-            r = json.loads(path.read_text())
+            r = read_json(path, shape={"config": dict, "rollouts": [{"task": str, "init_state": int}]},
+                          what="whole-task results")  # fmt: skip
         if r.get("protocol") != "task":
             raise ValueError("compare_task_runs takes results of examples/plan.py --protocol task")
         runs.append(r)

@@ -60,7 +60,8 @@ def test_records_written_before_a_setting_existed_resume_with_its_old_value(tmp_
     bf16 = record_settings(PlanConfig(suite="smoke", methods=["noop"], planner_precision="bf16"))
     # fp32 was the only precision, and the CPU the only device
     old = {f: v for f, v in fp32.items() if f not in ("planner_precision", "device")}
-    rec = {"k": 8, "task": "pick_place_bowl", "init_state": 0, "method": "noop", "success": False}
+    rec = {"k": 8, "task": "pick_place_bowl", "init_state": 0, "t0": 2, "method": "noop", "success": False,
+           "solved_at_start": False, "steps": 8, "wall_s": 0.1}  # fmt: skip
     path = tmp_path / RECORDS_NAME
     path.write_text(json.dumps({"settings": old}) + "\n" + json.dumps(rec) + "\n")
     assert list(read_records(path, fp32).values()) == [rec]
