@@ -16,7 +16,6 @@ compare.py's, so re-running resumes. Every option is a field of
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -53,7 +52,9 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
         )
     meaning = ""
     try:
-        b = json.loads((root / "budget.json").read_text())
+        from tclewm_rl.safe_io import read_json
+
+        b = read_json(root / "budget.json", shape=dict, what="budget")  # a file this run just wrote
         lo, hi = b["delta_ci"]
         verdict = "the first significant budget" if b["significant"] else "none was significant: the best"
         meaning = (

@@ -17,7 +17,6 @@ which options given here then override.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -27,6 +26,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
 from tclewm_rl.config import config_parser  # noqa: E402
+from tclewm_rl.safe_io import read_json  # noqa: E402
 from tclewm_rl.trainers.bc import TrainBCConfig, train_bc  # noqa: E402
 
 ENCODERS = {"wm": "trained world model's", "random": "random frozen", "oracle": "oracle-state (no pixels)"}
@@ -43,8 +43,8 @@ def parse(argv: list[str] | None = None) -> TrainBCConfig:
 
 def _suite(dataset: str) -> str | None:
     try:  # plain JSON; None when the manifest cannot be read
-        return str(json.loads((Path(dataset) / "manifest.json").read_text())["suite"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return read_json(Path(dataset) / "manifest.json", shape={"suite": str}, what="manifest")["suite"]
+    except (OSError, ValueError):
         return None
 
 

@@ -13,13 +13,13 @@ its persistent and residual parts, and what to run next with this checkpoint.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
 
 from tclewm_rl.cli import command, finish, run, setup_logging
 from tclewm_rl.config import config_parser
+from tclewm_rl.safe_io import read_json
 from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
 
 METHODS = {"tc": "TC-LeWM", "raw": "Raw LeWM"}
@@ -48,8 +48,8 @@ def variance_sentence(metrics: dict, window: int) -> str:
 
 def _suite(data: str, default: str) -> str:
     try:  # the dataset's own suite (plain JSON; the default when the manifest cannot be read)
-        return str(json.loads((Path(data) / "manifest.json").read_text())["suite"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return read_json(Path(data) / "manifest.json", shape={"suite": str}, what="manifest")["suite"]
+    except (OSError, ValueError):
         return default
 
 

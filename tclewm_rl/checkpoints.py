@@ -39,7 +39,7 @@ from torch import nn
 
 from tclewm_rl import keys
 from tclewm_rl.errors import CheckpointError, UnreadableFileError, UnsafeCheckpointError, UnsafeFileError
-from tclewm_rl.safe_io import load_torch
+from tclewm_rl.safe_io import check_shape, load_torch
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -252,13 +252,47 @@ def load_world_model(path: str | os.PathLike, *, device="cpu") -> tuple[TensorDi
     state = load_checkpoint(path, map_location=device)
     if state.get("format") != WM_CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a world-model checkpoint (format={state.get('format')!r})")
-    mc = WorldModelConfig(**state["model_config"])
-    stats = state["action_stats"]
-    wm = build_world_model(mc, torch.tensor(stats["mean"]), torch.tensor(stats["std"]))
-    wm.load_state_dict(state["world_model"])
+    _check_fields(state, path, _WM_FIELDS, "world-model")
+    with _malformed(path, "world-model"):
+        mc = WorldModelConfig(**state["model_config"])
+        stats = state["action_stats"]
+        wm = build_world_model(mc, torch.tensor(stats["mean"]), torch.tensor(stats["std"]))
+        wm.load_state_dict(state["world_model"])
     wm.to(device).eval()
     meta = {k: state[k] for k in ("step", "train_config", "model_config", "dataset", "action_stats")}
     return wm, meta
+
+
+# what a checkpoint of each kind holds (checked before any of it is used: a weights-only file may
+# still be malformed); the shapes of tclewm_rl.safe_io.check_shape
+_WM_FIELDS = {"model_config": dict, "action_stats": {"mean": None, "std": None}, "world_model": dict,
+              "step": int, "train_config": None, "dataset": None}  # fmt: skip
+_BC_FIELDS = {"policy": {"kind": str, "hparams": dict, "encoder": dict, "head": dict, "normalizer": dict,
+                         "env": None}, "step": int, "train_config": None}  # fmt: skip
+
+
+def _check_fields(state: dict, path: Path, shape: dict, kind: str) -> None:
+    try:
+        check_shape(state, shape, f"{kind} checkpoint {str(path)!r}")
+    except UnreadableFileError as e:
+        raise CheckpointError(
+            f"{e} (a damaged checkpoint, or one of another version: re-create it)"
+        ) from None
+
+
+@contextlib.contextmanager
+def _malformed(path: Path, kind: str):
+    """Turn what a malformed (but weights-only, so harmless) checkpoint raises while a model is rebuilt
+    from it (an unknown config field, a missing entry, a tensor of the wrong shape) into a
+    :class:`CheckpointError` naming the file."""
+    try:
+        yield
+    except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as e:
+        # (a ValueError is already a user error with its own message: a config value, a changed digest)
+        raise CheckpointError(
+            f"{kind} checkpoint {str(path)!r} is malformed ({type(e).__name__}: {e}); it is damaged or of "
+            "another version of tclewm-rl: re-create it"
+        ) from None
 
 
 def _wm_checkpoint_file(path: str | os.PathLike) -> Path:
@@ -355,9 +389,6 @@ def load_bc_policy(
         ValueError: not a BC checkpoint, not a safe checkpoint (:class:`UnsafeCheckpointError`), or
             the encoder checkpoint changed since training.
     """
-    from tclewm_rl.modules.dit_policy import DiTHeadConfig
-    from tclewm_rl.modules.oracle import OracleStateHead, StateFeatures
-    from tclewm_rl.modules.policy import ActionNormalizer, FlowMatchingPolicy, make_bc_policy_from_hparams
 
     p = Path(path)
     if p.is_dir():
@@ -368,6 +399,16 @@ def load_bc_policy(
             f"{p} is not a BC policy checkpoint (format={state.get('format')!r}, expected "
             f"{BC_CHECKPOINT_FORMAT!r}); train one with examples/train_bc.py"
         )
+    _check_fields(state, p, _BC_FIELDS, "BC policy")
+    with _malformed(p, "BC policy"):
+        return _rebuild_bc_policy(p, state, device, encoder_checkpoint)
+
+
+def _rebuild_bc_policy(p: Path, state: dict, device, encoder_checkpoint) -> tuple[TensorDictModuleBase, dict]:
+    from tclewm_rl.modules.dit_policy import DiTHeadConfig
+    from tclewm_rl.modules.oracle import OracleStateHead, StateFeatures
+    from tclewm_rl.modules.policy import ActionNormalizer, FlowMatchingPolicy, make_bc_policy_from_hparams
+
     rec = state["policy"]
     kind = rec["kind"]
     hp = rec["hparams"]

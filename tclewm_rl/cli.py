@@ -46,10 +46,25 @@ def run(main: Callable[..., Any], argv: list[str] | None = None) -> Any:
     """
     try:
         return main(argv)
-    except USER_ERRORS as e:
-        sys.stderr.write(f"error: {e}\n")
+    except (*USER_ERRORS, NotADirectoryError, IsADirectoryError) as e:
+        sys.stderr.write(f"error: {_user_message(e)}\n")
         sys.stderr.flush()
         raise SystemExit(1) from None
+
+
+def _user_message(e: BaseException) -> str:
+    """The message of a user error; for the bare OS errors of a folder that is a file (``--out``
+    naming a file: ``[Errno 17] File exists``) or a file that is a folder, what is wrong and what to do."""
+    errno_, name = getattr(e, "errno", None), getattr(e, "filename", None)
+    if isinstance(e, OSError) and name is not None and str(e).startswith(f"[Errno {errno_}]"):
+        if isinstance(e, (FileExistsError, NotADirectoryError)):
+            return (
+                f"{name!r} (or a folder above it) exists and is not a folder, so nothing could be written "
+                "there; give a new folder or an existing one (e.g. a different --out)"
+            )
+        if isinstance(e, IsADirectoryError):
+            return f"{name!r} is a folder, not a file; give the path of a file"
+    return str(e)
 
 
 def setup_logging(level: int = logging.INFO) -> None:

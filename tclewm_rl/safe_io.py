@@ -123,7 +123,7 @@ def load_torch(path: str | os.PathLike, *, map_location="cpu") -> Any:
     """
     path = Path(path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        value = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         if not re.search(r"GLOBAL|add_safe_globals|Can only (build|create)", str(e)):
             raise UnreadableFileError(
@@ -139,6 +139,13 @@ def load_torch(path: str | os.PathLike, *, map_location="cpu") -> Any:
         )
         err.wanted = wanted
         raise err from None
+    except RecursionError:
+        raise UnreadableFileError(f"{_name(path)} nests too deep to be read; not a checkpoint") from None
+    if _depth(value) > MAX_JSON_DEPTH:  # plain values nested deeper than any checkpoint holds
+        raise UnreadableFileError(
+            f"{_name(path)} nests deeper than {MAX_JSON_DEPTH} levels; it is damaged or not a checkpoint"
+        )
+    return value
 
 
 def torch_dtype(name: Any, where: str = "") -> torch.dtype:
@@ -217,15 +224,19 @@ def _check_memmap_tree(folder: Path, seen: set[str], top: Path | None = None) ->
             _check_memmap_tree(p, seen, top)
 
 
-def load_memmap(path: str | os.PathLike, *, mode: str | None = None) -> TensorDictBase:
+def load_memmap(path: str | os.PathLike, *, mode: str | None = "r") -> TensorDictBase:
     """``TensorDict.load_memmap(path, mode=mode)`` for a folder of tensors only.
 
-    Every ``meta.json`` of the folder must describe a ``TensorDict`` and no pickle file may lie in
-    it (checked before anything is read); tensordict then loads it with ``allow_pickle=False``.
+    Every ``meta.json`` of the folder must describe a ``TensorDict``, no pickle file may lie in it
+    and no symbolic link in it may lead out of it (checked before anything is read); tensordict then
+    loads it with ``allow_pickle=False``, and every file it mapped is checked again to lie inside
+    the folder. ``mode="r"`` (the default) maps the files copy-on-write: whatever a reader writes
+    into the tensors never reaches the files; ``mode=None`` maps them writable (a collection that
+    appends).
 
     Raises:
-        UnsafeFileError: a node is not a TensorDict (e.g. a ``NonTensorData`` entry), or a pickle
-            file is present; nothing was unpickled.
+        UnsafeFileError: a node is not a TensorDict (e.g. a ``NonTensorData`` entry), a pickle file
+            is present, or a file lies outside the folder; nothing was unpickled.
         UnreadableFileError: no ``meta.json``, or one that is not JSON.
         Other exceptions of tensordict (a missing or truncated ``.memmap`` file) pass through.
     """
@@ -236,12 +247,22 @@ def load_memmap(path: str | os.PathLike, *, mode: str | None = None) -> TensorDi
         )
     _check_memmap_tree(path, set())
     try:
-        return TensorDict.load_memmap(path, mode=mode, allow_pickle=False)
+        td = TensorDict.load_memmap(path, mode=mode, allow_pickle=False)
     except RuntimeError as e:
         if "pickle" not in str(e).lower():
             raise
         msg = f"{_name(path)} holds pickled data (unpickling can run code); not loaded"
         raise UnsafeFileError(msg) from None
+    for key, leaf in td.items(include_nested=True, leaves_only=True):  # what was mapped, checked again
+        name = getattr(leaf, "filename", None)
+        if name is not None:
+            check_inside(path, name, what=f"{_name(path)}: the file of entry {key!r}", hint=_MEMMAP_HINT)
+    return td
+
+
+_MEMMAP_HINT = (
+    "a folder of tensors holds its own files; re-create it rather than read one whose links lead out"
+)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -567,7 +588,7 @@ def _depth(value: Any) -> int:
     deepest, stack = 0, [(value, 1)]
     while stack:
         v, d = stack.pop()
-        if isinstance(v, (dict, list)):
+        if isinstance(v, (dict, list, tuple)):
             deepest = max(deepest, d)
             if d > MAX_JSON_DEPTH:
                 return d

@@ -89,11 +89,11 @@ def load_results(path: str | os.PathLike) -> dict[str, Any]:
         raise FileNotFoundError(
             f"{p} does not exist; give an experiment folder under results/ or its {RESULTS_NAME}"
         )
-    try:
-        rec = json.loads(p.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{p} is not JSON ({err})") from err
-    return check_results(rec, where=str(p))
+    return check_results(read_json(p, shape=dict), where=str(p))
+
+
+_RESULTS_SHAPE = {"experiment": str, "strata": [str], "arms": [{"label": str}], "comparisons": [[str]],
+                  "counts": Each(Each([{"seed": int}]))}  # fmt: skip
 
 
 def check_results(rec: Mapping[str, Any], where: str = "results") -> dict[str, Any]:
@@ -104,6 +104,7 @@ def check_results(rec: Mapping[str, Any], where: str = "results") -> dict[str, A
     for k in ("experiment", "strata", "arms", "counts", "comparisons"):
         if k not in rec:
             raise ValueError(f"{where}: missing {k!r} (a {RESULTS_FORMAT} record needs it)")
+    check_shape(rec, _RESULTS_SHAPE, where)
     labels = [a["label"] for a in rec["arms"]]
     for a, b in rec["comparisons"]:
         if a not in labels or b not in labels:
@@ -575,8 +576,13 @@ def _unit(name: Any, where: str) -> tuple[str, int]:
     return _name(label, f"{where}: the label of {name!r}"), int(seed)
 
 
-_COMPARISON_SHAPE = {"runs": Each(dict), "variants": [{"label": str}], "suites": [str]}
-_EVAL_SHAPE = {"config": dict, "rollouts": [{"task": str, "success": (bool, int, float)}]}
+_COMPARISON_SHAPE = {"runs": Each(dict), "variants": [{"label": str}], "suites": [str], "config?": dict,
+                     "statistics?": {"comparisons?": [{"a": str, "b": str}]}, "metric_names?": dict,
+                     "representation?": Each(Each(dict)), "planning?": dict}  # fmt: skip
+_EVAL_SHAPE = {
+    "config": {"tasks?": ([str], type(None))},
+    "rollouts": [{"task": str, "success": (bool, int, float)}],
+}
 
 
 def export_comparison(

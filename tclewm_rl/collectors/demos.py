@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
 from tclewm_rl.data.dataset import MANIFEST_NAME, DatasetError, DemoDataset, read_manifest
+from tclewm_rl.safe_io import torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -470,7 +471,7 @@ def pad_privileged(episode: TensorDictBase, layout: dict[str, dict]) -> TensorDi
     n = episode.shape[0]
     for name, spec in layout.items():
         if episode.get((K.PRIVILEGED, name), None) is None:
-            dtype = getattr(torch, spec["dtype"])
+            dtype = torch_dtype(spec["dtype"], f"privileged layout entry {name!r}")
             episode.set((K.PRIVILEGED, name), torch.full((n, *spec["shape"]), float("nan"), dtype=dtype))
     return episode
 

@@ -46,6 +46,8 @@ from torchrl.envs.transforms import Transform
 from tclewm_rl import keys
 from tclewm_rl.collectors.video import episode_frames, write_video
 from tclewm_rl.config import config_field as _f
+from tclewm_rl.errors import UnreadableFileError
+from tclewm_rl.safe_io import read_json
 
 log = logging.getLogger(__name__)
 
@@ -589,9 +591,9 @@ def _reusable_rollouts(
     if not path.is_file():
         raise FileNotFoundError(f"reuse={cfg.reuse!r}: no evaluation results at {path}")
     try:
-        prior = json.loads(path.read_text())
+        prior = read_json(path, shape={"config": dict, "policy": None, "rollouts": [dict]}, what="evaluation")
         old_cfg, old_policy, old_rollouts = prior["config"], prior["policy"], prior["rollouts"]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+    except UnreadableFileError as err:
         raise ValueError(f"reuse={cfg.reuse!r}: {path} is not an evaluation's results.json ({err})") from err
     now = cfg.to_dict()
     differ = [k for k in _REUSE_MUST_MATCH if old_cfg.get(k) != now[k]]

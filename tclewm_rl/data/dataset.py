@@ -39,7 +39,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from tclewm_rl import keys as K
 from tclewm_rl.errors import TclewmError, UnreadableFileError, UnsafeFileError
-from tclewm_rl.safe_io import check_inside, load_memmap, torch_dtype
+from tclewm_rl.safe_io import Each, check_inside, check_shape, load_memmap, read_json, torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -725,6 +725,16 @@ def _check_schema(schema, mpath: Path) -> None:
             raise DatasetError(str(err)) from None
 
 
+# what every reader of a manifest relies on (read_manifest checks it, naming the field that is wrong)
+_STAT = Each([(int, float)])
+_MANIFEST_SHAPE = {
+    "format_version": int, "capacity": int, "num_frames": int, "schema": (dict, type(None)),
+    "episodes": {"count": int, "lengths": [int], "task_ids?": [int], "crc32?": [int], "info?": [dict]},
+    "split": {"val_fraction?": (int, float), "seed?": int, "assignment?": [str]},
+    "stats": Each(_STAT), "suite?": str, "tasks?": [str], "env_config?": dict, "versions?": Each(str),
+}  # fmt: skip
+
+
 def read_manifest(path: str | os.PathLike) -> dict:
     """Read and sanity-check ``path/manifest.json``.
 
@@ -740,10 +750,10 @@ def read_manifest(path: str | os.PathLike) -> dict:
             else ""
         )
         raise DatasetError(f"no dataset at {path}: {mpath} not found{hint}")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"manifest {mpath} is not valid JSON ({err}); the dataset is corrupt") from err
+    try:  # bounded (size, depth) and of the shape below: a damaged manifest is a DatasetError
+        manifest = read_json(mpath, shape=dict, what="manifest")
+    except UnreadableFileError as err:
+        raise DatasetError(f"{err}; the dataset is corrupt") from None
     if manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{mpath} is not a {FORMAT_NAME} manifest (format={manifest.get('format')!r})")
     if manifest.get("format_version") != FORMAT_VERSION:
@@ -754,7 +764,22 @@ def read_manifest(path: str | os.PathLike) -> dict:
     for field in ("capacity", "num_frames", "episodes", "schema", "split", "stats"):
         if field not in manifest:
             raise DatasetError(f"manifest {mpath} lacks the field {field!r}; the dataset is corrupt")
+    try:
+        check_shape(manifest, _MANIFEST_SHAPE, f"manifest {mpath}")
+    except UnreadableFileError as err:
+        raise DatasetError(f"{err}; the dataset is corrupt") from None
     _check_schema(manifest["schema"], mpath)
+    eps = manifest["episodes"]
+    bad = [f for f in ("task_ids", "crc32", "info") if f in eps and len(eps[f]) != eps["count"]]
+    bad += ["split.assignment"] if len(manifest["split"].get("assignment", [None] * eps["count"])) != eps[
+        "count"] else []  # fmt: skip
+    if manifest["capacity"] < 0 or manifest["num_frames"] < 0 or any(n < 1 for n in eps["lengths"]) or bad:
+        raise DatasetError(
+            f"manifest {mpath} is inconsistent: capacity {manifest['capacity']}, num_frames "
+            f"{manifest['num_frames']}, episode lengths >= 1 each"
+            + (f", and {bad} must have one entry per episode ({eps['count']})" if bad else "")
+            + "; the dataset is corrupt"
+        )
     eps = manifest["episodes"]
     if eps["count"] != len(eps["lengths"]) or sum(eps["lengths"]) != manifest["num_frames"]:
         raise DatasetError(
@@ -824,6 +849,13 @@ def _load_storage(path: Path, manifest: dict, *, writable: bool = False) -> Tens
     if td.batch_size != torch.Size([capacity]):
         raise DatasetError(
             f"dataset {path}: storage has {td.batch_size} rows, the manifest says capacity {capacity}"
+        )
+    # every column one row per slot: a meta.json that gives a column fewer rows is a damaged storage
+    short = [k for k, v in td.items(include_nested=True, leaves_only=True) if v.shape[:1] != (capacity,)]
+    if short:
+        raise DatasetError(
+            f"dataset {path}: storage columns {short} do not have {capacity} rows (the capacity); its "
+            "meta.json is damaged. Re-collect with --overwrite."
         )
     got = {k: v for k, v in _schema_of(td).items() if k != "index"}  # "index" is the buffer's own column
     if got != schema:

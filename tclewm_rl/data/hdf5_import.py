@@ -29,7 +29,6 @@ joint velocities) are left out of the dataset rather than invented.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -46,8 +45,8 @@ from tqdm.auto import tqdm
 from tclewm_rl import keys as K
 from tclewm_rl.data.dataset import DatasetError, DemoDataset, UnsafeDatasetError
 from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
-from tclewm_rl.errors import UnsafeFileError
-from tclewm_rl.safe_io import check_hdf5
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.safe_io import check_hdf5, parse_json
 
 logger = logging.getLogger(__name__)
 
@@ -107,8 +106,9 @@ def _task_name(data_group, path: Path) -> tuple[str, str]:
     instruction = ""
     if "problem_info" in attrs:
         try:
-            instruction = json.loads(attrs["problem_info"]).get("language_instruction", "")
-        except (json.JSONDecodeError, TypeError, AttributeError):  # not JSON, or not a JSON object
+            info = parse_json(attrs["problem_info"], where=f"{path}: data attribute problem_info", shape=dict)
+            instruction = str(info.get("language_instruction", ""))
+        except (UnreadableFileError, TypeError):  # not JSON, or not a JSON object
             logger.warning("%s: data attribute problem_info is not a JSON object; ignoring it", path)
     if "bddl_file_name" in attrs:
         bddl = attrs["bddl_file_name"]

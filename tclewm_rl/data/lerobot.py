@@ -69,8 +69,8 @@ from tclewm_rl.data.dataset import (
     key_to_str,
     task_names,
 )
-from tclewm_rl.errors import UnsafeFileError
-from tclewm_rl.safe_io import inside, read_parquet
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.safe_io import inside, read_json, read_parquet
 
 logger = logging.getLogger(__name__)
 
@@ -732,9 +732,9 @@ def read_lerobot_info(root: str | os.PathLike) -> dict:
         hint = f" (it has {legacy}: a LeRobot v1/v2 layout)" if legacy else ""
         raise DatasetError(f"{root} is not a LeRobot dataset: {path} not found{hint}")
     try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON ({err})") from err
+        info = read_json(path, shape={"features?": dict}, root=root, what="LeRobot info")
+    except (UnreadableFileError, UnsafeFileError) as err:
+        raise DatasetError(str(err)) from None
     version = str(info.get("codebase_version", "?"))
     major = version.lstrip("v").split(".")[0]
     if major != "3":
@@ -1074,7 +1074,12 @@ def import_lerobot(
             )
     fps = float(info["fps"])
     sidecar_path = root / SIDECAR_PATH
-    sidecar = json.loads(sidecar_path.read_text()) if sidecar_path.exists() else {}
+    try:
+        sidecar = (
+            read_json(sidecar_path, shape=dict, root=root, what="sidecar") if sidecar_path.exists() else {}
+        )
+    except (UnreadableFileError, UnsafeFileError) as err:
+        raise DatasetError(str(err)) from None
     state_groups = (
         split_state_names(features[STATE].get("names"), int(math.prod(features[STATE]["shape"])))
         if STATE in features

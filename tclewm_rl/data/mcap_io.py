@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 from tclewm_rl import keys as K
 from tclewm_rl.data.dataset import DatasetError, DemoDataset, key_to_str, str_to_key
 from tclewm_rl.errors import UnreadableFileError
-from tclewm_rl.safe_io import torch_dtype
+from tclewm_rl.safe_io import parse_json, torch_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -442,6 +442,15 @@ def _read_records(path: Path) -> Iterable:
         raise DatasetError(f"MCAP file {path} is truncated or corrupt ({type(err).__name__}: {err})") from err
 
 
+def _meta_json(meta: dict, field: str, default: str, shape, paths) -> Any:
+    """A JSON value of the export's ``dataset`` metadata record (bounded, of ``shape``)."""
+    try:
+        where = f"{str(paths[0])!r}: metadata {field!r}"
+        return parse_json(meta.get(field, default), where=where, shape=shape)
+    except UnreadableFileError as err:
+        raise DatasetError(f"{err}; not a tclewm export, or corrupt") from None
+
+
 def read_mcap_episodes(paths: Sequence[str | os.PathLike]) -> tuple[dict[str, str], list[TensorDict]]:
     """Decode tclewm MCAP files into episodes (TensorDicts [L] in the dataset's key layout).
 
@@ -471,11 +480,9 @@ def read_mcap_episodes(paths: Sequence[str | os.PathLike]) -> tuple[dict[str, st
                         f"{path}: message on unknown channel {record.channel_id}; the file is corrupt"
                     )
                 try:
-                    msg = json.loads(record.data)
-                except ValueError as err:  # JSONDecodeError, UnicodeDecodeError
-                    raise DatasetError(
-                        f"{path}: a message on {topic} is not JSON ({err}); not a tclewm export, or corrupt"
-                    ) from None
+                    msg = parse_json(record.data, where=f"{path}: a message on {topic}", shape=dict)
+                except UnreadableFileError as err:
+                    raise DatasetError(f"{err}; not a tclewm export, or corrupt") from None
                 if topic == "/episode/step":
                     at_time[record.log_time] = (msg["episode"], msg["step"])
                 pending.append((topic, record.log_time, msg))
@@ -483,7 +490,7 @@ def read_mcap_episodes(paths: Sequence[str | os.PathLike]) -> tuple[dict[str, st
         raise DatasetError(
             f"{list(map(str, paths))[:3]} carry no tclewm 'dataset' metadata record; not a tclewm export"
         )
-    schema = json.loads(meta["schema"])
+    schema = _meta_json(meta, "schema", "{}", dict, paths)
     for topic, log_time, msg in pending:
         if topic == "/episode/info":
             continue
@@ -579,10 +586,10 @@ def import_mcap(
         split_seed=split_seed,
         info={
             "suite": meta.get("suite", ""),
-            "tasks": json.loads(meta.get("tasks", "[]")),
+            "tasks": _meta_json(meta, "tasks", "[]", [str], paths),
             # the exporter's task_id -> name (files written before it was recorded: manifest order)
-            **({"task_ids": json.loads(meta["task_ids"])} if "task_ids" in meta else {}),
-            "env_config": json.loads(meta.get("env_config", "{}")),
+            **({"task_ids": _meta_json(meta, "task_ids", "{}", None, paths)} if "task_ids" in meta else {}),
+            "env_config": _meta_json(meta, "env_config", "{}", dict, paths),
             "source": {"kind": "mcap", "files": [str(p) for p in paths]},
         },
     )

@@ -53,7 +53,6 @@ stages themselves in :mod:`~tclewm_rl.experiments.stages`, the rows (methods and
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import time
@@ -94,6 +93,7 @@ from tclewm_rl.experiments.stages import (
     union_stage,
     wm_stage,
 )
+from tclewm_rl.safe_io import read_json
 
 log = logging.getLogger(__name__)
 
@@ -305,6 +305,15 @@ class CompareConfig:
                     f"tasks={bad} name suites that are not compared ({self.suite}); write SUITE/TASK with "
                     "one of the --suite, or a bare task name for every suite"
                 )
+            from tclewm_rl.envs import list_tasks
+
+            for suite in self.suite:  # refused here, before --plan lists or a run creates any stage
+                known = list_tasks(suite)
+                mine = [t.split("/", 1)[1] if "/" in t else t for t in self.tasks
+                        if "/" not in t or t.startswith(f"{suite}/")]  # fmt: skip
+                unknown = [t for t in mine if t not in known]
+                if unknown:
+                    raise ValueError(f"tasks={unknown} are not tasks of suite {suite!r}; its tasks: {known}")
         if self.setting not in SETTINGS:
             raise ValueError(f"setting={self.setting!r} must be one of {list(SETTINGS)}")
         if self.setting == "all-suites" and len(self.suite) < 2:
@@ -781,7 +790,7 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
         }  # fmt: skip
     results = None
     if report is not None:  # this command's report (its keyed copy: another command may publish next)
-        results = json.loads((Path(report["dir"]) / "results.json").read_text())
+        results = read_json(Path(report["dir"]) / "results.json", shape=dict, what="the report")
     counts = {
         st: sum(e["status"] != "cached" for e in cache.events if e["stage"] == st)
         for st in (*STAGES, LATENTPLAN)

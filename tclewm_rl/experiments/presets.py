@@ -8,10 +8,11 @@ demonstrations per task, WM / BC steps and precision from the budget file the pi
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
+
+from tclewm_rl.safe_io import read_json
 
 __all__ = [
     "BUDGET_FORMAT",
@@ -56,11 +57,8 @@ def _budget_file(path: str | os.PathLike) -> dict:
             f"budget file {str(p)!r} does not exist; run the pilot first (examples/pilot_budget.py "
             "--out DIR writes DIR/budget.json) and pass that file"
         )
-    try:
-        rec = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"budget file {p} is not JSON ({e}); pass the budget.json the pilot wrote") from e
-    if not isinstance(rec, dict) or rec.get("format") != BUDGET_FORMAT:
+    rec = read_json(p, shape=dict, what="budget file", hint="pass the budget.json the pilot wrote")
+    if rec.get("format") != BUDGET_FORMAT:
         raise ValueError(f"{p} is not a pilot budget file (expected format {BUDGET_FORMAT!r})")
     return rec
 

@@ -13,13 +13,14 @@ stages it reads; the comparison (:mod:`tclewm_rl.experiments.comparison`) and th
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
 from tclewm_rl.experiments.stage_cache import DONE_NAME, StageCache, stage_key
+from tclewm_rl.safe_io import inside, read_json
 
 if TYPE_CHECKING:
     from tclewm_rl.experiments.arms import Variant
@@ -110,8 +111,8 @@ def _warn_about_other_collections(cache: StageCache, conf: dict) -> None:
         return
     for p in sorted(cache.stages.glob("collect-*/config.json")):
         try:
-            other = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError):
+            other = read_json(p, shape={"config?": dict}, root=cache.root, what="stage config")
+        except (OSError, UnreadableFileError, UnsafeFileError):  # another stage's: a damaged one says nothing
             continue
         oc = other.get("config") or {}
         if other.get("key") == key or oc.get("suite") != conf["suite"]:
@@ -512,7 +513,13 @@ def union_stage(cache: StageCache, cfg: CompareConfig, datas: Mapping[str, dict]
 
 def eval_counts(rec: dict, tasks: Sequence[str]) -> tuple[list[int], list[int]]:
     """Per-task (successes, rollouts) of an evaluation stage, read from its ``results.json``."""
-    res = json.loads((Path(rec["dir"]) / rec["outputs"]["results"]).read_text())
+    d = Path(rec["dir"])
+    res = read_json(
+        inside(d, rec["outputs"]["results"], what=f"stage record {str(d / 'done.json')!r}: outputs.results"),
+        shape={"tasks": {t: {"successes": int, "rollouts": int} for t in tasks}},
+        root=d,
+        what="evaluation",
+    )
     return (
         [int(res["tasks"][t]["successes"]) for t in tasks],
         [int(res["tasks"][t]["rollouts"]) for t in tasks],

@@ -27,6 +27,7 @@ from torch import nn
 
 from tclewm_rl import keys
 from tclewm_rl.modules.dit_policy import DiTHead, DiTHeadConfig, visual_tokens
+from tclewm_rl.safe_io import torch_dtype
 
 log = logging.getLogger(__name__)
 
@@ -239,7 +240,7 @@ class FlowMatchingPolicy(TensorDictModuleBase):
         token_dtype: torch.dtype | str = torch.float32,
     ):
         super().__init__()
-        token_dtype = getattr(torch, token_dtype) if isinstance(token_dtype, str) else token_dtype
+        token_dtype = torch_dtype(token_dtype, "token_dtype") if isinstance(token_dtype, str) else token_dtype
         if token_dtype not in (torch.float32, torch.float16, torch.bfloat16):
             raise ValueError(
                 f"token_dtype={token_dtype} must be float32, float16 or bfloat16 (the token cache's)"

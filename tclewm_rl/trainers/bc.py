@@ -50,6 +50,7 @@ from tclewm_rl.modules.policy import (
     FlowMatchingPolicy,
     make_bc_policy,
 )
+from tclewm_rl.safe_io import torch_dtype
 from tclewm_rl.threads import configure_threads
 from tclewm_rl.trainers.common import (
     CHECKPOINT_NAME,
@@ -469,8 +470,8 @@ class BCTrainer:
             data = ds.data
             pixels = {c: data.get((keys.PIXELS, c)) for c in cams}
             return encode_frames(
-                encode, pixels, batch_size=256, device=self.device, out_dtype=getattr(torch, cfg.cache_dtype),
-                progress=cfg.progress,
+                encode, pixels, batch_size=256, device=self.device,
+                out_dtype=torch_dtype(cfg.cache_dtype, "cache_dtype"), progress=cfg.progress,
             )  # fmt: skip
 
         cache = cache or TokenCache(cfg.cache_dir)

@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 
 from tclewm_rl.checkpoints import file_digest  # moved below the trainers; re-exported here
 from tclewm_rl.errors import UnsafeFileError
-from tclewm_rl.safe_io import load_memmap, torch_dtype
+from tclewm_rl.safe_io import load_memmap, read_json, torch_dtype
 
 try:
     import fcntl
@@ -150,7 +150,7 @@ class TokenCache:
         if not meta_path.is_file():
             return None
         try:
-            meta = json.loads(meta_path.read_text())
+            meta = read_json(meta_path, shape={"kind": str}, what="token cache entry")
             if meta.get("key_parts") != json.loads(json.dumps(dict(key_parts))):
                 raise ValueError("key parts differ (digest prefix collision)")
             if meta["kind"] == "tensor":
