@@ -624,7 +624,8 @@ def check_shape(value: Any, shape: Any, where: str, field: str = "") -> Any:
     """``value`` itself, once it has ``shape``; else :class:`UnreadableFileError` naming ``where`` (the
     file), the field and what was expected.
 
-    A shape is a type or tuple of types (``int`` does not accept a bool, ``float`` accepts an int), a
+    A shape is a type or tuple of types (``int`` does not accept a bool, ``float`` accepts an int) or
+    of shapes (any of them), a
     dict ``{field: shape}`` (an object holding those fields; a field ending in ``?`` may be missing;
     other fields are allowed), a list ``[shape]`` (a list of such items), :class:`Each` (an object of
     any keys) or ``None`` (anything).
@@ -642,7 +643,14 @@ def check_shape(value: Any, shape: Any, where: str, field: str = "") -> Any:
     if shape is None:
         return value
     bad = None
-    if isinstance(shape, (type, tuple)):
+    if isinstance(shape, tuple) and not all(isinstance(k, type) for k in shape):  # any of these shapes
+        for option in shape:
+            try:
+                return check_shape(value, option, where, field)
+            except UnreadableFileError:
+                continue
+        bad = _describe(shape)
+    elif isinstance(shape, (type, tuple)):
         if not _matches_type(value, shape):
             bad = _describe(shape)
     elif isinstance(shape, dict):
@@ -699,7 +707,9 @@ def parse_json(
             f"{where} nests deeper than {max_depth} levels; it is not such a file{tail}"
         ) from None
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-        raise UnreadableFileError(f"{where} is not readable JSON ({type(e).__name__}: {e}){tail}") from None
+        raise UnreadableFileError(
+            f"{where} is not readable JSON (not valid JSON: {type(e).__name__}: {e}){tail}"
+        ) from None
     if _depth(value) > max_depth:
         raise UnreadableFileError(
             f"{where} nests deeper than {max_depth} levels; it is not such a file{tail}"

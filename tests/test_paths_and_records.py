@@ -57,7 +57,7 @@ def _eval_results(d: Path) -> None:
     (d / "results.json").write_text(json.dumps({"config": {"tasks": ["t0"]}, "rollouts": recs}))
 
 
-def _run_dir(tmp_path: Path) -> Path:
+def _run_dir(tmp_path: Path, suite: str = "goal") -> Path:
     """A finished comparison's run directory (two arms, one suite, one seed each) that exports."""
     run_dir = tmp_path / "run"
     runs = {"collect": _stage(run_dir, "collect-00", "collect", {}), "eval": {}}
@@ -65,7 +65,7 @@ def _run_dir(tmp_path: Path) -> Path:
         rel = _stage(run_dir, f"eval-{lab}", "eval", {"results": "results.json"})
         _eval_results(run_dir / rel)
         runs["eval"][f"{lab}/seed0"] = rel
-    comp = {"suites": ["goal"], "runs": {"goal": runs}, "config": {},
+    comp = {"suites": [suite], "runs": {suite: runs}, "config": {},
             "variants": [{"label": "raw", "method": "raw"}, {"label": "tc", "method": "tc"}],
             "statistics": {"comparisons": [{"a": "tc", "b": "raw"}]}}  # fmt: skip
     (run_dir / "results.json").write_text(json.dumps(comp))
@@ -115,11 +115,12 @@ def test_1_export_results_refuses_paths_that_leave_the_run_or_dest(tmp_path, cap
     assert _files(tmp_path) == before  # and nothing lost
 
 
-def test_1_export_results_still_exports_a_clean_run(tmp_path):
-    run_dir = _run_dir(tmp_path)
+@pytest.mark.parametrize("suite", ["goal", "smoke/pick_place_bowl"])  # the single-task setting's strata
+def test_1_export_results_still_exports_a_clean_run(tmp_path, suite):
+    run_dir = _run_dir(tmp_path, suite)
     dest = tmp_path / "results" / "exp"
     assert _export_main()([str(run_dir), str(dest)]) == str(dest / "results.json")
-    assert (dest / "rollouts" / "goal" / "tc-seed0.json").is_file()
+    assert (dest / "rollouts" / suite / "tc-seed0.json").is_file()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -568,6 +568,15 @@ def _name(value: Any, where: str) -> str:
     return value
 
 
+def _stratum(value: Any, where: str) -> str:
+    """``value`` if it is a relative path of plain names (a suite, or ``suite/task`` in the single-task
+    setting), for it becomes a folder under the export's ``dest``."""
+    parts = value.split("/") if isinstance(value, str) else [""]
+    for p in parts:
+        _name(p, where)
+    return value
+
+
 def _unit(name: Any, where: str) -> tuple[str, int]:
     """``(label, seed)`` of an evaluation or planning entry's name ``<label>/seed<k>``."""
     label, sep, seed = name.rpartition("/seed") if isinstance(name, str) else ("", "", "")
@@ -610,7 +619,7 @@ def export_comparison(
     if (dest / RESULTS_NAME).exists():
         raise FileExistsError(f"{dest / RESULTS_NAME} exists; export into a new folder under results/")
     experiment = experiment or dest.name
-    suites = [_name(st, f"{where}: suites[{i}]") for i, st in enumerate(comp["suites"])]
+    suites = [_stratum(st, f"{where}: suites[{i}]") for i, st in enumerate(comp["suites"])]
     arms = [{"label": _name(v["label"], f"{where}: variants[{i}].label"),
              "display": v.get("display", v["label"]),
              "kind": "method" if "method" in v and v.get("method") in ("raw", "tc") else "baseline"}

@@ -307,13 +307,15 @@ class CompareConfig:
                 )
             from tclewm_rl.envs import list_tasks
 
-            for suite in self.suite:  # refused here, before --plan lists or a run creates any stage
-                known = list_tasks(suite)
-                mine = [t.split("/", 1)[1] if "/" in t else t for t in self.tasks
-                        if "/" not in t or t.startswith(f"{suite}/")]  # fmt: skip
-                unknown = [t for t in mine if t not in known]
-                if unknown:
-                    raise ValueError(f"tasks={unknown} are not tasks of suite {suite!r}; its tasks: {known}")
+            # refused here, before --plan lists or a run creates any stage: SUITE/TASK not a task of
+            # SUITE, or a bare name that is a task of none of the suites
+            known = {suite: list_tasks(suite) for suite in self.suite}
+            unknown = [t for t in self.tasks if (t.split("/", 1)[1] not in known[t.split("/", 1)[0]]
+                       if "/" in t else not any(t in ts for ts in known.values()))]  # fmt: skip
+            if unknown:
+                raise ValueError(
+                    f"tasks={unknown} are not tasks of the suites compared; their tasks: {known}"
+                )
         if self.setting not in SETTINGS:
             raise ValueError(f"setting={self.setting!r} must be one of {list(SETTINGS)}")
         if self.setting == "all-suites" and len(self.suite) < 2:
