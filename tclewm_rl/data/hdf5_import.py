@@ -29,7 +29,6 @@ joint velocities) are left out of the dataset rather than invented.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -44,8 +43,10 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from tclewm_rl import keys as K
-from tclewm_rl.data.dataset import DatasetError, DemoDataset
+from tclewm_rl.data.dataset import DatasetError, DemoDataset, UnsafeDatasetError
 from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
+from tclewm_rl.errors import UnreadableFileError, UnsafeFileError
+from tclewm_rl.safe_io import check_hdf5, parse_json
 
 logger = logging.getLogger(__name__)
 
@@ -105,8 +106,9 @@ def _task_name(data_group, path: Path) -> tuple[str, str]:
     instruction = ""
     if "problem_info" in attrs:
         try:
-            instruction = json.loads(attrs["problem_info"]).get("language_instruction", "")
-        except (json.JSONDecodeError, TypeError, AttributeError):  # not JSON, or not a JSON object
+            info = parse_json(attrs["problem_info"], where=f"{path}: data attribute problem_info", shape=dict)
+            instruction = str(info.get("language_instruction", ""))
+        except (UnreadableFileError, TypeError):  # not JSON, or not a JSON object
             logger.warning("%s: data attribute problem_info is not a JSON object; ignoring it", path)
     if "bddl_file_name" in attrs:
         bddl = attrs["bddl_file_name"]
@@ -133,6 +135,11 @@ def _open_file(path: Path):
         f = h5py.File(path, "r")
     except OSError as err:
         raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from err
+    try:  # its data must be its own: no external link, external storage or virtual dataset
+        check_hdf5(f, f"HDF5 file {path}")
+    except UnsafeFileError as err:
+        f.close()
+        raise UnsafeDatasetError(str(err)) from None
     if "data" not in f:
         keys = list(f.keys())
         f.close()
