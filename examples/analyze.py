@@ -1,10 +1,10 @@
 """Representation report over trained world-model checkpoints (paper appendix "Representation
 Analysis Details" and "Additional Latent-Space Analysis").
 
-    python examples/analyze.py --checkpoint runs/wm_raw --checkpoint runs/wm_tc --data data/spatial-wm \\
-        --out outputs/analysis
-    python examples/analyze.py --checkpoint runs/wm_raw --checkpoint runs/wm_tc --label Raw --label TC \\
-        --data data/spatial-wm --out outputs/analysis --max-frames 20000 --device cuda
+    python examples/analyze.py --wm-checkpoint runs/wm_raw --wm-checkpoint runs/wm_tc \\
+        --data data/spatial-wm --out outputs/analysis
+    python examples/analyze.py --wm-checkpoint runs/wm_raw --wm-checkpoint runs/wm_tc \\
+        --label Raw --label TC --data data/spatial-wm --out outputs/analysis --max-frames 20000 --device cuda
 
 Encodes the dataset's frames with every frozen encoder and writes ``OUT/report.md`` (every figure,
 checkpoints side by side, a Delta column for two), ``OUT/report.json`` (all numbers; schema in
@@ -16,29 +16,35 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tclewm_rl.analysis.report import ReportConfig, analyze_checkpoints
-from tclewm_rl.cli import command, finish, run, setup_logging
-from tclewm_rl.config import config_from_args, config_parser
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
+
+CONFIG = "tclewm_rl.analysis.report:ReportConfig"
 
 
 def parse(argv: list[str] | None = None) -> dict:
     """The validated options of this command line (checkpoints, labels, data, out, config); runs nothing."""
-    parser = config_parser(ReportConfig, description=__doc__)
+    parser = config_parser(CONFIG, description=__doc__, argv=argv)
     parser.add_argument(
-        "--checkpoint",
+        "--wm-checkpoint",
         action="append",
         required=True,
-        help="checkpoint.pt or run directory (repeat for more)",
+        dest="checkpoint",
+        metavar="WM_CHECKPOINT",
+        help="world-model checkpoint.pt or run directory (repeat for more)",
     )
+    parser.add_alias("--wm-checkpoint", "--checkpoint")
     parser.add_argument(
-        "--label", action="append", default=None, help="column name per --checkpoint, in order"
+        "--label", action="append", default=None, help="column name per --wm-checkpoint, in order"
     )
     parser.add_argument("--data", required=True, help="dataset directory (DemoDataset)")
     parser.add_argument("--out", required=True, help="output directory for report.md, report.json, PNGs")
     args = vars(parser.parse_args(argv))
     checkpoints, labels, data, out = (args.pop(k) for k in ("checkpoint", "label", "data", "out"))
     if labels is not None and len(labels) != len(checkpoints):
-        parser.error(f"{len(labels)} --label for {len(checkpoints)} --checkpoint: give one per checkpoint")
+        parser.error(f"{len(labels)} --label for {len(checkpoints)} --wm-checkpoint: give one per checkpoint")
+    from tclewm_rl.analysis.report import ReportConfig
+    from tclewm_rl.config import config_from_args
+
     # Protocol: the paper's defaults, then what was given on the command line.
     cfg = config_from_args(ReportConfig(), args)
     return dict(checkpoints=checkpoints, labels=labels, data=data, out=out, config=cfg)
@@ -74,6 +80,8 @@ def ending(opts: dict, rep: dict) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     opts = parse(argv)
     setup_logging()
+    from tclewm_rl.analysis.report import analyze_checkpoints
+
     rep = analyze_checkpoints(
         opts["checkpoints"], opts["data"], opts["out"], labels=opts["labels"], config=opts["config"]
     )

@@ -1,4 +1,4 @@
-"""Collect scripted-expert demonstrations with TorchRL collectors into an on-disk dataset.
+r"""Collect scripted-expert demonstrations with TorchRL collectors into an on-disk dataset.
 
     python examples/collect_demos.py --suite goal --demos-per-task 50 --out data/goal
     python examples/collect_demos.py --suite goal --demos-per-task 50 --out data/goal --workers 4
@@ -17,18 +17,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+from argparse import BooleanOptionalAction  # noqa: E402
 
-from tclewm_rl.cli import command, finish, run  # noqa: E402
+from tclewm_rl.cli import ArgumentParser, command, finish, run  # noqa: E402
 
 
 def parse(argv=None):
     """The validated ``CollectConfig`` of this command line (and the torch thread count); runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__)
     parser.add_argument("--suite", default="goal")
     parser.add_argument("--tasks", nargs="*", default=None, help="task names (default: the whole suite)")
     parser.add_argument("--demos-per-task", type=int, default=50)
@@ -43,7 +41,7 @@ def parse(argv=None):
     parser.add_argument("--max-episode-steps", type=int, default=None, help="override the tasks' horizon")
     parser.add_argument("--frames-per-batch", type=int, default=64, help="collector polling granularity")
     parser.add_argument("--overwrite", action="store_true", help="delete an existing dataset at --out first")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--progress", action=BooleanOptionalAction, default=True, help="show a progress bar")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args(argv)
     if args.threads < 1:
@@ -64,7 +62,7 @@ def parse(argv=None):
         frames_per_batch=args.frames_per_batch,
         val_fraction=args.val_fraction,
         env_kwargs={"max_steps": args.max_episode_steps} if args.max_episode_steps else {},
-        progress=not args.no_progress,
+        progress=args.progress,
     )
     return cfg, args.threads
 

@@ -1,4 +1,4 @@
-"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
+r"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
 
     python examples/compare.py --suite spatial --suite goal --seeds 3 --out ~/runs/decisive
         # the default (decisive) preset: the budget the project's pilot chose (README)
@@ -36,19 +36,21 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option  # noqa: E402
+
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.experiments.comparison import CompareConfig
+
+CONFIG = "tclewm_rl.experiments.comparison:CompareConfig"
 
 
 def parse(argv: list[str] | None = None) -> CompareConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(CompareConfig, description=__doc__, skip=("suite",))
+    parser = config_parser(CONFIG, description=__doc__, skip=("suite",), argv=argv)
     # --suite a --suite b and --suite a b both work
     parser.add_argument(
         "--suite",
@@ -61,6 +63,9 @@ def parse(argv: list[str] | None = None) -> CompareConfig:
     args = parser.parse_args(argv)
     if not args.suite:
         parser.error("--suite is required (e.g. --suite goal)")
+    from tclewm_rl.config import config_from_args
+    from tclewm_rl.experiments.comparison import CompareConfig
+
     # Create config: defaults, then what was given on the command line.
     return config_from_args(CompareConfig(suite=args.suite), args)
 
@@ -137,6 +142,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.experiments.comparison import run_comparison
+
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
     md = os.path.join(cfg.out, "results.md")

@@ -1,7 +1,7 @@
-"""Closed-loop evaluation of a BC policy (or the scripted experts) from the fixed init states.
+r"""Closed-loop evaluation of a BC policy (or the scripted experts) from the fixed init states.
 
-    python examples/evaluate.py --policy runs/bc --suite spatial --out runs/bc/eval_full
-    python examples/evaluate.py --policy runs/bc --suite spatial --tasks pick_place_bowl \
+    python examples/evaluate.py --policy runs/bc --out runs/bc/eval_full   # the suite the policy records
+    python examples/evaluate.py --policy runs/bc --suite spatial --tasks pick_block_next_to_can \
         --rollouts-per-task 10 --eval-seeds 1 --workers 2 --out runs/eval_quick
     python examples/evaluate.py --policy expert --suite smoke --rollouts-per-task 5 --out runs/eval_expert
 
@@ -17,22 +17,31 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
-from tclewm_rl.collectors.evaluate import EvalConfig, evaluate  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
+from tclewm_rl.cli import UsageError, command, config_parser, finish, run, setup_logging  # noqa: E402
+
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.collectors.evaluate import EvalConfig
+
+CONFIG = "tclewm_rl.collectors.evaluate:EvalConfig"
 
 
 def parse(argv: list[str] | None = None) -> EvalConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(EvalConfig, description=__doc__)
+    parser = config_parser(CONFIG, description=__doc__, argv=argv)
     args = parser.parse_args(argv)
-    if not args.policy or not args.suite:
-        parser.error("--policy and --suite are required")
+    from tclewm_rl.collectors.evaluate import EvalConfig, policy_suite
+    from tclewm_rl.config import config_from_args
+
+    if not args.policy:
+        parser.error("--policy is required: a BC run (examples/train_bc.py) or 'expert'")
+    if not args.suite:  # the suite the policy was trained on, as its checkpoint records it
+        args.suite = policy_suite(args.policy) if args.policy != "expert" else None
+        if not args.suite:
+            raise UsageError(f"--suite is required: {args.policy} records no suite (e.g. --suite spatial)")
     # Create config: defaults, then what was given on the command line.
     return config_from_args(EvalConfig(policy=args.policy, suite=args.suite), args)
 
@@ -66,6 +75,8 @@ def ending(cfg: EvalConfig, results: dict) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.collectors.evaluate import evaluate
+
     # Evaluate: one collector per task, results.json / results.md / videos in --out.
     results = evaluate(cfg)
     sys.stdout.write(open(os.path.join(cfg.out, "results.md")).read())

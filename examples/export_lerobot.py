@@ -1,7 +1,7 @@
 """Export a demonstration dataset to the LeRobot v3.0 format (parquet tables + MP4 videos).
 
-    python examples/export_lerobot.py data/goal --out data/goal_lerobot
-    python examples/export_lerobot.py data/goal --out data/goal_lerobot --video-codec lossless
+    python examples/export_lerobot.py --data data/goal --out data/goal_lerobot
+    python examples/export_lerobot.py --data data/goal --out data/goal_lerobot --video-codec lossless
 
 Train a LeRobot policy on it (lerobot-train --dataset.repo_id=tclewm/goal --dataset.root=DIR), open it
 with TorchRL's LeRobotExperienceReplay, or import it back with
@@ -10,20 +10,18 @@ examples/import_demos.py --lerobot DIR --out data/goal_back.
 
 from __future__ import annotations
 
-import argparse
 import logging
+from argparse import BooleanOptionalAction
 
-from tclewm_rl.cli import command, finish, run
+from tclewm_rl.cli import ArgumentParser, add_dataset_argument, command, finish, run
 
 CODECS = ("h264", "av1", "hevc", "lossless")  # tclewm_rl.data.lerobot.VIDEO_CODECS (not imported: --help)
 
 
 def parse(argv=None):
     """The options and the validated ``LeRobotExportConfig`` of this command line; runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    parser = ArgumentParser(description=__doc__)
+    add_dataset_argument(parser)
     parser.add_argument("--out", required=True, help="LeRobot dataset folder to create")
     parser.add_argument("--repo-id", default="tclewm/demos", help="dataset name recorded in meta/tclewm.json")
     parser.add_argument("--fps", type=float, default=None, help="frame rate (default: the dataset's, 20 Hz)")
@@ -38,8 +36,9 @@ def parse(argv=None):
     parser.add_argument("--task-text", choices=["instruction", "name"], default="instruction")
     parser.add_argument("--no-privileged", action="store_true", help="leave out privileged/* entries")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing LeRobot dataset")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--progress", action=BooleanOptionalAction, default=True, help="show a progress bar")
     args = parser.parse_args(argv)
+    args.dataset = args.data  # the exporters' name for it below
     from tclewm_rl.data.lerobot import LeRobotExportConfig  # after argparse: --help stays instant
 
     cfg = LeRobotExportConfig(
@@ -59,9 +58,7 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data.lerobot import export_lerobot
 
-    out = export_lerobot(
-        args.dataset, args.out, config=cfg, overwrite=args.overwrite, progress=not args.no_progress
-    )
+    out = export_lerobot(args.dataset, args.out, config=cfg, overwrite=args.overwrite, progress=args.progress)
     back = f"{str(args.out).rstrip('/')}_back"
     finish(
         f"exported {args.dataset} as a LeRobot v3.0 dataset ({args.video_codec} video)",

@@ -1,7 +1,7 @@
 """Export a demonstration dataset to MCAP for Foxglove.
 
-    python examples/export_mcap.py data/goal --out data/goal.mcap
-    python examples/export_mcap.py data/goal --out data/goal_mcap --per-episode --jpeg
+    python examples/export_mcap.py --data data/goal --out data/goal.mcap
+    python examples/export_mcap.py --data data/goal --out data/goal_mcap --per-episode --jpeg
 
 Open the file(s) in Foxglove (File > Open local file): Image panels on /camera/agentview/image and
 /camera/wrist/image, a Plot panel on /robot/action.action[0..6] or /robot/joint_states.position,
@@ -13,15 +13,13 @@ from __future__ import annotations
 import argparse
 import logging
 
-from tclewm_rl.cli import command, finish, run
+from tclewm_rl.cli import ArgumentParser, add_dataset_argument, command, finish, run
 
 
 def parse(argv=None) -> argparse.Namespace:
     """The validated options of this command line; runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    parser = ArgumentParser(description=__doc__)
+    add_dataset_argument(parser)
     parser.add_argument("--out", required=True, help="output .mcap file, or a directory with --per-episode")
     parser.add_argument("--per-episode", action="store_true", help="one file per episode")
     parser.add_argument("--jpeg", action="store_true", help="JPEG images instead of lossless PNG")
@@ -29,6 +27,7 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, nargs="*", default=None, help="episode ids (default: all)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     args = parser.parse_args(argv)
+    args.dataset = args.data  # the exporters' name for it below
     if not 0 <= args.jpeg_quality <= 100:
         parser.error(f"--jpeg-quality {args.jpeg_quality} must be in 0..100 (OpenCV's JPEG quality)")
     return args

@@ -11,14 +11,12 @@ import argparse
 import logging
 import os
 
-from tclewm_rl.cli import command, finish, run
+from tclewm_rl.cli import ArgumentParser, command, finish, run
 
 
 def parse(argv=None) -> argparse.Namespace:
     """The validated options of this command line (``camera_map`` as a dict); runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__)
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--hdf5", nargs="+", help="HDF5 files (one task each) or a directory of them")
     src.add_argument("--mcap", nargs="+", help="MCAP file(s) from export_mcap.py, or a directory of them")

@@ -15,16 +15,17 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+from tclewm_rl.cli import ArgumentParser, command, finish, run
 
-from tclewm_rl.analysis import MonteCarloConfig, plot_mc_delta_ep, plot_mc_heatmap, run_monte_carlo
-from tclewm_rl.cli import command, finish, run
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.analysis import MonteCarloConfig
 
 
 def parse(argv=None) -> tuple[argparse.Namespace, MonteCarloConfig]:
     """The options and the validated protocol of this command line; runs nothing."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__)
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--quick", action="store_true", help="tiny M, R and a coarse grid (for tests)")
     p.add_argument("--seed", type=int, default=0, help="seed of the paired draws")
@@ -38,7 +39,12 @@ def parse(argv=None) -> tuple[argparse.Namespace, MonteCarloConfig]:
         "on every cell (slow); both give the same numbers up to float32 round-off",
     )
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    p.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars"
+    )
     args = p.parse_args(argv)
+    from tclewm_rl.analysis import MonteCarloConfig
+
     # Protocol: the paper's defaults; --quick only shrinks M, R and the grid.
     kw = {}
     if args.quick:
@@ -54,6 +60,10 @@ def main(argv=None) -> dict:
     args, cfg = parse(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("tclewm_rl").setLevel(logging.INFO)
+    import torch
+
+    from tclewm_rl.analysis import plot_mc_delta_ep, plot_mc_heatmap, run_monte_carlo
+
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -61,7 +71,7 @@ def main(argv=None) -> dict:
 
     # Run
     t0 = time.perf_counter()
-    result = run_monte_carlo(cfg, method=args.method, progress=True)
+    result = run_monte_carlo(cfg, method=args.method, progress=args.progress)
     wall = time.perf_counter() - t0
 
     # Write figures and JSON

@@ -20,19 +20,23 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.experiments.pilot import PilotConfig
+
+CONFIG = "tclewm_rl.experiments.pilot:PilotConfig"
 
 
 def parse(argv: list[str] | None = None) -> PilotConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(PilotConfig, description=__doc__)
+    parser = config_parser(CONFIG, description=__doc__, argv=argv)
     args = parser.parse_args(argv)
+    from tclewm_rl.config import config_from_args
+    from tclewm_rl.experiments.pilot import PilotConfig
+
     # Create config: defaults, then what was given on the command line.
     return config_from_args(PilotConfig(), args)
 
@@ -81,6 +85,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.experiments.pilot import run_pilot
+
     # Run every budget (cached stages are skipped), then print the table.
     out = run_pilot(cfg)
     if out["results"] is not None:  # one arm only: nothing to compare yet (the ending says so)

@@ -1,4 +1,4 @@
-"""Plan with a world model: latent CEM-MPC and its baselines under the goal protocol.
+r"""Plan with a world model: latent CEM-MPC and its baselines under the goal protocol.
 
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --out runs/plan
     python examples/plan.py --wm-checkpoint runs/wm --suite spatial --ks 20 40 --pairs-per-task 20
@@ -28,23 +28,21 @@ results.md and videos (the goal's views beside the rollout). Every option is a f
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
+CONFIG = "tclewm_rl.planning.protocol:PlanConfig"
 
 
 def parse(argv: list[str] | None = None):
     """The validated config of this command line; runs nothing."""
+    parser = config_parser(CONFIG, description=__doc__, argv=argv)
+    args = parser.parse_args(argv)
+    from tclewm_rl.config import config_from_args
     from tclewm_rl.planning.protocol import METHODS, PlanConfig
 
-    parser = config_parser(PlanConfig, description=__doc__)
-    args = parser.parse_args(argv)
     if not args.suite:
         parser.error("--suite is required (e.g. --suite spatial)")
     task = args.protocol == "task"
@@ -58,11 +56,11 @@ def parse(argv: list[str] | None = None):
 
 
 def main(argv: list[str] | None = None) -> dict:
+    cfg = parse(argv)
+    setup_logging()
     from tclewm_rl.checkpoints import resolve_checkpoint
     from tclewm_rl.planning.protocol import evaluate_goals
 
-    cfg = parse(argv)
-    setup_logging()
     if cfg.wm_checkpoint:
         resolve_checkpoint(
             cfg.wm_checkpoint, hint="train one with examples/train_wm.py or pass the right --wm-checkpoint"
@@ -77,12 +75,14 @@ def main(argv: list[str] | None = None) -> dict:
     for k, block in results["by_k"].items():
         s = block["summary"]
         parts.append(f"k={k}: " + ", ".join(f"{m} {100 * v['success']:.0f} %" for m, v in s.items()))
+    planned = f"planned with {cfg.wm_checkpoint}" if cfg.wm_checkpoint else "ran the baselines"
+    more = ["--wm-checkpoint", cfg.wm_checkpoint] if cfg.wm_checkpoint else ["--methods", *cfg.methods]
     finish(
-        done=f"planned with {cfg.wm_checkpoint} on {cfg.suite} under the goal protocol",
+        done=f"{planned} ({', '.join(cfg.methods)}) on {cfg.suite} under the goal protocol",
         outputs={"results": f"{out / 'results.md'}, {out / 'results.json'}", "videos": str(out / "videos")},
         meaning="; ".join(parts) + " of the pairs not already solved at the start (one world model: no "
         "training-seed spread).",
-        next_steps=[(command("plan.py", "--wm-checkpoint", cfg.wm_checkpoint, "--suite", cfg.suite,
+        next_steps=[(command("plan.py", *more, "--suite", cfg.suite,
                              "--ks", 20, 40, "--pairs-per-task", 20, "--out", f"{out}_k20_k40"),
                      "both offsets, more pairs")],
     )  # fmt: skip

@@ -18,23 +18,25 @@ which options given here then override.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
-from tclewm_rl.config import config_parser  # noqa: E402
-from tclewm_rl.trainers.bc import TrainBCConfig, train_bc  # noqa: E402
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.trainers.bc import TrainBCConfig
+
+CONFIG = "tclewm_rl.trainers.bc:TrainBCConfig"
 
 ENCODERS = {"wm": "trained world model's", "random": "random frozen", "oracle": "oracle-state (no pixels)"}
 
 
 def parse(argv: list[str] | None = None) -> TrainBCConfig:
     """The validated config of this command line; runs nothing."""
-    args = config_parser(TrainBCConfig, description=__doc__).parse_args(argv)
+    args = config_parser(CONFIG, description=__doc__, argv=argv).parse_args(argv)
+    from tclewm_rl.trainers.bc import TrainBCConfig
+
     # Create config: preset defaults first, then everything given on the command line, validated
     # once on the result (validating the preset alone refused --encoder random --random-architecture).
     given = {k: v for k, v in vars(args).items() if v is not None}
@@ -97,6 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.trainers.bc import train_bc
+
     # Train (tokens cached on the first run), then a short closed-loop evaluation.
     summary = train_bc(cfg)
     finish(**ending(cfg, summary, argv))

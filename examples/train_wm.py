@@ -17,17 +17,22 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from tclewm_rl.cli import command, finish, run, setup_logging
-from tclewm_rl.config import config_parser
-from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
+
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.trainers.world_model import TrainWMConfig
 
 METHODS = {"tc": "TC-LeWM", "raw": "Raw LeWM"}
+CONFIG = "tclewm_rl.trainers.world_model:TrainWMConfig"
 
 
 def parse(argv: list[str] | None = None) -> TrainWMConfig:
     """The validated config of this command line; runs nothing."""
-    args = config_parser(TrainWMConfig, description=__doc__).parse_args(argv)
+    args = config_parser(CONFIG, description=__doc__, argv=argv).parse_args(argv)
+    from tclewm_rl.trainers.world_model import TrainWMConfig
+
     # Create config: preset defaults first, then what was given on the command line (validated once).
     given = {k: v for k, v in vars(args).items() if v is not None}
     return TrainWMConfig.from_preset(given.pop("preset", "cpu"), **given)
@@ -85,6 +90,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.trainers.world_model import train_world_model
+
     # Train (collects the default dataset first when --data does not exist).
     summary = train_world_model(cfg)
     if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 speaks

@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import os
 import platform
-import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,53 +33,17 @@ def config_field(default, help_: str, **kw):
     return dataclasses.field(default=default, metadata={"help": help_}, **kw)
 
 
-def _field_type(tp):
-    """Map a dataclass annotation to (argparse type, nargs, choices)."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union or (origin is not None and type(None) in args):
-        non_none = [a for a in args if a is not type(None)]
-        return _field_type(non_none[0])
-    if origin is typing.Literal:
-        return type(args[0]), None, list(args)
-    if origin in (list, tuple, Sequence):
-        inner = args[0] if args else str
-        return inner, "+", None
-    return tp, None, None
-
-
 def config_parser(cls, *, description: str = "", skip: Sequence[str] = ()) -> argparse.ArgumentParser:
-    """An ``argparse`` parser with one ``--option`` per field of dataclass ``cls``.
+    """An ``argparse`` parser with one ``--option`` per field of dataclass ``cls``
+    (:func:`tclewm_rl.cli.config_parser`, which this is: kept here for the callers that import it).
 
     Help texts come from each field's ``metadata["help"]``; defaults are shown but parsed as
     ``None`` so that :func:`config_from_args` can tell "given on the command line" from "default"
-    (presets fill the rest). Unknown options are errors (argparse's own behaviour).
+    (presets fill the rest). Unknown options are errors (:class:`tclewm_rl.cli.UsageError`).
     """
-    p = argparse.ArgumentParser(
-        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False
-    )
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name in skip or not f.init:
-            continue
-        tp, nargs, choices = _field_type(hints[f.name])
-        default = f.default if f.default is not dataclasses.MISSING else None
-        if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
-        help_ = f.metadata.get("help", "") + (f" (default: {default})" if default is not None else "")
-        kw = dict(default=None, help=help_, dest=f.name)
-        if tp is bool:
-            kw.update(action=argparse.BooleanOptionalAction)  # --flag / --no-flag
-        else:
-            kw.update(type=tp)
-            if nargs:
-                kw["nargs"] = nargs
-            if choices:
-                kw["choices"] = choices
-        p.add_argument("--" + f.name.replace("_", "-"), **kw)
-    # ArgumentDefaultsHelpFormatter would print "(default: None)"; we put the real default in help.
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    return p
+    from tclewm_rl.cli import config_parser as build
+
+    return build(cls, description=description, skip=skip)
 
 
 def config_from_args(base, args: argparse.Namespace | Mapping[str, Any]):

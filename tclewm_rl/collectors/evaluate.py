@@ -82,7 +82,7 @@ class EvalConfig:
     """
 
     policy: str = _f("", "BC checkpoint (file or run dir), or 'expert' for the scripted experts")
-    suite: str = _f("", "suite to evaluate on (must be the policy's training suite)")
+    suite: str = _f("", "suite to evaluate on: the policy's training suite (default: the one it records)")
     tasks: list[str] | None = _f(None, "task names (default: every task the policy was trained on)")
     rollouts_per_task: int = _f(50, "fixed evaluation init states per task (at most 50)")
     eval_seeds: int = _f(3, "repetitions with their own policy-noise streams; mean ± std over them")
@@ -367,6 +367,27 @@ def make_eval_expert(
 # ----------------------------------------------------------------------------------------------
 # Input checks
 # ----------------------------------------------------------------------------------------------
+def policy_suite(policy: str) -> str | None:
+    """The suite a BC checkpoint (file or run dir) was trained on, as it records it (None: not recorded)."""
+    from tclewm_rl.checkpoints import load_checkpoint, resolve_checkpoint
+
+    path = resolve_checkpoint(policy, hint="train one with examples/train_bc.py or pass the right --policy")
+    rec = load_checkpoint(path).get("policy")
+    suite = ((rec or {}).get("env") or {}).get("suite") if isinstance(rec, dict) else None
+    return str(suite) if suite else None
+
+
+def check_policy_suite(meta: dict, suite: str) -> None:
+    """Refuse a policy trained on another suite, naming the suite it was trained on."""
+    trained = (meta.get("env") or {}).get("suite")
+    if trained and trained != suite:
+        raise ValueError(
+            f"the policy was trained on suite {trained!r}, not {suite!r}; evaluate it with --suite "
+            f"{trained} (or leave --suite out: the policy records it) or train a policy on {suite} "
+            "demonstrations"
+        )
+
+
 def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: int) -> None:
     """Refuse a policy trained for another suite, task set, action space or image size.
 
@@ -384,11 +405,7 @@ def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: 
         ValueError: the policy was trained on suite 'goal', not 'spatial'; evaluate it with --suite goal ...
     """
     env = meta["env"]
-    if env.get("suite") and env["suite"] != suite:
-        raise ValueError(
-            f"the policy was trained on suite {env['suite']!r}, not {suite!r}; evaluate it with --suite "
-            f"{env['suite']} or train a policy on {suite} demonstrations"
-        )
+    check_policy_suite(meta, suite)
     known = env.get("tasks") or []
     unknown = [t for t in tasks if known and t not in known]
     if unknown:
@@ -649,6 +666,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         # Load once here: bad checkpoints, a missing encoder checkpoint or a mismatch fail before
         # any worker starts.
         _, meta = load_bc_policy(cfg.policy, encoder_checkpoint=cfg.encoder_checkpoint or None)
+        check_policy_suite(meta, cfg.suite)  # before the task names: another suite's tasks all look unknown
     tasks = list(cfg.tasks) if cfg.tasks else list(meta.get("env", {}).get("tasks") or suite_tasks)
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:

@@ -8,14 +8,6 @@
 - :func:`export_lerobot` / :func:`import_lerobot`: LeRobot v3.0 datasets (parquet + MP4) and back.
 """
 
-import os
-
-# torchrl imports MuJoCo at import time (its custom mujoco envs); MuJoCo picks its GL backend then,
-# so the headless default has to be in place before torchrl is imported (as in tclewm_rl.envs).
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-
-
 from tclewm_rl.data.dataset import (
     MANIFEST_NAME,
     STORAGE_DIRNAME,

@@ -5,6 +5,7 @@ from typing import Literal
 import pytest
 import torch
 
+from tclewm_rl.cli import UsageError
 from tclewm_rl.trainers.common import (
     config_from_args,
     config_parser,
@@ -38,9 +39,9 @@ def test_config_cli_overrides_only_given_options():
 
 def test_config_cli_rejects_unknown_and_bad_values(capsys):
     p = config_parser(_Cfg)
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="unrecognized arguments: --stpes 3"):
         p.parse_args(["--stpes", "3"])
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="invalid choice: 'both'"):
         p.parse_args(["--method", "both"])
     with pytest.raises(ValueError, match="steps"):
         config_from_args(_Cfg(), p.parse_args(["--steps", "0"]))
