@@ -1,4 +1,4 @@
-"""Budget pilot: the smallest budget at which a trained world-model encoder beats a random one.
+r"""Budget pilot: the smallest budget at which a trained world-model encoder beats a random one.
 
     python examples/pilot_budget.py --out ~/runs/pilot               # spatial, method tc, default ladder
     python examples/pilot_budget.py --out ~/runs/pilot --budgets 20:1500:20000 50:5000:20000

@@ -92,6 +92,8 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kw)
 
     def error(self, message: str):
+        for old in getattr(self, "_aliases", {}):  # argparse names a missing option by all its spellings
+            message = message.replace(f"/{old}", "")
         raise UsageError(f"{message} (--help lists every option)")
 
     def add_alias(self, canonical: str, *old: str) -> None:

@@ -365,9 +365,9 @@ def test_cli_rejects_unknown_options_and_needs_a_suite(capsys):
     import runpy
 
     main = runpy.run_path(str(ROOT / "examples" / "compare.py"))["main"]
-    with pytest.raises(SystemExit):
+    from tclewm_rl.cli import UsageError
+
+    with pytest.raises(UsageError, match="--bogus"):
         main(["--suite", "goal", "--bogus", "1"])
-    assert "--bogus" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="--suite is required"):
         main(["--out", "x"])
-    assert "--suite is required" in capsys.readouterr().err

@@ -376,9 +376,10 @@ def test_cli_end_to_end_and_bad_options(setup, tmp_path):
     assert summary["steps"] == 3 and summary["dataset"] == str(setup["data"])  # the WM's dataset by default
     assert "no closed-loop evaluation" in res.stderr  # the synthetic suite has no env
     main = _load_example("train_bc").main
-    with pytest.raises(SystemExit) as e:
+    from tclewm_rl.cli import UsageError
+
+    with pytest.raises(UsageError, match="unrecognized arguments: --stpes 3"):  # one 'error:' line, exit 1
         main(["--wm-checkpoint", str(setup["wm"]), "--stpes", "3"])
-    assert e.value.code == 2  # unknown options are errors
     with pytest.raises(ValueError, match="--wm-checkpoint"):
         main(["--out", str(tmp_path / "x")])
 

@@ -99,7 +99,8 @@ def test_cli_end_to_end_and_unknown_option(dataset, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "cli" / "checkpoint.pt").exists()
     res = subprocess.run([*cmd, "--stpes", "3"], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2 and "unrecognized arguments" in res.stderr
+    assert res.returncode == 1 and "error: unrecognized arguments: --stpes 3" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr  # one line, not the usage block
 
 
 def _free_port() -> int:
