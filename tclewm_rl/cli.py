@@ -242,8 +242,9 @@ def run(main: Callable[..., Any], argv: list[str] | None = None, *, entry_point:
     """Call ``main(argv)``; on a user error print ``error: <message>`` to stderr and exit with 1.
 
     As a command-line entry point (``entry_point``; default: when ``argv`` is None, i.e. the real
-    command line), first switch on the CPU thread policy (:func:`tclewm_rl.threads.use_thread_policy`),
-    which must happen before torch is imported: the examples import torch inside ``main``.
+    command line), first switch on the CPU thread policy (:func:`tclewm_rl.threads.use_thread_policy`)
+    and send torchrl's log lines to stderr, both before torch is imported: the examples import torch
+    inside ``main``.
 
     Examples:
         >>> def main(argv):
@@ -255,9 +256,14 @@ def run(main: Callable[..., Any], argv: list[str] | None = None, *, entry_point:
         exit status 1
     """
     if argv is None if entry_point is None else entry_point:
+        import os
+
         from tclewm_rl.threads import use_thread_policy
 
         use_thread_policy()
+        # torchrl logs to stdout in ANSI colour unless told otherwise (read when it is imported): stdout
+        # is the scripts' results and closing block, log lines go to stderr.
+        os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
     try:
         return main(argv)
     except USER_ERRORS as e:

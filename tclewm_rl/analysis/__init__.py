@@ -13,15 +13,20 @@ Modules: :mod:`.monte_carlo` (Fig. 2(a, b)), :mod:`.variance` (variance allocati
 :mod:`.plots` (PNG figures).
 """
 
-from tclewm_rl.analysis.anova import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.analysis.anova import (  # noqa: E402
     FACTORS,
     ContentAttribution,
     content_attribution,
     progress_stage,
     sequential_anova,
 )
-from tclewm_rl.analysis.attention import attention_rollout, rollout_matrix, upsample_map
-from tclewm_rl.analysis.decodability import (
+from tclewm_rl.analysis.attention import attention_rollout, rollout_matrix, upsample_map  # noqa: E402
+from tclewm_rl.analysis.decodability import (  # noqa: E402
     ORDERS,
     Decodability,
     decodability_table,
@@ -30,8 +35,8 @@ from tclewm_rl.analysis.decodability import (
     split_episodes,
     temporal_difference,
 )
-from tclewm_rl.analysis.latent_stats import LatentEP, latent_ep, latent_norms
-from tclewm_rl.analysis.monte_carlo import (
+from tclewm_rl.analysis.latent_stats import LatentEP, latent_ep, latent_norms  # noqa: E402
+from tclewm_rl.analysis.monte_carlo import (  # noqa: E402
     MonteCarloConfig,
     MonteCarloDraws,
     MonteCarloResult,
@@ -42,14 +47,14 @@ from tclewm_rl.analysis.monte_carlo import (
     run_monte_carlo,
     sample_draws,
 )
-from tclewm_rl.analysis.plots import (
+from tclewm_rl.analysis.plots import (  # noqa: E402
     plot_attention_overlay,
     plot_mc_delta_ep,
     plot_mc_heatmap,
     plot_norm_histograms,
     plot_task_pca,
 )
-from tclewm_rl.analysis.variance import (
+from tclewm_rl.analysis.variance import (  # noqa: E402
     VarianceAllocation,
     episode_indices,
     normalized_progress,

@@ -1,6 +1,11 @@
 """tclewm_rl.collectors: TorchRL collectors for expert demonstrations (and closed-loop evaluation)."""
 
-from tclewm_rl.collectors.demos import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.collectors.demos import (  # noqa: E402
     CollectConfig,
     collect_demonstrations,
     episode_succeeded,

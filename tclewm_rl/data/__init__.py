@@ -8,7 +8,12 @@
 - :func:`export_lerobot` / :func:`import_lerobot`: LeRobot v3.0 datasets (parquet + MP4) and back.
 """
 
-from tclewm_rl.data.dataset import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.data.dataset import (  # noqa: E402
     MANIFEST_NAME,
     STORAGE_DIRNAME,
     DatasetError,
@@ -18,11 +23,11 @@ from tclewm_rl.data.dataset import (
     select_step_keys,
     split_episodes,
 )
-from tclewm_rl.data.hdf5_import import import_hdf5, read_hdf5_demos
-from tclewm_rl.data.lerobot import export_lerobot, import_lerobot
-from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of
-from tclewm_rl.data.mcap_io import export_mcap, import_mcap, mcap_summary, read_mcap_episodes
-from tclewm_rl.data.sampler import WindowConfig, WindowSampler, window_table
+from tclewm_rl.data.hdf5_import import import_hdf5, read_hdf5_demos  # noqa: E402
+from tclewm_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
+from tclewm_rl.data.libero_tasks import LIBERO_TASKS, libero_suite_of  # noqa: E402
+from tclewm_rl.data.mcap_io import export_mcap, import_mcap, mcap_summary, read_mcap_episodes  # noqa: E402
+from tclewm_rl.data.sampler import WindowConfig, WindowSampler, window_table  # noqa: E402
 
 __all__ = [
     "MANIFEST_NAME",

@@ -37,7 +37,6 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -88,6 +87,8 @@ def _resize_upright(frames: np.ndarray, size: int, flip: bool) -> torch.Tensor:
         raise DatasetError(f"expected images of shape [L, H, W, 3], got {frames.shape}")
     if flip:
         frames = frames[:, ::-1]
+    import cv2  # where used: importing OpenCV sets LD_LIBRARY_PATH, and importing tclewm_rl sets nothing
+
     out = np.empty((frames.shape[0], size, size, 3), dtype=np.uint8)
     for i, img in enumerate(frames):
         img = np.ascontiguousarray(img)

@@ -34,7 +34,6 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from mcap.exceptions import McapError
@@ -200,6 +199,8 @@ def _stamp(ns: int) -> dict:
 
 def encode_image(chw: torch.Tensor, fmt: str = "png", jpeg_quality: int = 95) -> bytes:
     """uint8 [3, H, W] RGB -> PNG/JPEG bytes."""
+    import cv2  # where used: importing OpenCV sets LD_LIBRARY_PATH, and importing tclewm_rl sets nothing
+
     bgr = np.ascontiguousarray(chw.permute(1, 2, 0).numpy()[..., ::-1])
     if fmt == "png":
         ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
@@ -214,6 +215,8 @@ def encode_image(chw: torch.Tensor, fmt: str = "png", jpeg_quality: int = 95) ->
 
 def decode_image(data: bytes) -> torch.Tensor:
     """PNG/JPEG bytes -> uint8 [3, H, W] RGB."""
+    import cv2  # where used (see encode_image)
+
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DatasetError("an MCAP image message holds data OpenCV cannot decode (corrupt PNG/JPEG)")

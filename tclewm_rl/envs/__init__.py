@@ -6,17 +6,16 @@ Public API (fixed names, docs/design.md): :func:`list_suites`, :func:`list_tasks
 states: :mod:`.init_states`. See ``.helper_status/env_core.md`` for the guide.
 
 Rendering is headless: unless the user chose a backend, ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``)
-default to ``egl`` here, before MuJoCo or dm_control are imported.
+default to ``egl`` here, before MuJoCo or dm_control are imported (:mod:`tclewm_rl.gl`).
 """
 
-import os
+from tclewm_rl.gl import default_headless_gl
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+default_headless_gl()
 
-from tclewm_rl.envs.parallel import YieldingParallelEnv, make_parallel_env
-from tclewm_rl.envs.registry import get_task, list_suites, list_tasks, task_id
-from tclewm_rl.envs.torchrl_env import TableTopEnv, make_env, make_expert
+from tclewm_rl.envs.parallel import YieldingParallelEnv, make_parallel_env  # noqa: E402
+from tclewm_rl.envs.registry import get_task, list_suites, list_tasks, task_id  # noqa: E402
+from tclewm_rl.envs.torchrl_env import TableTopEnv, make_env, make_expert  # noqa: E402
 
 __all__ = [
     "TableTopEnv",

@@ -19,7 +19,12 @@ it):
   tables, and the report stage that writes ``results.json`` / ``results.md``.
 """
 
-from tclewm_rl.experiments.comparison import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.experiments.comparison import (  # noqa: E402
     COMPARE_PRESETS,
     STAGES,
     Baseline,
@@ -29,8 +34,8 @@ from tclewm_rl.experiments.comparison import (
     make_variants,
     run_comparison,
 )
-from tclewm_rl.experiments.pilot import PilotConfig, run_pilot
-from tclewm_rl.experiments.stage_cache import StageCache, stage_key
+from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
+from tclewm_rl.experiments.stage_cache import StageCache, stage_key  # noqa: E402
 
 __all__ = [
     "COMPARE_PRESETS",

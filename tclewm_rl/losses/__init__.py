@@ -13,10 +13,15 @@ Each composes alone in a user's own loop::
     loss = pred_loss(td)["loss_pred"] + 0.09 * sig_loss(td)["loss_sigreg"]
 """
 
-from tclewm_rl.losses.flow_matching import FlowMatchingBCLoss
-from tclewm_rl.losses.lewm import LeWMLoss, LeWMLossConfig
-from tclewm_rl.losses.prediction import PredictionLoss, prediction_mse
-from tclewm_rl.losses.sigreg import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.losses.flow_matching import FlowMatchingBCLoss  # noqa: E402
+from tclewm_rl.losses.lewm import LeWMLoss, LeWMLossConfig  # noqa: E402
+from tclewm_rl.losses.prediction import PredictionLoss, prediction_mse  # noqa: E402
+from tclewm_rl.losses.sigreg import (  # noqa: E402
     SIGRegConfig,
     SIGRegLoss,
     ep_knots_and_weights,

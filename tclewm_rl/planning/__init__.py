@@ -5,8 +5,13 @@ with.
 Layering (docs/design.md): above modules / losses / collectors, below experiments and examples.
 """
 
-from tclewm_rl.planning.cem import PLAN, PREV_PLAN, LatentCEMPlanner, bare_cem_plan
-from tclewm_rl.planning.latent_env import (
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
+
+default_headless_gl()
+
+from tclewm_rl.planning.cem import PLAN, PREV_PLAN, LatentCEMPlanner, bare_cem_plan  # noqa: E402
+from tclewm_rl.planning.latent_env import (  # noqa: E402
     CTX_ACTION,
     CTX_LATENT,
     CTX_MODULATION,

@@ -403,12 +403,13 @@ def run_training_loop(
     fields. Only the main rank (``is_main``) logs, shows progress and writes checkpoints; every rank
     validates (validation may be collective).
     """
-    from tqdm.auto import tqdm
-
+    from tclewm_rl.progress import progress_bar
     from tclewm_rl.threads import ThreadGovernor
 
     t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not (cfg.progress and is_main), desc=desc)
+    bar = progress_bar(
+        total=cfg.steps, initial=trainer.step, disable=not (cfg.progress and is_main), desc=desc, unit="step"
+    )
     last = None
     sample_s = step_s = 0.0
     stop_at = cfg.steps if cfg.stop_after <= 0 else min(cfg.steps, trainer.step + cfg.stop_after)

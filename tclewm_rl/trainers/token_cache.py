@@ -35,7 +35,6 @@ from typing import Any
 
 import torch
 from tensordict import MemoryMappedTensor, TensorDictBase
-from tqdm.auto import tqdm
 
 from tclewm_rl.checkpoints import file_digest  # moved below the trainers; re-exported here
 from tclewm_rl.errors import UnsafeFileError
@@ -320,11 +319,18 @@ def encode_frames(
     n = pixels[cams[0]].shape[0]
     if any(pixels[c].shape[0] != n for c in cams):
         raise ValueError(f"cameras have different frame counts: { {c: pixels[c].shape[0] for c in cams} }")
+    from tclewm_rl.progress import progress_bar
+
     out = []
-    with torch.no_grad():
-        for start in tqdm(range(0, n, batch_size), desc="encoding frames", disable=not progress):
+    # the bar counts frames (it said "frames" and counted batches)
+    with (
+        torch.no_grad(),
+        progress_bar(total=n, desc="encoding frames", unit="frame", disable=not progress) as bar,
+    ):
+        for start in range(0, n, batch_size):
             chunk = {c: torch.as_tensor(pixels[c][start : start + batch_size]).to(device) for c in cams}
             out.append(encode_fn(chunk).to("cpu", out_dtype))
+            bar.update(min(batch_size, n - start))
     if not out:
         raise ValueError("pixels holds 0 frames; nothing to encode")
     return torch.cat(out)
