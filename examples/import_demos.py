@@ -102,13 +102,19 @@ def main(argv=None) -> None:
         paths = args.mcap[0] if len(args.mcap) == 1 else args.mcap
         ds = import_mcap(paths, args.out, overwrite=args.overwrite, val_fraction=args.val_fraction)
     n_train, n_val = len(ds.split("train")), len(ds.split("val"))
+    from tclewm_rl.data.dataset import task_names
+
+    # the tasks the imported episodes hold (an MCAP export records its whole suite's task list)
+    names = task_names(ds.manifest)
+    used = sorted({int(t) for t in ds.manifest["episodes"].get("task_ids") or []})
+    tasks = [names.get(t, f"task {t}") for t in used] if used else list(ds.manifest["tasks"])
     size = (ds.manifest.get("env_config") or {}).get("image_size")
     preset = ["--preset", "paper"] if size == 224 else []  # the cpu preset's encoder is 64 px
     wm_out = f"runs/wm_{os.path.basename(os.path.normpath(args.out))}"
     finish(
-        f"imported {ds.manifest['episodes']['count']} episodes of {len(ds.manifest['tasks'])} task(s)",
+        f"imported {ds.manifest['episodes']['count']} episodes of {len(tasks)} task(s)",
         {"dataset": f"{args.out} (manifest.json, storage/)"},
-        f"tasks {ds.manifest['tasks']}; train/val episodes {n_train}/{n_val}.",
+        f"tasks {tasks}; train/val episodes {n_train}/{n_val}.",
         [(command("train_wm.py", *preset, "--data", args.out, "--out", wm_out), "a world model on it")],
     )
 
