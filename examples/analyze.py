@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
+from tclewm_rl.cli import REFERENCE_S, about, command, config_parser, finish, run, setup_logging
 
 CONFIG = "tclewm_rl.analysis.report:ReportConfig"
 
@@ -66,9 +66,13 @@ def ending(opts: dict, rep: dict) -> dict:
         (
             command("train_bc.py", "--wm-checkpoint", ckpt, "--data", opts["data"], "--out", out / f"bc_{i}"),
             "does it matter in closed loop? BC on this encoder",
+            about(20_000 * REFERENCE_S["bc_step"]),  # the cpu BC preset's steps
         )
         for i, ckpt in enumerate(opts["checkpoints"][:2])
     ]
+    nxt.append((command("train_bc.py", "--wm-checkpoint", opts["checkpoints"][0], "--data", opts["data"],
+                        "--steps", 2000, "--eval-rollouts", 0, "--out", out / "bc_quick"),
+                "quick: 2,000 BC steps", about(2000 * REFERENCE_S["bc_step"])))  # fmt: skip
     return dict(
         done=f"analysed {len(opts['checkpoints'])} encoder(s) in {rep['seconds']['total']:.1f} s",
         outputs={"report": f"{out / 'report.md'}, {out / 'report.json'}", "figures": f"{out}/*.png"},

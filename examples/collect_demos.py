@@ -21,7 +21,7 @@ import json  # noqa: E402
 import logging  # noqa: E402
 from argparse import BooleanOptionalAction  # noqa: E402
 
-from tclewm_rl.cli import ArgumentParser, command, finish, run  # noqa: E402
+from tclewm_rl.cli import ArgumentParser, command, finish, run, train_wm_step  # noqa: E402
 
 
 def parse(argv=None):
@@ -88,8 +88,12 @@ def main(argv=None) -> None:
         f"({record['expert_success_rate']:.1%}); the {record['failures']} failed episodes were dropped; "
         f"train/val episodes {len(ds.split('train'))}/{len(ds.split('val'))}.",
         [
-            (command("train_wm.py", *preset, "--data", cfg.out, "--out", wm_out), "a world model on it"),
-            (command("export_mcap.py", cfg.out, "--out", f"{cfg.out}.mcap"), "to look at it in Foxglove"),
+            *train_wm_step(10_000 if preset else 1500, *preset, "--data", cfg.out, "--out", wm_out),
+            (
+                command("export_mcap.py", "--data", cfg.out, "--out", f"{cfg.out}.mcap"),
+                "to look at it in Foxglove",
+                "seconds to minutes: one PNG per frame and view",
+            ),
         ],
     )
 

@@ -84,7 +84,14 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         return dict(
             done=f"ran the comparison's stages up to {cfg.stage!r} ({ran} run, the rest cached)",
             outputs={"stages": root / "stages"},
-            next_steps=[(command("compare.py", *rest), "the remaining stages and the report")],
+            next_steps=[
+                (
+                    command("compare.py", *rest),
+                    "the remaining stages and the report",
+                    "its --plan estimates the time",
+                ),
+                (command("compare.py", *rest, "--plan"), "quick: that estimate", "seconds"),
+            ],  # fmt: skip
         )
     meaning = "results.md lists each arm's success with its 95 % CI and every difference with its CI and p."
     try:  # the headline: the first difference (TC vs its Raw partner), averaged over suites
@@ -116,7 +123,11 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         },
         meaning=meaning,
         next_steps=[
-            (command("compare.py", *argv, "--plan"), "where it stands: every stage, its key, its minutes")
+            (
+                command("compare.py", *argv, "--plan"),
+                "where it stands: every stage, its key, its minutes",
+                "seconds",
+            )
         ],
     )
 
@@ -133,7 +144,11 @@ def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         meaning="the archive holds stage records and result files, no datasets or checkpoints: commit it, "
         "and a new machine resumes the comparison from it, rerunning only what is not closed",
         next_steps=[
-            (command("compare.py", *rest, "--restore", cfg.archive), "resume on a machine without --out"),
+            (
+                command("compare.py", *rest, "--restore", cfg.archive),
+                "resume on a machine without --out",
+                "the open stages' time: its --plan estimates it",
+            ),
         ],
     )
 

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import UsageError, command, config_parser, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import UsageError, about, command, config_parser, finish, run, setup_logging  # noqa: E402
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.collectors.evaluate import EvalConfig
@@ -57,18 +57,31 @@ def ending(cfg: EvalConfig, results: dict) -> dict:
         f"seed(s)), {o['successes']} of {o['rollouts']} rollouts from the fixed init states; the std is over "
         "policy-noise streams of one policy, not over training seeds."
     )
+
+    def extend(seeds: int) -> list:
+        return [
+            "--policy", cfg.policy, "--suite", cfg.suite, "--rollouts-per-task", cfg.rollouts_per_task,
+            "--eval-seeds", seeds, "--reuse", out, "--out", f"{out}_{seeds}seeds",
+            *(["--tasks", *cfg.tasks] if cfg.tasks else []),
+        ]  # fmt: skip
+
     more = cfg.eval_seeds + 2
-    extend = [
-        "--policy", cfg.policy, "--suite", cfg.suite, "--rollouts-per-task", cfg.rollouts_per_task,
-        "--eval-seeds", more, "--reuse", out, "--out", f"{out}_{more}seeds",
-    ]  # fmt: skip
-    if cfg.tasks:
-        extend += ["--tasks", *cfg.tasks]
+    throughput = results.get("throughput") or {}
+    ran = max(1, o["rollouts"] - throughput.get("reused_rollouts", 0))
+    per_seed = (throughput.get("wall_s") or 0.0) / ran * o["rollouts"] / cfg.eval_seeds  # s per new seed
+    pace = "at this run's pace"
     return dict(
         done=f"evaluated {cfg.policy} on {cfg.suite} closed loop",
         outputs=outputs,
         meaning=meaning,
-        next_steps=[(command("evaluate.py", *extend), f"{more} eval seeds, these {cfg.eval_seeds} replayed")],
+        next_steps=[
+            (
+                command("evaluate.py", *extend(more)),
+                f"{more} eval seeds, these {cfg.eval_seeds} replayed",
+                about(2 * per_seed, pace),
+            ),
+            (command("evaluate.py", *extend(more - 1)), "quick: one more eval seed", about(per_seed, pace)),
+        ],  # fmt: skip
     )
 
 

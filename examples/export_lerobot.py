@@ -11,9 +11,10 @@ examples/import_demos.py --lerobot DIR --out data/goal_back.
 from __future__ import annotations
 
 import logging
+import time
 from argparse import BooleanOptionalAction
 
-from tclewm_rl.cli import ArgumentParser, add_dataset_argument, command, finish, run
+from tclewm_rl.cli import ArgumentParser, about, add_dataset_argument, command, finish, run
 
 CODECS = ("h264", "av1", "hevc", "lossless")  # tclewm_rl.data.lerobot.VIDEO_CODECS (not imported: --help)
 
@@ -58,13 +59,22 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data.lerobot import export_lerobot
 
+    t0 = time.perf_counter()
+
     out = export_lerobot(args.dataset, args.out, config=cfg, overwrite=args.overwrite, progress=args.progress)
+    wall = time.perf_counter() - t0
     back = f"{str(args.out).rstrip('/')}_back"
     finish(
         f"exported {args.dataset} as a LeRobot v3.0 dataset ({args.video_codec} video)",
         {"dataset": f"{out} (meta/, data/, videos/)"},
         "frames come back bit-exact only with --video-codec lossless; h264, av1 and hevc are lossy.",
-        [(command("import_demos.py", "--lerobot", args.out, "--out", back), "read it back")],
+        [
+            (
+                command("import_demos.py", "--lerobot", args.out, "--out", back),
+                "read it back",
+                about(wall, "(about as long as this export)"),
+            )
+        ],
     )
 
 

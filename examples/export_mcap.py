@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
-from tclewm_rl.cli import ArgumentParser, add_dataset_argument, command, finish, run
+from tclewm_rl.cli import ArgumentParser, about, add_dataset_argument, command, finish, run
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -38,6 +39,8 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import export_mcap, mcap_summary  # after argparse: --help stays instant
 
+    t0 = time.perf_counter()
+
     files = export_mcap(
         args.dataset,
         args.out,
@@ -47,6 +50,7 @@ def main(argv=None) -> None:
         episodes=args.episodes,
         overwrite=args.overwrite,
     )
+    wall = time.perf_counter() - t0
     summary = mcap_summary(files[0])
     print(f"wrote {len(files)} file(s), e.g. {files[0]}:")
     for topic, (schema, count) in sorted(summary.items()):
@@ -57,7 +61,13 @@ def main(argv=None) -> None:
         {"mcap": args.out if not args.per_episode else f"{args.out}/ ({len(files)} files)"},
         f"{len(summary)} topics, {'JPEG' if args.jpeg else 'PNG (lossless: round-trips exactly)'} images; "
         "open it in Foxglove (File > Open local file).",
-        [(command("import_demos.py", "--mcap", args.out, "--out", back), "and back into a dataset")],
+        [
+            (
+                command("import_demos.py", "--mcap", args.out, "--out", back),
+                "and back into a dataset",
+                about(wall, "(as long as this export)"),
+            )
+        ],
     )
 
 

@@ -11,7 +11,7 @@ import argparse
 import logging
 import os
 
-from tclewm_rl.cli import ArgumentParser, command, finish, run
+from tclewm_rl.cli import ArgumentParser, finish, run, train_wm_step
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -115,7 +115,7 @@ def main(argv=None) -> None:
         f"imported {ds.manifest['episodes']['count']} episodes of {len(tasks)} task(s)",
         {"dataset": f"{args.out} (manifest.json, storage/)"},
         f"tasks {tasks}; train/val episodes {n_train}/{n_val}.",
-        [(command("train_wm.py", *preset, "--data", args.out, "--out", wm_out), "a world model on it")],
+        train_wm_step(10_000 if preset else 1500, *preset, "--data", args.out, "--out", wm_out),
     )
 
 

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tclewm_rl.cli import ArgumentParser, command, finish, run
+from tclewm_rl.cli import ArgumentParser, finish, run, train_wm_step
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.analysis import MonteCarloConfig
@@ -91,7 +91,7 @@ def main(argv=None) -> dict:
         f"{result.argmin_var_eps:.2f} (the paper: about 0.6 and 0.2): Raw LeWM's objective is lowest where "
         "the residual variance is small next to the persistent one, while SIGReg on the centred residual "
         "cannot see var(c) at all.",
-        [(command("train_wm.py", "--method", "raw", "--out", "runs/wm_raw"), "a Raw LeWM encoder")],
+        train_wm_step(1500, "--method", "raw", "--out", "runs/wm_raw", out="runs/wm_raw_quick"),
     )
     return report
 

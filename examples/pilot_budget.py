@@ -52,6 +52,7 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
                 (
                     command("pilot_budget.py", *without_option(argv, "--arms")),
                     "both arms and the pilot's table",
+                    "the other arm's stages: about as long as this one's",
                 )
             ],
         )
@@ -75,8 +76,13 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
             (
                 command("compare.py", "--suite", cfg.suite, "--seeds", 3, "--preset", "decisive",
                         "--budget", root / "budget.json", "--out", root),
-                "the comparison at this budget",
-            )
+                "the comparison at this budget", "many CPU-hours: its --plan estimates them",
+            ),
+            (
+                command("compare.py", "--suite", cfg.suite, "--seeds", 3, "--preset", "decisive",
+                        "--budget", root / "budget.json", "--out", root, "--plan"),
+                "quick: that plan and its estimate first", "seconds",
+            ),
         ],
     )  # fmt: skip
 

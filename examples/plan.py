@@ -29,9 +29,10 @@ results.md and videos (the goal's views beside the rollout). Every option is a f
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
-from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option
+from tclewm_rl.cli import about, command, config_parser, finish, run, setup_logging, without_option
 
 CONFIG = "tclewm_rl.planning.protocol:PlanConfig"
 
@@ -69,7 +70,9 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.protocol == "task":
         return _task_protocol(cfg, out, list(sys.argv[1:] if argv is None else argv))
     # Plan: pairs per task and k, MPC and baselines on each, results in --out.
+    t0 = time.perf_counter()
     results = evaluate_goals(cfg)
+    wall = time.perf_counter() - t0
     sys.stdout.write((out / "results.md").read_text())
     parts = []
     for k, block in results["by_k"].items():
@@ -77,6 +80,12 @@ def main(argv: list[str] | None = None) -> dict:
         parts.append(f"k={k}: " + ", ".join(f"{m} {100 * v['success']:.0f} %" for m, v in s.items()))
     planned = f"planned with {cfg.wm_checkpoint}" if cfg.wm_checkpoint else "ran the baselines"
     more = ["--wm-checkpoint", cfg.wm_checkpoint] if cfg.wm_checkpoint else ["--methods", *cfg.methods]
+    # a pair at offset k costs about k/20 of one at k = 20 (its env steps and planning horizon scale with k)
+    this = cfg.pairs_per_task * sum(k / 20 for k in cfg.ks)
+
+    def when(pairs: int) -> str:
+        return about(wall * pairs * (20 / 20 + 40 / 20) / this, "at this run's pace")
+
     finish(
         done=f"{planned} ({', '.join(cfg.methods)}) on {cfg.suite} under the goal protocol",
         outputs={"results": f"{out / 'results.md'}, {out / 'results.json'}", "videos": str(out / "videos")},
@@ -84,7 +93,10 @@ def main(argv: list[str] | None = None) -> dict:
         "training-seed spread).",
         next_steps=[(command("plan.py", *more, "--suite", cfg.suite,
                              "--ks", 20, 40, "--pairs-per-task", 20, "--out", f"{out}_k20_k40"),
-                     "both offsets, more pairs")],
+                     "both offsets, more pairs", when(20)),
+                    (command("plan.py", *more, "--suite", cfg.suite,
+                             "--ks", 20, 40, "--pairs-per-task", 2, "--out", f"{out}_k20_k40_quick"),
+                     "quick: both offsets, 2 pairs per task", when(2))],
     )  # fmt: skip
     return results
 

@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
+from tclewm_rl.cli import REFERENCE_S, about, command, config_parser, finish, run, setup_logging
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.trainers.bc import TrainBCConfig
@@ -50,6 +50,29 @@ def _suite(dataset: str) -> str | None:
         return None
 
 
+def _tasks(dataset: str) -> int:
+    try:  # the dataset's task count (plain JSON; 0 when the manifest cannot be read)
+        return len(json.loads((Path(dataset) / "manifest.json").read_text())["tasks"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _seconds_per_rollout(ev: dict | None) -> float | None:
+    try:  # the closing check's wall time per rollout
+        res = json.loads(Path(ev["results"]).read_text())
+        return float(res["throughput"]["wall_s"]) / max(1, int(res["overall"]["rollouts"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _cache_size(cfg) -> str:
+    path = Path(cfg.cache_dir)
+    if cfg.encoder == "oracle" or not path.is_dir():
+        return ""
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    return f"{size / 1e6:.0f} MB"
+
+
 def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
     out = Path(cfg.out)
@@ -67,6 +90,9 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     ev = summary.get("eval")
     if ev:
         outputs["evaluation"] = ev["results"]
+    cache = _cache_size(cfg)
+    if cache:  # outside --out by default: shared by every BC run on the same dataset and encoder
+        outputs["token cache"] = f"{cfg.cache_dir} ({cache}; reused by later runs on this dataset + encoder)"
     mse = (summary.get("final_val") or {}).get("action_mse")
     parts = []
     if ev:
@@ -80,12 +106,17 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     suite = _suite(summary["dataset"])
     nxt = []
     if suite:
-        nxt.append(
-            (
-                command("evaluate.py", "--policy", out, "--suite", suite, "--out", out / "eval_full"),
-                "the evaluation protocol: 50 rollouts per task x 3 eval seeds",
-            )
-        )
+        per = _seconds_per_rollout(ev)
+        basis = "at the closing check's pace" if per else "on a 2-core CPU"
+        tasks = _tasks(summary["dataset"]) or 10
+        nxt += [
+            (command("evaluate.py", "--policy", out, "--out", out / "eval_full"),
+             f"the evaluation protocol: 50 rollouts per task x 3 eval seeds ({150 * tasks} rollouts)",
+             about(150 * tasks * (per or REFERENCE_S["rollout"]), basis)),
+            (command("evaluate.py", "--policy", out, "--rollouts-per-task", 5, "--eval-seeds", 1,
+                     "--out", out / "eval_quick"), f"quick: 5 rollouts per task ({5 * tasks})",
+             about(5 * tasks * (per or REFERENCE_S["rollout"]), basis)),
+        ]  # fmt: skip
     return dict(
         done=f"trained a BC policy on the {ENCODERS[cfg.encoder]} encoder, {summary['steps']} steps "
         f"({summary['precision']} on {summary['device']})",

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tclewm_rl.cli import command, config_parser, finish, run, setup_logging
+from tclewm_rl.cli import REFERENCE_S, about, command, config_parser, finish, plan_seconds, run, setup_logging
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.trainers.world_model import TrainWMConfig
@@ -58,6 +58,13 @@ def _suite(data: str, default: str) -> str:
         return default
 
 
+def _frames(data: str) -> int:
+    try:  # the dataset's frame count (plain JSON; 0 when the manifest cannot be read)
+        return int(sum(json.loads((Path(data) / "manifest.json").read_text())["episodes"]["lengths"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
 def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
     """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
     out = Path(cfg.out)
@@ -73,16 +80,26 @@ def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
         resume = [*argv, *([] if "--resume" in argv else ["--resume"])]
         return dict(done=done, outputs=outputs, next_steps=[(command("train_wm.py", *resume), "continue it")])
     bc_out = out.parent / ("bc" if out.name == "wm" else f"bc_{out.name}")
+    bc_steps = 40_000 if cfg.preset == "paper" else 20_000  # the BC presets' (tclewm_rl.trainers.bc)
+    frames = _frames(cfg.data)
+    analyze = ["--wm-checkpoint", out, "--data", cfg.data]
     nxt = [
-        (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder"),
-        (
-            command("analyze.py", "--checkpoint", out, "--data", cfg.data, "--out", out / "analysis"),
-            "its representation report",
-        ),
-    ]
+        (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder",
+         about(bc_steps * REFERENCE_S["bc_step"])),
+        (command("train_bc.py", "--wm-checkpoint", out, "--steps", 2000, "--eval-rollouts", 0, "--out",
+                 f"{bc_out}_quick"), "quick: 2,000 BC steps", about(2000 * REFERENCE_S["bc_step"])),
+        (command("analyze.py", *analyze, "--out", out / "analysis"), "its representation report",
+         about(frames * REFERENCE_S["analysis_frame"]) if frames else "time grows with the frames"),
+        (command("analyze.py", *analyze, "--max-frames", 3000, "--out", out / "analysis_quick"),
+         "quick: 3,000 frames", about(3000 * REFERENCE_S["analysis_frame"])),
+    ]  # fmt: skip
     if (Path(__file__).parent / "plan.py").is_file():
         suite = _suite(cfg.data, cfg.suite)
-        nxt.append((command("plan.py", "--wm-checkpoint", out, "--suite", suite), "plan with it"))
+        plan = ["--wm-checkpoint", out, "--suite", suite]
+        nxt.append((command("plan.py", *plan), "plan with it", about(plan_seconds(100))))
+        nxt.append((command("plan.py", *plan, "--pairs-per-task", 1, "--iterations", 5, "--candidates", 64,
+                            "--top-k", 8, "--out", "runs/plan_quick"), "quick: 1 pair per task, a small CEM",
+                    about(plan_seconds(10, iterations=5, candidates=64))))  # fmt: skip
     return dict(done=done, outputs=outputs, meaning=variance_sentence(metrics, cfg.window), next_steps=nxt)
 
 

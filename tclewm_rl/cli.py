@@ -44,8 +44,12 @@ from tclewm_rl.errors import TclewmError
 __all__ = [
     "ALIASES",
     "USER_ERRORS",
+    "REFERENCE_S",
     "ArgumentParser",
     "UsageError",
+    "about",
+    "plan_seconds",
+    "train_wm_step",
     "add_dataset_argument",
     "command",
     "config_parser",
@@ -314,6 +318,69 @@ def command(script: str, *args: Any) -> str:
     return " ".join(["python", f"examples/{script}", *(shlex.quote(str(a)) for a in args)])
 
 
+# Reference times of the steps a "next:" line suggests, measured on the project's 2-core AMD EPYC
+# (AVX2, fp32), for when this run measured nothing comparable: a cpu-preset world-model step (README,
+# speed table: 1,500 steps in 984.5 s), a cpu-preset BC step (20,000 steps in about 22 min at 2
+# threads: tclewm_rl.trainers.bc), one closed-loop rollout of a cpu-preset policy (1,500 rollouts in
+# about 3 h: issue 39), the representation report per frame (about 200 s per 3,000 frames:
+# docs/experiments.md), and one MPC start/goal pair at k = 20 (two planning calls of 3.13 CPU-s and
+# ~170 env steps of ~11 ms per method: docs/planning.md, whose planning calls scale with
+# iterations x candidates and with k).
+REFERENCE_S = {
+    "wm_step": 984.5 / 1500,
+    "bc_step": 22 * 60 / 20_000,
+    "rollout": 3 * 3600 / 1500,
+    "analysis_frame": 200 / 3000,
+    "demo": 112.7 / 60,  # one scripted-expert demonstration collected (README, speed table)
+    "planning_calls_k20": 2 * 3.13,  # LeWM's CEM, 30 iterations x 300 candidates
+    "pair_env_steps_k20": 170 * 0.011,
+}
+REFERENCE = "on a 2-core CPU"
+
+
+def train_wm_step(steps: int = 1500, *argv, out: str = "runs/wm_quick") -> list[tuple[str, str, str]]:
+    """The "next:" lines of a world-model training with ``argv``: the cpu preset's ``steps`` and a
+    200-step quick variant, each with its reference time."""
+    return [
+        (command("train_wm.py", *argv), "a world model on it", about(steps * REFERENCE_S["wm_step"])),
+        (
+            command(
+                "train_wm.py", *without_option(list(map(str, argv)), "--out"), "--steps", 200, "--out", out
+            ),
+            "quick: 200 steps",
+            about(200 * REFERENCE_S["wm_step"]),
+        ),
+    ]
+
+
+def plan_seconds(pairs: int, ks=(20,), methods: int = 4, iterations: int = 30, candidates: int = 300):
+    """Reference seconds of ``examples/plan.py`` on ``pairs`` start/goal pairs per k (all tasks).
+
+    Examples:
+        >>> round(plan_seconds(100) / 60)  # the defaults: 10 pairs x 10 tasks, k = 20, MPC + 3 baselines
+        23
+    """
+    cem = iterations * candidates / (30 * 300)
+    calls, steps = REFERENCE_S["planning_calls_k20"] * cem, methods * REFERENCE_S["pair_env_steps_k20"]
+    return pairs * sum((k / 20) * (calls + steps) for k in ks)
+
+
+def about(seconds: float, basis: str = REFERENCE) -> str:
+    """A rough duration for a "next:" line.
+
+    Examples:
+        >>> about(40), about(25 * 60), about(3.2 * 3600, "at this run's pace")
+        ('about 40 s on a 2-core CPU', 'about 25 min on a 2-core CPU', "about 3.2 h at this run's pace")
+    """
+    if seconds < 90:
+        text = f"about {max(1, round(seconds))} s"
+    elif seconds < 90 * 60:
+        text = f"about {round(seconds / 60)} min"
+    else:
+        text = f"about {seconds / 3600:.1f} h"
+    return f"{text} {basis}".strip()
+
+
 def finish(
     done: str,
     outputs: Mapping[str, Any],
@@ -328,8 +395,9 @@ def finish(
         done: what ran, one line (``"trained a TC-LeWM world model, 1500 steps"``).
         outputs: label -> path (or short text) of what it wrote: checkpoint, logs, results.
         meaning: what the headline numbers mean, one plain sentence (empty: none).
-        next_steps: ``(command, why)`` pairs, the commands to run next with this run's paths filled
-            in (build them with :func:`command`).
+        next_steps: ``(command, why)`` or ``(command, why, time)``: the commands to run next with this
+            run's paths filled in (build them with :func:`command`), each with how long it takes
+            (:func:`about`); a quick variant is a step of its own (``why`` starting "quick:").
 
     Examples:
         >>> import io
@@ -346,8 +414,9 @@ def finish(
     lines += [f"  {label:<{width}} {value}" for label, value in outputs.items()]
     if meaning:
         lines.append(f"  {meaning}")
-    for i, (cmd, why) in enumerate(next_steps):
-        lines.append(("next: " if i == 0 else "      ") + cmd + (f"   # {why}" if why else ""))
+    for i, (cmd, why, *when) in enumerate(next_steps):
+        note = "; ".join([why, *when]) if why else "; ".join(when)
+        lines.append(("next: " if i == 0 else "      ") + cmd + (f"   # {note}" if note else ""))
     text = "\n".join(lines)
     out = sys.stdout if stream is None else stream
     out.write(text + "\n")

@@ -267,3 +267,66 @@ def test_one_name_per_thing_across_the_scripts():
         ["--checkpoint", "a", "--wm-checkpoint", "b", "--data", "d", "--out", "o"]
     )
     assert analyze["checkpoints"] == ["a", "b"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Closing blocks: every "next:" line with a time, and a quick variant
+# ----------------------------------------------------------------------------------------------
+def _check_next(steps) -> None:
+    assert steps, "no next step"
+    for cmd, why, *when in steps:
+        assert cmd.startswith("python examples/") and len(when) == 1 and when[0], (cmd, why, when)
+    assert any(why.startswith("quick:") for _, why, *_ in steps), steps
+
+
+def test_next_steps_carry_a_time_and_a_quick_variant(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "manifest.json").write_text(json.dumps({"suite": "spatial", "tasks": ["a", "b"], "episodes": {
+        "lengths": [100, 120]}}))  # fmt: skip
+    wm = _example("train_wm")
+    cfg = wm.parse(["--data", str(data), "--out", str(tmp_path / "wm")])
+    final = {"var_persistent": 1.0, "var_residual": 1.0}
+    summary = {"checkpoint": "c.pt", "steps": cfg.steps, "train_wall_s_this_session": 10.0,
+               "precision": "fp32", "device": "cpu", "final_val": final}  # fmt: skip
+    end = wm.ending(cfg, summary, [])
+    _check_next(end["next_steps"])
+    assert "about 22 min on a 2-core CPU" in end["next_steps"][0][2]  # 20,000 cpu-preset BC steps
+    bc = _example("train_bc")
+    cfg = bc.parse(
+        ["--wm-checkpoint", "w", "--out", str(tmp_path / "bc"), "--cache-dir", str(tmp_path / "tc")]
+    )
+    (tmp_path / "tc" / "entry").mkdir(parents=True)
+    (tmp_path / "tc" / "entry" / "tokens.bin").write_bytes(b"0" * 3_000_000)
+    summary = {"checkpoint": "c.pt", "steps": cfg.steps, "precision": "fp32", "device": "cpu",
+               "dataset": str(data)}  # fmt: skip
+    end = bc.ending(cfg, summary, [])
+    _check_next(end["next_steps"])
+    assert end["outputs"]["token cache"].startswith(f"{tmp_path / 'tc'} (3 MB;")  # outside --out: named
+    assert (
+        "(300 rollouts)" in end["next_steps"][0][1]
+        and end["next_steps"][0][2] == "about 36 min on a 2-core CPU"
+    )
+    ev = _example("evaluate")
+    cfg = ev.parse(
+        ["--policy", "expert", "--suite", "smoke", "--rollouts-per-task", "2", "--eval-seeds", "1"]
+    )
+    o = {"success_mean": 0.5, "success_std": 0.0, "successes": 4, "rollouts": 8}
+    end = ev.ending(cfg, {"overall": o, "throughput": {"wall_s": 80.0, "reused_rollouts": 0}})
+    _check_next(end["next_steps"])
+    assert [s[2] for s in end["next_steps"]] == [
+        "about 3 min at this run's pace",
+        "about 80 s at this run's pace",
+    ]
+
+
+def test_plan_with_baselines_only_says_so_and_shows_progress(tmp_path):
+    args = ["--suite", "smoke", "--tasks", "open_drawer", "--methods", "noop", "--pairs-per-task", 1]
+    res = _run("plan", *args, "--videos", 0, "--threads", 1, "--out", tmp_path / "plan")
+    assert res.returncode == 0, res.stderr[-3000:]
+    done = next(line for line in res.stdout.splitlines() if line.startswith("done: "))
+    assert done.startswith("done: ran the baselines (noop) on smoke") and "planned with  on" not in res.stdout
+    nxt = next(line for line in res.stdout.splitlines() if line.startswith("next: "))
+    assert "--wm-checkpoint" not in nxt and "--methods noop" in nxt and "at this run's pace" in nxt
+    assert "plan smoke" in res.stderr and "pair" in res.stderr  # the progress bar
+    assert "\x1b[" not in res.stdout  # no coloured log line among the results

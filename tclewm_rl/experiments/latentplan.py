@@ -67,8 +67,17 @@ PLANNING_FORMAT = "tclewm-rl/latentplan/1"
 PLANNING_BASELINES = ("noop", "random", "replay")
 R2_MAX_K = 5  # open-loop R² for k = 1..5 action blocks (issue 23, item 7)
 PLANNING_SEED = 0  # the pairs' replays and t0 draws, the planner's and the random baseline's noise
-# PlanConfig fields that never change a result (paths, I/O, resumption, threads)
-_PLAN_NON_KEY = {"wm_checkpoint", "out", "overwrite", "resume", "threads", "videos", "video_scale"}
+# PlanConfig fields that never change a result (paths, I/O, resumption, threads, the progress bar)
+_PLAN_NON_KEY = {
+    "wm_checkpoint",
+    "out",
+    "overwrite",
+    "resume",
+    "threads",
+    "videos",
+    "video_scale",
+    "progress",
+}
 # the whole-task protocol's fields (plan.py --protocol task): the goal protocol's stages never use them
 _PLAN_NON_KEY |= {"protocol", "rollouts_per_task", "max_steps", "workers"}
 # the planner's speed options: the comparison leaves them at their defaults (eager, one worker, fp32)

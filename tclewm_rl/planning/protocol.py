@@ -103,6 +103,7 @@ class PlanConfig:
         "keep the per-pair records of an unfinished run of the same settings in --out (records.jsonl) "
         "and run only the pairs they lack",
     )
+    progress: bool = _f(True, "show a progress bar (pairs done of all k x tasks x pairs)")
 
     def __post_init__(self):
         if self.methods is None:
@@ -249,10 +250,13 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
     from tclewm_rl.config import machine_info
     from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
     from tclewm_rl.planning.mpc import make_mpc_actor
+    from tclewm_rl.progress import progress_bar
 
     t_start = time.perf_counter()
     results: dict[str, Any] = {"config": cfg.to_dict(), "machine": machine_info(device), "by_k": {}}
     videos: list[str] = []
+    bar = progress_bar(total=len(cfg.ks) * len(tasks) * cfg.pairs_per_task, desc=f"plan {cfg.suite}",
+                       unit="pair", disable=not cfg.progress)  # fmt: skip
     for k in cfg.ks:
         H = cfg.horizon or (max(1, math.ceil(k / frame_skip)) if frame_skip else 0)
         actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
@@ -270,6 +274,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                 counts["replays"] += c["replays"]
                 counts["too_short"] += c["too_short"]
                 counts["pairs"] += len(pairs)
+                bar.update(cfg.pairs_per_task - len(pairs))  # init states without a pair at this k
                 for j, pair in enumerate(pairs):
                     goal_latent = None
                     kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
@@ -307,6 +312,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                         log_file.write(json.dumps(rec, default=str) + "\n")
                         log_file.flush()
                     counts["solved_at_start"] += int(bool(solved0))
+                    bar.update(1)
             finally:
                 env.close()
             log.info(
