@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option  # noqa: E402
+from tclewm_rl.cli import about, command, config_parser, finish, run, setup_logging, without_option  # noqa: E402
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.experiments.comparison import CompareConfig
@@ -153,12 +153,39 @@ def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
     )
 
 
+def _say_how_long(cfg: CompareConfig) -> float | None:
+    """Before a run starts: its stages to run and their time (the --plan estimate); a warning over an
+    hour, or where some stage has no estimate."""
+    import dataclasses
+    import logging
+
+    from tclewm_rl.experiments.comparison import run_comparison
+    from tclewm_rl.experiments.scheduler import time_left_s
+
+    events = run_comparison(dataclasses.replace(cfg, plan=True))["stages"]  # writes nothing
+    todo = sum(e["status"] != "cached" for e in events)
+    sec = time_left_s(events)
+    log = logging.getLogger("compare")
+    what = f"{todo} of {len(events)} stage(s) to run, " + (
+        f"{about(sec)} of stage time" if sec is not None else "some without a time estimate"
+    )
+    if sec is None or sec > 3600:
+        log.warning("%s: this runs for a long time; `--plan` lists every stage with its estimate, "
+                    "`--preset cpu` or `--stage collect` runs less, Ctrl-C stops it (a re-run resumes)",
+                    what)  # fmt: skip
+    elif todo:
+        log.info("%s", what)
+    return sec
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
     from tclewm_rl.experiments.comparison import run_comparison
 
+    if not (cfg.plan or cfg.archive or cfg.restore):  # what it is about to start, in time
+        _say_how_long(cfg)
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
     md = os.path.join(cfg.out, "results.md")

@@ -40,6 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from tclewm_rl.errors import TclewmError
+from tclewm_rl.estimates import REFERENCE, REFERENCE_S, plan_seconds
 
 __all__ = [
     "ALIASES",
@@ -318,51 +319,14 @@ def command(script: str, *args: Any) -> str:
     return " ".join(["python", f"examples/{script}", *(shlex.quote(str(a)) for a in args)])
 
 
-# Reference times of the steps a "next:" line suggests, measured on the project's 2-core AMD EPYC
-# (AVX2, fp32), for when this run measured nothing comparable: a cpu-preset world-model step (README,
-# speed table: 1,500 steps in 984.5 s), a cpu-preset BC step (20,000 steps in about 22 min at 2
-# threads: tclewm_rl.trainers.bc), one closed-loop rollout of a cpu-preset policy (1,500 rollouts in
-# about 3 h: issue 39), the representation report per frame (about 200 s per 3,000 frames:
-# docs/experiments.md), and one MPC start/goal pair at k = 20 (two planning calls of 3.13 CPU-s and
-# ~170 env steps of ~11 ms per method: docs/planning.md, whose planning calls scale with
-# iterations x candidates and with k).
-REFERENCE_S = {
-    "wm_step": 984.5 / 1500,
-    "bc_step": 22 * 60 / 20_000,
-    "rollout": 3 * 3600 / 1500,
-    "analysis_frame": 200 / 3000,
-    "demo": 112.7 / 60,  # one scripted-expert demonstration collected (README, speed table)
-    "planning_calls_k20": 2 * 3.13,  # LeWM's CEM, 30 iterations x 300 candidates
-    "pair_env_steps_k20": 170 * 0.011,
-}
-REFERENCE = "on a 2-core CPU"
-
-
 def train_wm_step(steps: int = 1500, *argv, out: str = "runs/wm_quick") -> list[tuple[str, str, str]]:
     """The "next:" lines of a world-model training with ``argv``: the cpu preset's ``steps`` and a
     200-step quick variant, each with its reference time."""
     return [
         (command("train_wm.py", *argv), "a world model on it", about(steps * REFERENCE_S["wm_step"])),
-        (
-            command(
-                "train_wm.py", *without_option(list(map(str, argv)), "--out"), "--steps", 200, "--out", out
-            ),
-            "quick: 200 steps",
-            about(200 * REFERENCE_S["wm_step"]),
-        ),
-    ]
-
-
-def plan_seconds(pairs: int, ks=(20,), methods: int = 4, iterations: int = 30, candidates: int = 300):
-    """Reference seconds of ``examples/plan.py`` on ``pairs`` start/goal pairs per k (all tasks).
-
-    Examples:
-        >>> round(plan_seconds(100) / 60)  # the defaults: 10 pairs x 10 tasks, k = 20, MPC + 3 baselines
-        23
-    """
-    cem = iterations * candidates / (30 * 300)
-    calls, steps = REFERENCE_S["planning_calls_k20"] * cem, methods * REFERENCE_S["pair_env_steps_k20"]
-    return pairs * sum((k / 20) * (calls + steps) for k in ks)
+        (command("train_wm.py", *without_option(list(map(str, argv)), "--out"), "--steps", 200, "--out", out),
+         "quick: 200 steps", about(200 * REFERENCE_S["wm_step"])),
+    ]  # fmt: skip
 
 
 def about(seconds: float, basis: str = REFERENCE) -> str:

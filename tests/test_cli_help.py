@@ -330,3 +330,25 @@ def test_plan_with_baselines_only_says_so_and_shows_progress(tmp_path):
     assert "--wm-checkpoint" not in nxt and "--methods noop" in nxt and "at this run's pace" in nxt
     assert "plan smoke" in res.stderr and "pair" in res.stderr  # the progress bar
     assert "\x1b[" not in res.stdout  # no coloured log line among the results
+
+
+def test_compare_plan_estimates_every_stage_and_a_long_run_says_so(tmp_path, caplog):
+    # No stage finished yet: every stage's time comes from the presets' reference times, and the
+    # default single-task comparison on the long suite (341 stages) warns before it starts.
+    import logging
+
+    from tclewm_rl.experiments.comparison import run_comparison
+
+    compare = _example("compare")
+    cfg = compare.parse(
+        ["--setting", "single-task", "--suite", "long", "--preset", "cpu", "--out", str(tmp_path)]
+    )
+    plan = run_comparison(__import__("dataclasses").replace(cfg, plan=True))["plan"]
+    rows = [r for r in plan.splitlines() if r.startswith("| to do")]
+    assert len(rows) > 300 and all(r.rstrip(" |").split("|")[-1].strip().startswith("~") for r in rows), rows[
+        :3
+    ]
+    assert "no estimate yet" not in plan and "Left: about" in plan
+    with caplog.at_level(logging.INFO, logger="compare"):
+        sec = compare._say_how_long(cfg)
+    assert sec > 3600 and "this runs for a long time" in caplog.text and not (tmp_path / "stages").exists()

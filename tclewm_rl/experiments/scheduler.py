@@ -15,11 +15,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from tclewm_rl.estimates import REFERENCE, stage_seconds
 from tclewm_rl.experiments.stage_cache import StageBusy, StageCache
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BUSY_POLL_S", "Job", "plan_markdown", "run_jobs"]
+__all__ = ["BUSY_POLL_S", "Job", "plan_markdown", "run_jobs", "time_left_s"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,8 @@ def plan_markdown(events: list[dict]) -> str:
     for e in events:
         status = "done" if e["status"] == "cached" else e["status"]
         minutes = f"{e['seconds'] / 60:.1f}" if e["status"] == "cached" and e.get("seconds") else ""
+        ref = stage_seconds(e["stage"], e.get("config") or {}) if status != "done" else None
+        minutes = minutes or (f"~{ref / 60:.0f}" if ref is not None else "")  # ~: the reference estimate
         lines.append(f"| {status} | {e['stage']} | {e['label'] or '-'} | {e['key']} | {minutes} |")
     counts = collections.Counter("done" if e["status"] == "cached" else e["status"] for e in events)
     lines += ["", ", ".join(f"{n} {st}" for st, n in counts.items())]
@@ -80,19 +83,50 @@ def plan_markdown(events: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _time_left(events: list[dict]) -> str | None:
-    """A rough estimate of the stage time the unfinished stages need: per stage kind, the median
-    seconds of its finished stages (as recorded where they ran) times the number left."""
+def time_left_s(events: list[dict]) -> float | None:
+    """Seconds of stage time the unfinished stages need (:func:`_time_left`'s sum, reference estimates
+    included); None when some stage has no estimate."""
+    done = _finished_seconds(events)
+    total = 0.0
+    for e in events:
+        if e["status"] == "cached":
+            continue
+        sec = statistics.median(done[e["stage"]]) if e["stage"] in done else None
+        sec = sec if sec is not None else stage_seconds(e["stage"], e.get("config") or {})
+        if sec is None:
+            return None
+        total += sec
+    return total
+
+
+def _finished_seconds(events: list[dict]) -> dict[str, list[float]]:
     done: dict[str, list[float]] = collections.defaultdict(list)
     for e in events:
         if e["status"] == "cached" and e.get("seconds"):
             done[e["stage"]].append(float(e["seconds"]))
+    return done
+
+
+def _time_left(events: list[dict]) -> str | None:
+    """A rough estimate of the stage time the unfinished stages need: per stage kind, the median
+    seconds of its finished stages (as recorded where they ran) times the number left; for a kind
+    none of whose stages finished, each stage's reference estimate from its config
+    (:func:`tclewm_rl.estimates.stage_seconds`, the project's 2-core CPU)."""
+    done = _finished_seconds(events)
     left = [e["stage"] for e in events if e["status"] != "cached"]
     if not left:
         return None
     known = [k for k in left if k in done]
-    unknown = collections.Counter(k for k in left if k not in done)
+    refs = [(e["stage"], stage_seconds(e["stage"], e.get("config") or {}))
+            for e in events if e["status"] != "cached" and e["stage"] not in done]  # fmt: skip
+    unknown = collections.Counter(k for k, sec in refs if sec is None)
     parts = []
+    estimated = [sec for _, sec in refs if sec is not None]
+    if estimated:
+        parts.append(
+            f"about {sum(estimated) / 3600:.1f} h for {len(estimated)} stage(s) none of whose kind finished "
+            f"(reference times {REFERENCE}, cpu model sizes: tclewm_rl.estimates)"
+        )
     if known:
         sec = sum(statistics.median(done[k]) for k in known)
         parts.append(

@@ -403,6 +403,8 @@ class StageCache:
             "status": rec["status"],
             "seconds": rec.get("seconds"),
         }
+        if self.plan:  # what --plan estimates an unfinished stage's time from (experiments.scheduler)
+            ev["config"] = rec.get("config")
         self.events.append(ev)
         self.graph[f"{rec['stage']}-{rec['key']}"] = {
             "stage": rec["stage"],
