@@ -1,14 +1,16 @@
 r"""Closed-loop evaluation of a BC policy (or the scripted experts) from the fixed init states.
 
-    python examples/evaluate.py --policy runs/bc --out runs/bc/eval_full   # the suite the policy records
+    python examples/evaluate.py --policy runs/bc --suite spatial --out runs/bc/eval_full
     python examples/evaluate.py --policy runs/bc --suite spatial --tasks pick_block_next_to_can \
         --rollouts-per-task 10 --eval-seeds 1 --workers 2 --out runs/eval_quick
     python examples/evaluate.py --policy expert --suite smoke --rollouts-per-task 5 --out runs/eval_expert
 
-Writes results.json, results.md (per-task success mean ± std over eval seeds; grasp rate and
-placement given grasp over the tasks with a lift stage, n/a for the others) and --videos mp4s per
-task. Each rollout's policy noise is seeded from (--seed, task, eval seed, init state), so reruns
-repeat every rollout whatever --workers is. Every option is a field of
+--suite defaults to the suite the policy was trained on, as its checkpoint records it (a policy
+evaluated on another suite is refused with the suite it was trained on). Writes results.json,
+results.md (per-task success mean ± std over eval seeds; grasp rate and placement given grasp over
+the tasks with a lift stage, n/a for the others) and --videos mp4s per task. Each rollout's policy
+noise is seeded from (--seed, task, eval seed, init state), so reruns repeat every rollout whatever
+--workers is. Every option is a field of
 ``tclewm_rl.collectors.evaluate.EvalConfig``.
 """
 

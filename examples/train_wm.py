@@ -83,23 +83,28 @@ def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
     bc_steps = 40_000 if cfg.preset == "paper" else 20_000  # the BC presets' (tclewm_rl.trainers.bc)
     frames = _frames(cfg.data)
     analyze = ["--wm-checkpoint", out, "--data", cfg.data]
+    quick = [
+        (command("train_bc.py", "--wm-checkpoint", out, "--steps", 2000, "--eval-rollouts", 0, "--out",
+                 f"{bc_out}_quick"), "quick: 2,000 BC steps", about(2000 * REFERENCE_S["bc_step"])),
+        (command("analyze.py", *analyze, "--max-frames", 3000, "--out", out / "analysis_quick"),
+         "quick: a 3,000-frame report", about(3000 * REFERENCE_S["analysis_frame"])),
+    ]  # fmt: skip
     nxt = [
         (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder",
          about(bc_steps * REFERENCE_S["bc_step"])),
-        (command("train_bc.py", "--wm-checkpoint", out, "--steps", 2000, "--eval-rollouts", 0, "--out",
-                 f"{bc_out}_quick"), "quick: 2,000 BC steps", about(2000 * REFERENCE_S["bc_step"])),
         (command("analyze.py", *analyze, "--out", out / "analysis"), "its representation report",
          about(frames * REFERENCE_S["analysis_frame"]) if frames else "time grows with the frames"),
-        (command("analyze.py", *analyze, "--max-frames", 3000, "--out", out / "analysis_quick"),
-         "quick: 3,000 frames", about(3000 * REFERENCE_S["analysis_frame"])),
     ]  # fmt: skip
     if (Path(__file__).parent / "plan.py").is_file():
         suite = _suite(cfg.data, cfg.suite)
         plan = ["--wm-checkpoint", out, "--suite", suite]
         nxt.append((command("plan.py", *plan), "plan with it", about(plan_seconds(100))))
-        nxt.append((command("plan.py", *plan, "--pairs-per-task", 1, "--iterations", 5, "--candidates", 64,
-                            "--top-k", 8, "--out", "runs/plan_quick"), "quick: 1 pair per task, a small CEM",
-                    about(plan_seconds(10, iterations=5, candidates=64))))  # fmt: skip
+        small = ["--pairs-per-task", 1, "--iterations", 5, "--candidates", 64, "--top-k", 8]
+        when = about(plan_seconds(10, iterations=5, candidates=64))
+        quick.append(
+            (command("plan.py", *plan, *small, "--out", "runs/plan_quick"), "quick: 1 pair per task", when)
+        )
+    nxt += quick  # the full steps first, then their quick variants
     return dict(done=done, outputs=outputs, meaning=variance_sentence(metrics, cfg.window), next_steps=nxt)
 
 
