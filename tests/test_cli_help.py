@@ -195,6 +195,11 @@ def test_every_example_in_every_help_is_a_valid_command(runs, monkeypatch):
     assert named >= 30
     # the suite the policy recorded fills --suite in: evaluate.py --policy runs/bc --out ...
     assert _example("evaluate").parse(["--policy", "runs/bc"]).suite == "spatial"
+    # another suite: refused with the suite it was trained on (not as ten unknown task names)
+    from tclewm_rl.collectors.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="the policy was trained on suite 'spatial', not 'goal'"):
+        evaluate(_example("evaluate").parse(["--policy", "runs/bc", "--suite", "goal", "--out", "e"]))
 
 
 def _run(script: str, *args) -> subprocess.CompletedProcess:

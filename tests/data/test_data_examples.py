@@ -35,6 +35,13 @@ def test_export_then_import_mcap_cli(tmp_path, dataset):
     assert res.returncode == 0, res.stderr
     back = DemoDataset.open(tmp_path / "back", verify="full")
     assert torch.equal(back.data[K.PIXELS_AGENTVIEW], dataset.data[K.PIXELS_AGENTVIEW])
+    assert "\x1b[" not in res.stdout  # torchrl's coloured log lines go to stderr, not among the results
+    # one episode of the two tasks: the closing block counts the tasks the episodes hold
+    res = _run("export_mcap.py", "--data", dataset.path, "--episodes", 0, "--out", tmp_path / "one.mcap")
+    assert res.returncode == 0, res.stderr
+    res = _run("import_demos.py", "--mcap", tmp_path / "one.mcap", "--out", tmp_path / "one")
+    assert res.returncode == 0, res.stderr
+    assert "done: imported 1 episodes of 1 task(s)" in res.stdout, res.stdout
 
 
 def test_import_hdf5_cli(tmp_path):
