@@ -10,17 +10,12 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import imageio.v2 as imageio
-import numpy as np
-import torch
+from tclewm_rl.cli import REFERENCE_S, ArgumentParser, about, command, finish, run
 
-from tclewm_rl.cli import command, finish, run
-from tclewm_rl.collectors.video import text_lines
-from tclewm_rl.envs import list_suites, list_tasks, make_env, make_expert
-from tclewm_rl.envs.core import SUPPORTED_IMAGE_SIZES
-from tclewm_rl.envs.init_states import init_state_path
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    import numpy as np
 
 logger = logging.getLogger("render_contact_sheet")
 VIEWS = ("agentview", "wrist")
@@ -28,6 +23,11 @@ VIEWS = ("agentview", "wrist")
 
 def initial_frames(suite: str, task: str, size: int) -> np.ndarray:
     """[H, 2W, 3] agentview | wrist of the task's first evaluation state (seed 0 if none)."""
+    import numpy as np
+
+    from tclewm_rl.envs import make_env
+    from tclewm_rl.envs.init_states import init_state_path
+
     env = make_env(suite, task, image_size=size, seed=0)
     kw = {"init_state_index": 0} if init_state_path(suite, task).exists() else {}
     td = env.reset(**kw)
@@ -39,6 +39,11 @@ def initial_frames(suite: str, task: str, size: int) -> np.ndarray:
 def label(img: np.ndarray, text: str, n_lines: int) -> np.ndarray:
     """``img`` under a caption: ``text`` wrapped to the tile's width in ``n_lines`` lines (never cut
     mid-name: two long tasks used to read the same), and each view's name over its half."""
+    import cv2
+    import numpy as np
+
+    from tclewm_rl.collectors.video import text_lines
+
     scale = 0.42
     line_h = 15
     width = img.shape[1]
@@ -64,6 +69,11 @@ def label(img: np.ndarray, text: str, n_lines: int) -> np.ndarray:
 
 
 def contact_sheet(suites: list[str], size: int, cols: int, max_tasks: int | None = None) -> np.ndarray:
+    import numpy as np
+
+    from tclewm_rl.collectors.video import text_lines
+    from tclewm_rl.envs import list_tasks
+
     frames = []
     for suite in suites:
         for task in list_tasks(suite)[:max_tasks]:
@@ -84,6 +94,11 @@ def contact_sheet(suites: list[str], size: int, cols: int, max_tasks: int | None
 
 
 def expert_video(suite: str, task: str, size: int, path: Path, seed: int = 0) -> bool:
+    import imageio.v2 as imageio
+    import torch
+
+    from tclewm_rl.envs import make_env, make_expert
+
     env = make_env(suite, task, image_size=size, seed=seed)
     td = env.rollout(env.max_steps, make_expert(env, seed=seed))
     frames = torch.cat([td["next", "pixels", "agentview"], td["next", "pixels", "wrist"]], dim=-1)
@@ -94,16 +109,20 @@ def expert_video(suite: str, task: str, size: int, path: Path, seed: int = 0) ->
 
 def parse(argv=None) -> argparse.Namespace:
     """The validated options of this command line; runs nothing."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("outputs/contact_sheet"), help="output directory")
-    parser.add_argument("--suites", nargs="+", default=None, help="suites (default: all benchmark suites)")
-    parser.add_argument("--size", type=int, default=128, help="image size per view")
+    parser.add_argument("--suite", nargs="+", default=None, dest="suites", help="suites (default: all)")
+    parser.add_argument("--image-size", type=int, default=128, dest="size", help="image size per view")
+    parser.add_alias("--suite", "--suites")
+    parser.add_alias("--image-size", "--size")
     parser.add_argument("--cols", type=int, default=5, help="tasks per row")
     parser.add_argument("--max-tasks", type=int, default=None, help="at most this many tasks per suite")
     parser.add_argument("--videos", action="store_true", help="also write one expert rollout MP4 per suite")
     args = parser.parse_args(argv)
+    from tclewm_rl.envs.core import SUPPORTED_IMAGE_SIZES
+
     if args.size not in SUPPORTED_IMAGE_SIZES:
-        parser.error(f"--size {args.size} is not a camera size; choose one of {SUPPORTED_IMAGE_SIZES}")
+        parser.error(f"--image-size {args.size} is not a camera size; choose one of {SUPPORTED_IMAGE_SIZES}")
     if args.cols < 1:
         parser.error(f"--cols {args.cols} must be >= 1")
     return args
@@ -112,6 +131,11 @@ def parse(argv=None) -> argparse.Namespace:
 def main(argv=None) -> None:
     args = parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    import imageio.v2 as imageio
+    import torch
+
+    from tclewm_rl.envs import list_suites, list_tasks
+
     torch.set_num_threads(1)
     suites = args.suites or list_suites()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +158,26 @@ def main(argv=None) -> None:
         f"rendered the initial frames of {len(suites)} suite(s), agentview | wrist at {args.size} px",
         outputs,
         "each tile is a task's first evaluation init state from both cameras.",
-        [(command("collect_demos.py", "--suite", suite, "--out", f"data/{suite}"), "its demonstrations")],
+        [
+            (
+                command("collect_demos.py", "--suite", suite, "--out", f"data/{suite}"),
+                "its demonstrations",
+                about(50 * len(list_tasks(suite)) * REFERENCE_S["demo"]),
+            ),
+            (
+                command(
+                    "collect_demos.py",
+                    "--suite",
+                    suite,
+                    "--demos-per-task",
+                    2,
+                    "--out",
+                    f"data/{suite}_quick",
+                ),
+                "quick: 2 per task",
+                about(2 * len(list_tasks(suite)) * REFERENCE_S["demo"]),
+            ),
+        ],  # fmt: skip
     )
 
 
