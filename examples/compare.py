@@ -1,4 +1,4 @@
-"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
+r"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → evaluation → analyses → report.
 
     python examples/compare.py --suite spatial --suite goal --seeds 3 --out ~/runs/decisive
         # the default (decisive) preset: the budget the project's pilot chose (README)
@@ -36,19 +36,21 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
+from tclewm_rl.cli import about, command, config_parser, finish, run, setup_logging, without_option  # noqa: E402
+
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.experiments.comparison import CompareConfig
+
+CONFIG = "tclewm_rl.experiments.comparison:CompareConfig"
 
 
 def parse(argv: list[str] | None = None) -> CompareConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(CompareConfig, description=__doc__, skip=("suite",))
+    parser = config_parser(CONFIG, description=__doc__, skip=("suite",), argv=argv)
     # --suite a --suite b and --suite a b both work
     parser.add_argument(
         "--suite",
@@ -61,6 +63,9 @@ def parse(argv: list[str] | None = None) -> CompareConfig:
     args = parser.parse_args(argv)
     if not args.suite:
         parser.error("--suite is required (e.g. --suite goal)")
+    from tclewm_rl.config import config_from_args
+    from tclewm_rl.experiments.comparison import CompareConfig
+
     # Create config: defaults, then what was given on the command line.
     return config_from_args(CompareConfig(suite=args.suite), args)
 
@@ -79,7 +84,14 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         return dict(
             done=f"ran the comparison's stages up to {cfg.stage!r} ({ran} run, the rest cached)",
             outputs={"stages": root / "stages"},
-            next_steps=[(command("compare.py", *rest), "the remaining stages and the report")],
+            next_steps=[
+                (
+                    command("compare.py", *rest),
+                    "the remaining stages and the report",
+                    "its --plan estimates the time",
+                ),
+                (command("compare.py", *rest, "--plan"), "quick: that estimate", "seconds"),
+            ],  # fmt: skip
         )
     meaning = "results.md lists each arm's success with its 95 % CI and every difference with its CI and p."
     try:  # the headline: the first difference (TC vs its Raw partner), averaged over suites
@@ -111,7 +123,11 @@ def ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         },
         meaning=meaning,
         next_steps=[
-            (command("compare.py", *argv, "--plan"), "where it stands: every stage, its key, its minutes")
+            (
+                command("compare.py", *argv, "--plan"),
+                "where it stands: every stage, its key, its minutes",
+                "seconds",
+            )
         ],
     )
 
@@ -128,15 +144,48 @@ def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
         meaning="the archive holds stage records and result files, no datasets or checkpoints: commit it, "
         "and a new machine resumes the comparison from it, rerunning only what is not closed",
         next_steps=[
-            (command("compare.py", *rest, "--restore", cfg.archive), "resume on a machine without --out"),
+            (
+                command("compare.py", *rest, "--restore", cfg.archive),
+                "resume on a machine without --out",
+                "the open stages' time: its --plan estimates it",
+            ),
         ],
     )
+
+
+def _say_how_long(cfg: CompareConfig) -> float | None:
+    """Before a run starts: its stages to run and their time (the --plan estimate); a warning over an
+    hour, or where some stage has no estimate."""
+    import dataclasses
+    import logging
+
+    from tclewm_rl.experiments.comparison import run_comparison
+    from tclewm_rl.experiments.scheduler import time_left_s
+
+    events = run_comparison(dataclasses.replace(cfg, plan=True))["stages"]  # writes nothing
+    todo = sum(e["status"] != "cached" for e in events)
+    sec = time_left_s(events)
+    log = logging.getLogger("compare")
+    what = f"{todo} of {len(events)} stage(s) to run, " + (
+        f"{about(sec)} of stage time" if sec is not None else "some without a time estimate"
+    )
+    if sec is None or sec > 3600:
+        log.warning("%s: this runs for a long time; `--plan` lists every stage with its estimate, "
+                    "`--preset cpu` or `--stage collect` runs less, Ctrl-C stops it (a re-run resumes)",
+                    what)  # fmt: skip
+    elif todo:
+        log.info("%s", what)
+    return sec
 
 
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.experiments.comparison import run_comparison
+
+    if not (cfg.plan or cfg.archive or cfg.restore):  # what it is about to start, in time
+        _say_how_long(cfg)
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)
     md = os.path.join(cfg.out, "results.md")

@@ -1,7 +1,7 @@
 """Export a demonstration dataset to MCAP for Foxglove.
 
-    python examples/export_mcap.py data/goal --out data/goal.mcap
-    python examples/export_mcap.py data/goal --out data/goal_mcap --per-episode --jpeg
+    python examples/export_mcap.py --data data/goal --out data/goal.mcap
+    python examples/export_mcap.py --data data/goal --out data/goal_mcap --per-episode --jpeg
 
 Open the file(s) in Foxglove (File > Open local file): Image panels on /camera/agentview/image and
 /camera/wrist/image, a Plot panel on /robot/action.action[0..6] or /robot/joint_states.position,
@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
-from tclewm_rl.cli import command, finish, run
+from tclewm_rl.cli import ArgumentParser, about, add_dataset_argument, command, finish, run
 
 
 def parse(argv=None) -> argparse.Namespace:
     """The validated options of this command line; runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    parser = ArgumentParser(description=__doc__)
+    add_dataset_argument(parser)
     parser.add_argument("--out", required=True, help="output .mcap file, or a directory with --per-episode")
     parser.add_argument("--per-episode", action="store_true", help="one file per episode")
     parser.add_argument("--jpeg", action="store_true", help="JPEG images instead of lossless PNG")
@@ -29,6 +28,7 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, nargs="*", default=None, help="episode ids (default: all)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     args = parser.parse_args(argv)
+    args.dataset = args.data  # the exporters' name for it below
     if not 0 <= args.jpeg_quality <= 100:
         parser.error(f"--jpeg-quality {args.jpeg_quality} must be in 0..100 (OpenCV's JPEG quality)")
     return args
@@ -39,6 +39,8 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tclewm_rl.data import export_mcap, mcap_summary  # after argparse: --help stays instant
 
+    t0 = time.perf_counter()
+
     files = export_mcap(
         args.dataset,
         args.out,
@@ -48,6 +50,7 @@ def main(argv=None) -> None:
         episodes=args.episodes,
         overwrite=args.overwrite,
     )
+    wall = time.perf_counter() - t0
     summary = mcap_summary(files[0])
     print(f"wrote {len(files)} file(s), e.g. {files[0]}:")
     for topic, (schema, count) in sorted(summary.items()):
@@ -58,7 +61,13 @@ def main(argv=None) -> None:
         {"mcap": args.out if not args.per_episode else f"{args.out}/ ({len(files)} files)"},
         f"{len(summary)} topics, {'JPEG' if args.jpeg else 'PNG (lossless: round-trips exactly)'} images; "
         "open it in Foxglove (File > Open local file).",
-        [(command("import_demos.py", "--mcap", args.out, "--out", back), "and back into a dataset")],
+        [
+            (
+                command("import_demos.py", "--mcap", args.out, "--out", back),
+                "and back into a dataset",
+                about(wall, "(as long as this export)"),
+            )
+        ],
     )
 
 

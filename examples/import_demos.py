@@ -11,14 +11,12 @@ import argparse
 import logging
 import os
 
-from tclewm_rl.cli import command, finish, run
+from tclewm_rl.cli import ArgumentParser, finish, run, train_wm_step
 
 
 def parse(argv=None) -> argparse.Namespace:
     """The validated options of this command line (``camera_map`` as a dict); runs nothing."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__)
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--hdf5", nargs="+", help="HDF5 files (one task each) or a directory of them")
     src.add_argument("--mcap", nargs="+", help="MCAP file(s) from export_mcap.py, or a directory of them")
@@ -104,14 +102,20 @@ def main(argv=None) -> None:
         paths = args.mcap[0] if len(args.mcap) == 1 else args.mcap
         ds = import_mcap(paths, args.out, overwrite=args.overwrite, val_fraction=args.val_fraction)
     n_train, n_val = len(ds.split("train")), len(ds.split("val"))
+    from tclewm_rl.data.dataset import task_names
+
+    # the tasks the imported episodes hold (an MCAP export records its whole suite's task list)
+    names = task_names(ds.manifest)
+    used = sorted({int(t) for t in ds.manifest["episodes"].get("task_ids") or []})
+    tasks = [names.get(t, f"task {t}") for t in used] if used else list(ds.manifest["tasks"])
     size = (ds.manifest.get("env_config") or {}).get("image_size")
     preset = ["--preset", "paper"] if size == 224 else []  # the cpu preset's encoder is 64 px
     wm_out = f"runs/wm_{os.path.basename(os.path.normpath(args.out))}"
     finish(
-        f"imported {ds.manifest['episodes']['count']} episodes of {len(ds.manifest['tasks'])} task(s)",
+        f"imported {ds.manifest['episodes']['count']} episodes of {len(tasks)} task(s)",
         {"dataset": f"{args.out} (manifest.json, storage/)"},
-        f"tasks {ds.manifest['tasks']}; train/val episodes {n_train}/{n_val}.",
-        [(command("train_wm.py", *preset, "--data", args.out, "--out", wm_out), "a world model on it")],
+        f"tasks {tasks}; train/val episodes {n_train}/{n_val}.",
+        train_wm_step(10_000 if preset else 1500, *preset, "--data", args.out, "--out", wm_out),
     )
 
 

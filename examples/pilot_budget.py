@@ -1,4 +1,4 @@
-"""Budget pilot: the smallest budget at which a trained world-model encoder beats a random one.
+r"""Budget pilot: the smallest budget at which a trained world-model encoder beats a random one.
 
     python examples/pilot_budget.py --out ~/runs/pilot               # spatial, method tc, default ladder
     python examples/pilot_budget.py --out ~/runs/pilot --budgets 20:1500:20000 50:5000:20000
@@ -19,19 +19,23 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from tclewm_rl.cli import command, config_parser, finish, run, setup_logging, without_option
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
-from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
-from tclewm_rl.experiments.pilot import PilotConfig, run_pilot  # noqa: E402
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.experiments.pilot import PilotConfig
+
+CONFIG = "tclewm_rl.experiments.pilot:PilotConfig"
 
 
 def parse(argv: list[str] | None = None) -> PilotConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(PilotConfig, description=__doc__)
+    parser = config_parser(CONFIG, description=__doc__, argv=argv)
     args = parser.parse_args(argv)
+    from tclewm_rl.config import config_from_args
+    from tclewm_rl.experiments.pilot import PilotConfig
+
     # Create config: defaults, then what was given on the command line.
     return config_from_args(PilotConfig(), args)
 
@@ -47,6 +51,7 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
                 (
                     command("pilot_budget.py", *without_option(argv, "--arms")),
                     "both arms and the pilot's table",
+                    "the other arm's stages: about as long as this one's",
                 )
             ],
         )
@@ -72,8 +77,13 @@ def ending(cfg: PilotConfig, out: dict, argv: list[str]) -> dict:
             (
                 command("compare.py", "--suite", cfg.suite, "--seeds", 3, "--preset", "decisive",
                         "--budget", root / "budget.json", "--out", root),
-                "the comparison at this budget",
-            )
+                "the comparison at this budget", "many CPU-hours: its --plan estimates them",
+            ),
+            (
+                command("compare.py", "--suite", cfg.suite, "--seeds", 3, "--preset", "decisive",
+                        "--budget", root / "budget.json", "--out", root, "--plan"),
+                "quick: that plan and its estimate first", "seconds",
+            ),
         ],
     )  # fmt: skip
 
@@ -82,6 +92,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.experiments.pilot import run_pilot
+
     # Run every budget (cached stages are skipped), then print the table.
     out = run_pilot(cfg)
     if out["results"] is not None:  # one arm only: nothing to compare yet (the ending says so)

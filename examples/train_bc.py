@@ -17,24 +17,25 @@ which options given here then override.
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from tclewm_rl.cli import REFERENCE_S, about, command, config_parser, finish, run, setup_logging
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
-from tclewm_rl.config import config_parser  # noqa: E402
-from tclewm_rl.safe_io import read_json  # noqa: E402
-from tclewm_rl.trainers.bc import TrainBCConfig, train_bc  # noqa: E402
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.trainers.bc import TrainBCConfig
+
+CONFIG = "tclewm_rl.trainers.bc:TrainBCConfig"
 
 ENCODERS = {"wm": "trained world model's", "random": "random frozen", "oracle": "oracle-state (no pixels)"}
 
 
 def parse(argv: list[str] | None = None) -> TrainBCConfig:
     """The validated config of this command line; runs nothing."""
-    args = config_parser(TrainBCConfig, description=__doc__).parse_args(argv)
+    args = config_parser(CONFIG, description=__doc__, argv=argv).parse_args(argv)
+    from tclewm_rl.trainers.bc import TrainBCConfig
+
     # Create config: preset defaults first, then everything given on the command line, validated
     # once on the result (validating the preset alone refused --encoder random --random-architecture).
     given = {k: v for k, v in vars(args).items() if v is not None}
@@ -42,10 +43,39 @@ def parse(argv: list[str] | None = None) -> TrainBCConfig:
 
 
 def _suite(dataset: str) -> str | None:
+    from tclewm_rl.safe_io import read_json  # here, not at the top: --help stays free of torch
+
     try:  # plain JSON; None when the manifest cannot be read
         return read_json(Path(dataset) / "manifest.json", shape={"suite": str}, what="manifest")["suite"]
     except (OSError, ValueError):
         return None
+
+
+def _tasks(dataset: str) -> int:
+    from tclewm_rl.safe_io import read_json
+
+    try:  # the dataset's task count (plain JSON; 0 when the manifest cannot be read)
+        return len(read_json(Path(dataset) / "manifest.json", what="manifest")["tasks"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _seconds_per_rollout(ev: dict | None) -> float | None:
+    try:  # the closing check's wall time per rollout
+        from tclewm_rl.safe_io import read_json
+
+        res = read_json(Path(ev["results"]), what="evaluation results")
+        return float(res["throughput"]["wall_s"]) / max(1, int(res["overall"]["rollouts"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _cache_size(cfg) -> str:
+    path = Path(cfg.cache_dir)
+    if cfg.encoder == "oracle" or not path.is_dir():
+        return ""
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    return f"{size / 1e6:.0f} MB"
 
 
 def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
@@ -65,6 +95,9 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     ev = summary.get("eval")
     if ev:
         outputs["evaluation"] = ev["results"]
+    cache = _cache_size(cfg)
+    if cache:  # outside --out by default: shared by every BC run on the same dataset and encoder
+        outputs["token cache"] = f"{cfg.cache_dir} ({cache}; reused by later runs on this dataset + encoder)"
     mse = (summary.get("final_val") or {}).get("action_mse")
     parts = []
     if ev:
@@ -78,12 +111,17 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     suite = _suite(summary["dataset"])
     nxt = []
     if suite:
-        nxt.append(
-            (
-                command("evaluate.py", "--policy", out, "--suite", suite, "--out", out / "eval_full"),
-                "the evaluation protocol: 50 rollouts per task x 3 eval seeds",
-            )
-        )
+        per = _seconds_per_rollout(ev)
+        basis = "at the closing check's pace" if per else "on a 2-core CPU"
+        tasks = _tasks(summary["dataset"]) or 10
+        nxt += [
+            (command("evaluate.py", "--policy", out, "--out", out / "eval_full"),
+             f"the evaluation protocol: 50 rollouts per task x 3 eval seeds ({150 * tasks} rollouts)",
+             about(150 * tasks * (per or REFERENCE_S["rollout"]), basis)),
+            (command("evaluate.py", "--policy", out, "--rollouts-per-task", 5, "--eval-seeds", 1,
+                     "--out", out / "eval_quick"), f"quick: 5 rollouts per task ({5 * tasks})",
+             about(5 * tasks * (per or REFERENCE_S["rollout"]), basis)),
+        ]  # fmt: skip
     return dict(
         done=f"trained a BC policy on the {ENCODERS[cfg.encoder]} encoder, {summary['steps']} steps "
         f"({summary['precision']} on {summary['device']})",
@@ -97,6 +135,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.trainers.bc import train_bc
+
     # Train (tokens cached on the first run), then a short closed-loop evaluation.
     summary = train_bc(cfg)
     finish(**ending(cfg, summary, argv))

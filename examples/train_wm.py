@@ -16,18 +16,22 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from tclewm_rl.cli import command, finish, run, setup_logging
-from tclewm_rl.config import config_parser
-from tclewm_rl.safe_io import read_json
-from tclewm_rl.trainers.world_model import TrainWMConfig, train_world_model
+from tclewm_rl.cli import REFERENCE_S, about, command, config_parser, finish, plan_seconds, run, setup_logging
+
+if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
+    from tclewm_rl.trainers.world_model import TrainWMConfig
 
 METHODS = {"tc": "TC-LeWM", "raw": "Raw LeWM"}
+CONFIG = "tclewm_rl.trainers.world_model:TrainWMConfig"
 
 
 def parse(argv: list[str] | None = None) -> TrainWMConfig:
     """The validated config of this command line; runs nothing."""
-    args = config_parser(TrainWMConfig, description=__doc__).parse_args(argv)
+    args = config_parser(CONFIG, description=__doc__, argv=argv).parse_args(argv)
+    from tclewm_rl.trainers.world_model import TrainWMConfig
+
     # Create config: preset defaults first, then what was given on the command line (validated once).
     given = {k: v for k, v in vars(args).items() if v is not None}
     return TrainWMConfig.from_preset(given.pop("preset", "cpu"), **given)
@@ -47,10 +51,21 @@ def variance_sentence(metrics: dict, window: int) -> str:
 
 
 def _suite(data: str, default: str) -> str:
+    from tclewm_rl.safe_io import read_json  # here, not at the top: --help stays free of torch
+
     try:  # the dataset's own suite (plain JSON; the default when the manifest cannot be read)
         return read_json(Path(data) / "manifest.json", shape={"suite": str}, what="manifest")["suite"]
     except (OSError, ValueError):
         return default
+
+
+def _frames(data: str) -> int:
+    from tclewm_rl.safe_io import read_json
+
+    try:  # the dataset's frame count (plain JSON; 0 when the manifest cannot be read)
+        return int(sum(read_json(Path(data) / "manifest.json", what="manifest")["episodes"]["lengths"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
 
 
 def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
@@ -68,16 +83,31 @@ def ending(cfg: TrainWMConfig, summary: dict, argv: list[str]) -> dict:
         resume = [*argv, *([] if "--resume" in argv else ["--resume"])]
         return dict(done=done, outputs=outputs, next_steps=[(command("train_wm.py", *resume), "continue it")])
     bc_out = out.parent / ("bc" if out.name == "wm" else f"bc_{out.name}")
+    bc_steps = 40_000 if cfg.preset == "paper" else 20_000  # the BC presets' (tclewm_rl.trainers.bc)
+    frames = _frames(cfg.data)
+    analyze = ["--wm-checkpoint", out, "--data", cfg.data]
+    quick = [
+        (command("train_bc.py", "--wm-checkpoint", out, "--steps", 2000, "--eval-rollouts", 0, "--out",
+                 f"{bc_out}_quick"), "quick: 2,000 BC steps", about(2000 * REFERENCE_S["bc_step"])),
+        (command("analyze.py", *analyze, "--max-frames", 3000, "--out", out / "analysis_quick"),
+         "quick: a 3,000-frame report", about(3000 * REFERENCE_S["analysis_frame"])),
+    ]  # fmt: skip
     nxt = [
-        (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder"),
-        (
-            command("analyze.py", "--checkpoint", out, "--data", cfg.data, "--out", out / "analysis"),
-            "its representation report",
-        ),
-    ]
+        (command("train_bc.py", "--wm-checkpoint", out, "--out", bc_out), "BC on this frozen encoder",
+         about(bc_steps * REFERENCE_S["bc_step"])),
+        (command("analyze.py", *analyze, "--out", out / "analysis"), "its representation report",
+         about(frames * REFERENCE_S["analysis_frame"]) if frames else "time grows with the frames"),
+    ]  # fmt: skip
     if (Path(__file__).parent / "plan.py").is_file():
         suite = _suite(cfg.data, cfg.suite)
-        nxt.append((command("plan.py", "--wm-checkpoint", out, "--suite", suite), "plan with it"))
+        plan = ["--wm-checkpoint", out, "--suite", suite]
+        nxt.append((command("plan.py", *plan), "plan with it", about(plan_seconds(100))))
+        small = ["--pairs-per-task", 1, "--iterations", 5, "--candidates", 64, "--top-k", 8]
+        when = about(plan_seconds(10, iterations=5, candidates=64))
+        quick.append(
+            (command("plan.py", *plan, *small, "--out", "runs/plan_quick"), "quick: 1 pair per task", when)
+        )
+    nxt += quick  # the full steps first, then their quick variants
     return dict(done=done, outputs=outputs, meaning=variance_sentence(metrics, cfg.window), next_steps=nxt)
 
 
@@ -85,6 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
     setup_logging()
+    from tclewm_rl.trainers.world_model import train_world_model
+
     # Train (collects the default dataset first when --data does not exist).
     summary = train_world_model(cfg)
     if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 speaks

@@ -1,14 +1,11 @@
 """tclewm_rl.collectors: TorchRL collectors for expert demonstrations (and closed-loop evaluation)."""
 
-import os
+# torchrl.envs, imported below, imports MuJoCo, which fixes its GL backend then (tclewm_rl.gl).
+from tclewm_rl.gl import default_headless_gl
 
-# torchrl imports MuJoCo at import time (its custom mujoco envs); MuJoCo picks its GL backend then,
-# so the headless default has to be in place before torchrl is imported (as in tclewm_rl.envs).
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+default_headless_gl()
 
-
-from tclewm_rl.collectors.demos import (
+from tclewm_rl.collectors.demos import (  # noqa: E402
     CollectConfig,
     collect_demonstrations,
     episode_succeeded,
