@@ -1,7 +1,9 @@
 """LIBERO-shaped manipulation benchmark on dm_control/MuJoCo, exposed as TorchRL envs.
 
 Public API (fixed names, docs/design.md): :func:`list_suites`, :func:`list_tasks`, :func:`make_env`,
-:func:`make_expert`. Framework for writing tasks: :mod:`.tasks.base` (``TaskSpec``, layouts),
+:func:`make_expert`, dispatched through the benchmark interface (:mod:`.benchmark`: any
+``--suite``, ours being :class:`.tabletop.TableTopBenchmark`; docs/benchmarks.md). Framework for
+writing tasks: :mod:`.tasks.base` (``TaskSpec``, layouts),
 :mod:`.objects`, :mod:`.predicates`, :mod:`.experts`; simulator: :mod:`.core`; evaluation init
 states: :mod:`.init_states`. See ``.helper_status/env_core.md`` for the guide.
 
@@ -14,18 +16,48 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+from tclewm_rl.envs.api import (
+    benchmark,
+    check_tasks,
+    episode_length,
+    list_tasks,
+    make_env,
+    make_expert,
+    suite_spec,
+    task_id,
+)
+from tclewm_rl.envs.benchmark import (
+    Benchmark,
+    BenchmarkSpec,
+    env_benchmark,
+    get_benchmark,
+    list_benchmarks,
+    register_benchmark,
+)
 from tclewm_rl.envs.parallel import YieldingParallelEnv, make_parallel_env
-from tclewm_rl.envs.registry import get_task, list_suites, list_tasks, task_id
-from tclewm_rl.envs.torchrl_env import TableTopEnv, make_env, make_expert
+from tclewm_rl.envs.registry import get_task, list_suites
+from tclewm_rl.envs.tabletop import TableTopBenchmark
+from tclewm_rl.envs.torchrl_env import TableTopEnv
 
 __all__ = [
+    "Benchmark",
+    "BenchmarkSpec",
+    "TableTopBenchmark",
     "TableTopEnv",
     "YieldingParallelEnv",
+    "benchmark",
+    "check_tasks",
+    "env_benchmark",
+    "episode_length",
+    "get_benchmark",
     "get_task",
+    "list_benchmarks",
     "list_suites",
     "list_tasks",
     "make_env",
     "make_expert",
     "make_parallel_env",
+    "register_benchmark",
+    "suite_spec",
     "task_id",
 ]

@@ -22,6 +22,17 @@ camera asked for (``cameras=()`` drops them); ``("proprio", name)`` float32 for 
 ``env.reset(init_state_index=i)`` (or a reset tensordict holding ``"init_state_index"``) starts
 from the task's fixed evaluation init state ``i`` (``0 <= i < spec.n_init_states``) and is
 deterministic; ``make_env(..., eval_init_states=True)`` makes every reset take the next one in turn.
+The stages pass these keyword arguments to :meth:`Benchmark.make_env`, which must take them:
+``cameras`` (a subset of ``spec.cameras``, ``()`` for none), ``max_steps`` (the truncation horizon, default
+:meth:`Benchmark.episode_length`), ``terminate_on_success`` (default ``spec.terminate_on_success``;
+the goal protocol passes ``False``) and ``eval_init_states``.
+
+An env knows the benchmark and task that built it (:func:`bind_env`, which :func:`tclewm_rl.envs.make_env`
+applies to whatever :meth:`Benchmark.make_env` returns), so :func:`env_benchmark` finds them from the env,
+also through ``TransformedEnv`` layers: that is how ``tclewm_rl.envs.make_expert(env)`` reaches the right
+benchmark's expert. Optional parts (:meth:`Benchmark.has_lift_stage`, :meth:`Benchmark.task_language`,
+:meth:`Benchmark.eval_start_guard`, :meth:`Benchmark.reseed_expert`, :meth:`Benchmark.scene`) have
+defaults that fit a benchmark without them.
 
 Benchmarks are found by name (the ``--suite`` of every example) through :func:`get_benchmark`:
 built-in ones are imported lazily (an optional dependency such as ``metaworld`` is imported only
@@ -121,7 +132,82 @@ class Benchmark(abc.ABC):
     def make_expert(self, env, *, seed: int | None = None):
         """The demonstrator of ``env``'s task: a ``TensorDictModule`` writing ``"action"``."""
 
+    # ------------------------------------------------------------------ optional, with defaults
+    def has_lift_stage(self, task: str) -> bool:
+        """Whether ``task``'s envs emit a ``"grasped"`` stage flag (evaluation then reports the grasp
+        rate and placement given grasp); default ``False``."""
+        return False
 
+    def task_language(self, task: str) -> str:
+        """The task's instruction (dataset exports); default: the task name with spaces."""
+        return task.replace("_", " ").replace("-", " ")
+
+    def eval_start_guard(self, task: str):
+        """An object whose ``match(episode) -> int | None`` tells which fixed evaluation init state a
+        demonstration starts at (collection drops such episodes), or ``None`` (default): nothing to
+        check, e.g. when evaluation starts are seeds that collection never uses."""
+        return None
+
+    def reseed_expert(self, expert, seed: int) -> None:
+        """Re-seed the expert's own randomness before one evaluation rollout; default: a numpy
+        ``Generator`` attribute ``rng`` of the expert's module, when it has one (a deterministic
+        expert has nothing to re-seed)."""
+        import numpy as np
+
+        module = getattr(expert, "module", expert)
+        if hasattr(module, "rng"):
+            module.rng = np.random.default_rng(seed)
+
+    def scene(self, env) -> dict:
+        """The privileged scene the goal-reaching protocol (``tclewm_rl.planning.goals``) compares:
+        ``{"ee_pos": [3], "objects": {name: [3]}, "joints": {name: fraction}, "gripper_closed": bool}``.
+        Default: not available (that protocol then refuses the benchmark)."""
+        raise NotImplementedError(
+            f"benchmark {self.spec.name!r} defines no goal scene (Benchmark.scene), which the goal-reaching "
+            "protocol needs; use the task protocol (success flag) instead"
+        )
+
+
+_ENV_BENCHMARK = "_tclewm_benchmark"
+_ENV_TASK = "_tclewm_task"
+
+
+def bind_env(env, benchmark: Benchmark, task: str):
+    """Record on ``env`` the benchmark and task that built it (read back by :func:`env_benchmark`)."""
+    object.__setattr__(env, _ENV_BENCHMARK, benchmark)
+    object.__setattr__(env, _ENV_TASK, task)
+    return env
+
+
+def env_benchmark(env) -> tuple[Benchmark, str]:
+    """``(benchmark, task)`` of an env built by :func:`tclewm_rl.envs.make_env` (also inside
+    ``TransformedEnv`` layers).
+
+    Raises:
+        TypeError: ``env`` was not built through a benchmark (or is a batched ``ParallelEnv``: pass one
+            single env of that task).
+    """
+    seen, visited = env, set()
+    while id(seen) not in visited:
+        visited.add(id(seen))
+        bench = seen.__dict__.get(_ENV_BENCHMARK) if hasattr(seen, "__dict__") else None
+        if bench is not None:
+            return bench, seen.__dict__[_ENV_TASK]
+        nxt = getattr(seen, "base_env", None)  # TransformedEnv's inner env
+        if nxt is None:
+            break
+        seen = nxt
+    raise TypeError(
+        f"{type(env).__name__} does not know its benchmark: build envs with tclewm_rl.envs.make_env(suite, "
+        "task, ...) (or tag your own with tclewm_rl.envs.benchmark.bind_env); for ParallelEnv/SerialEnv of "
+        "one task pass one single env of that task"
+    )
+
+
+# our LIBERO-shaped suites (listed, then dev) are TableTopBenchmark(name); other built-ins are classes
+_TABLETOP = "tclewm_rl.envs.tabletop:TableTopBenchmark"
+_OUR_SUITES: tuple[str, ...] = ("spatial", "object", "goal", "long")
+_DEV_SUITES: tuple[str, ...] = ("smoke",)
 _BUILTIN: dict[str, str] = {
     "metaworld": "tclewm_rl.envs.metaworld:MetaWorldBenchmark",
     "dmc": "tclewm_rl.envs.dmc:DMCBenchmark",
@@ -165,12 +251,17 @@ def get_benchmark(name: str) -> Benchmark:
         if name in _CACHE:
             return _CACHE[name]
         factory = _REGISTRY.get(name)
+    if factory is None and name in _OUR_SUITES + _DEV_SUITES:
+        cls = _resolve(_TABLETOP)
+        factory = lambda: cls(name)  # noqa: E731
     if factory is None:
         target = _BUILTIN.get(name) or (name if ":" in name else None)
         if target is None:
+            others = [n for n in list_benchmarks() if n not in _OUR_SUITES + _DEV_SUITES]
             raise UnknownNameError(
-                f"unknown suite {name!r}; valid suites: {list_benchmarks()}, or a benchmark of your own "
-                "as 'package.module:attribute' (docs/benchmarks.md)"
+                f"unknown suite {name!r}; valid suites: {list(_OUR_SUITES)} (and dev: {list(_DEV_SUITES)}), "
+                f"other benchmarks: {others}, or a benchmark of your own as 'package.module:attribute' "
+                "(docs/benchmarks.md)"
             )
         factory = _resolve(target)
     bench = factory if isinstance(factory, Benchmark) else factory()
@@ -182,6 +273,8 @@ def get_benchmark(name: str) -> Benchmark:
 
 
 def list_benchmarks() -> list[str]:
-    """Names :func:`get_benchmark` knows without importing anything: registered, then built in."""
+    """Names :func:`get_benchmark` knows without importing anything: registered, then built in (our
+    suites, the dev suite, then the others)."""
     with _LOCK:
-        return list(_REGISTRY) + [n for n in _BUILTIN if n not in _REGISTRY]
+        builtin = [*_OUR_SUITES, *_DEV_SUITES, *_BUILTIN]
+        return list(_REGISTRY) + [n for n in builtin if n not in _REGISTRY]

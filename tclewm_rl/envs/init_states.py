@@ -9,7 +9,7 @@ exact: :meth:`~tclewm_rl.envs.core.TableTopSim.reset` applies it and settles det
 Demonstrations must never start where an evaluation starts: :func:`eval_layouts` gives the settled
 object positions of every evaluation state and :func:`matching_init_state` says whether a layout
 coincides with one of them (every object within ``LAYOUT_TOL``); demonstration collection skips such
-episodes (:class:`tclewm_rl.collectors.demos.EvalLayoutGuard`).
+episodes (:class:`tclewm_rl.envs.tabletop.EvalLayoutGuard`).
 
 Regenerate (only when a task's scene changes; bump ``INIT_STATES_VERSION`` then)::
 

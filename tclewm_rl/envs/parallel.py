@@ -81,11 +81,10 @@ def make_parallel_env(num_workers: int, suite: str, task: str, **env_kwargs: Any
     Raises:
         ValueError: ``num_workers`` < 1, or an unknown suite or task.
     """
-    from tclewm_rl.envs.registry import get_task
-    from tclewm_rl.envs.torchrl_env import make_env
+    from tclewm_rl.envs.api import make_env, task_id
 
     if num_workers < 1:
         raise ValueError(f"num_workers={num_workers} must be >= 1")
-    get_task(suite, task)  # a bad suite/task fails here, with the valid names, not inside a worker
+    task_id(suite, task)  # a bad suite/task fails here, with the valid names, not inside a worker
     create = functools.partial(make_env, suite, task, **env_kwargs)
     return YieldingParallelEnv(num_workers, create, mp_start_method="spawn")
