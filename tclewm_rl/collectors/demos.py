@@ -4,16 +4,17 @@ One collector per task runs the task's scripted expert: ``Collector`` (one env i
 ``MultiSyncCollector`` (``workers`` env processes) or TorchRL's ``RayCollector``
 (``backend="ray"``, ``workers`` Ray actors on a loopback-only local Ray runtime). Collectors
 yield complete trajectories only (``trajs_per_batch`` with ``traj_format="cat"``); successful
-ones are appended to the dataset, failed ones are dropped and counted. The dataset's manifest is
+ones are appended to the dataset, failed ones are dropped and counted (kept too, where the benchmark's
+``spec.keep_failed_demos`` says so: a random data policy's episodes). The dataset's manifest is
 committed after every batch, so a killed run resumes where it stopped: it recounts the committed
 episodes per task and only collects what is missing, with fresh seeds derived from
 ``(seed, task, attempts so far)``.
 
-A demonstration never starts at one of the task's fixed evaluation init states
-(:class:`EvalLayoutGuard`): an episode whose initial object layout coincides with one (every
-object within 5 mm) is skipped, logged and counted as ``skipped_eval_init`` in the manifest's
-collection record (it uses up an attempt, so a seed stream that reproduces the evaluation states
-cannot stall the collection).
+A demonstration never starts at one of the task's fixed evaluation init states (the benchmark's
+:meth:`~tclewm_rl.envs.benchmark.Benchmark.eval_start_guard`; ours: :class:`.tabletop.EvalLayoutGuard`):
+an episode whose initial object layout coincides with one (every object within 5 mm) is skipped, logged
+and counted as ``skipped_eval_init`` in the manifest's collection record (it uses up an attempt, so
+a seed stream that reproduces the evaluation states cannot stall the collection).
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ class CollectConfig:
     """Configuration of :func:`collect_demonstrations`.
 
     Attributes:
-        suite: benchmark suite (``tclewm_rl.envs.list_suites()``).
+        suite: benchmark suite: any name ``tclewm_rl.envs.get_benchmark`` knows (``list_suites()``,
+            ``metaworld``, or a user's ``"package.module:attribute"``).
         out: dataset directory.
         demos_per_task: successful demonstrations to keep per task.
         tasks: task names to collect (``None`` = every task of the suite).
@@ -162,76 +164,51 @@ def make_expert_policy(
         return expert
     from tensordict.nn import TensorDictModule, TensorDictSequential
 
-    noise = TensorDictModule(ActionNoise(action_noise, seed=seed), in_keys=[K.ACTION], out_keys=[K.ACTION])
+    from tclewm_rl.envs import suite_spec
+
+    gripper = suite_spec(suite).gripper_index
+    noise = TensorDictModule(
+        ActionNoise(action_noise, seed=seed, gripper_index=gripper), in_keys=[K.ACTION], out_keys=[K.ACTION]
+    )
     return TensorDictSequential(expert, noise)
 
 
 class ActionNoise(torch.nn.Module):
-    """Adds N(0, std²) to the six motion dims of 7-D actions (the gripper command is kept) and
-    clips to [-1, 1]; draws from its own generator.
+    """Adds N(0, std²) to every action dim but the gripper command (``gripper_index``, the benchmark's
+    ``spec.gripper_index``; ``None``: no gripper, every dim is motion) and clips to [-1, 1]; draws from
+    its own generator. The default, 6, is our suites' gripper (what this class did before benchmarks
+    had specs); collection passes the benchmark's own.
 
     Examples:
         >>> noise = ActionNoise(0.2, seed=0)
         >>> a = noise(torch.zeros(7))
         >>> bool(a[:6].abs().sum() > 0), float(a[6])
         (True, 0.0)
+        >>> bool(ActionNoise(0.2, seed=0, gripper_index=None)(torch.zeros(2)).abs().min() > 0)
+        True
     """
 
-    def __init__(self, std: float, *, seed: int = 0) -> None:
+    def __init__(self, std: float, *, seed: int = 0, gripper_index: int | None = 6) -> None:
         super().__init__()
         self.std = float(std)
+        self.gripper_index = gripper_index
         self.generator = torch.Generator().manual_seed(int(seed))
 
     def forward(self, action: torch.Tensor) -> torch.Tensor:
         eps = torch.randn(action.shape, generator=self.generator, dtype=torch.float32) * self.std
-        eps[..., 6:] = 0.0
+        if self.gripper_index is not None:
+            eps[..., self.gripper_index] = 0.0
         return (action + eps.to(action.device, action.dtype)).clamp(-1.0, 1.0)
 
 
-class EvalLayoutGuard:
-    """Tells whether an episode starts at one of ``suite/task``'s fixed evaluation init states.
+def __getattr__(name: str):
+    # EvalLayoutGuard reads our simulator's layouts, so it lives in envs/ (tclewm_rl.envs.tabletop);
+    # the old import path stays, resolved lazily (importing this module imports no simulator)
+    if name == "EvalLayoutGuard":
+        from tclewm_rl.envs.tabletop import EvalLayoutGuard
 
-    The initial layout (every object's position in the episode's first privileged observation) is
-    compared with the settled layouts of the evaluation states
-    (:func:`~tclewm_rl.envs.init_states.eval_layouts`), within ``tol`` metres per coordinate. A task
-    without stored evaluation states has nothing to collide with (a warning says so).
-
-    Examples:
-        >>> from tclewm_rl.envs import make_env
-        >>> guard = EvalLayoutGuard("smoke", "pick_place_bowl")
-        >>> env = make_env("smoke", "pick_place_bowl", cameras=(), seed=0)
-        >>> guard.match(env.reset(init_state_index=7)), guard.match(env.reset())
-        (7, None)
-    """
-
-    def __init__(self, suite: str, task: str, tol: float | None = None):
-        from tclewm_rl.envs import registry
-        from tclewm_rl.envs.init_states import LAYOUT_TOL, eval_layouts
-
-        self.task = f"{suite}/{task}"
-        self.objects = [o.name for o in registry.get_task(suite, task).objects]
-        self.tol = LAYOUT_TOL if tol is None else float(tol)
-        try:
-            self.layouts = eval_layouts(suite, task)
-        except FileNotFoundError as e:
-            logger.warning("%s; demonstrations of %s are not checked against evaluation states", e, self.task)
-            self.layouts = None
-
-    def match(self, episode: TensorDictBase) -> int | None:
-        """The evaluation init state ``episode`` (a trajectory [T] or one observation []) starts at."""
-        from tclewm_rl.envs.init_states import matching_init_state, object_positions
-
-        if self.layouts is None:
-            return None
-        first = episode[0] if episode.batch_dims else episode
-        priv = first.get(K.PRIVILEGED, None)
-        if priv is None:
-            raise KeyError(
-                f"the episode of {self.task} has no {K.PRIVILEGED!r} observations, so its initial layout "
-                "cannot be checked against the evaluation init states; collect with privileged state"
-            )
-        pos = object_positions({k: priv.get(k).cpu().numpy() for k in priv.keys()}, self.objects)
-        return matching_init_state(pos, self.layouts, self.tol)
+        return EvalLayoutGuard
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _derive_seed(base: int, task_index: int, attempt: int) -> int:
@@ -423,17 +400,19 @@ def make_collector(
 # ---------------------------------------------------------------------------- main entry point
 def _env_info(cfg: CollectConfig, tasks: list[str]) -> tuple[dict, int]:
     """Env config recorded in the manifest and the episode horizon (probing every task's env)."""
-    from tclewm_rl.envs import get_task, make_env
+    from tclewm_rl.envs import episode_length, make_env, suite_spec
 
     privileged: dict[str, dict] = {}
     per_task: dict[str, list[str]] = {}
-    control_hz = None
+    bench = suite_spec(cfg.suite)
+    control_hz = round(float(bench.control_hz), 6)
     for task in tasks:
         # camera-less probe: no renderer (and no GL context) in the collecting process
         env = make_env(cfg.suite, task, image_size=cfg.image_size, **{**cfg.env_kwargs, "cameras": ()})
         try:
-            control_hz = round(1.0 / env.sim.control_dt, 6)
-            spec = env.observation_spec[K.PRIVILEGED]
+            spec = env.observation_spec.get(K.PRIVILEGED, None)
+            if spec is None:  # a benchmark without privileged state
+                continue
             per_task[task] = sorted(spec.keys())
             for name in per_task[task]:
                 entry = {
@@ -450,10 +429,10 @@ def _env_info(cfg: CollectConfig, tasks: list[str]) -> tuple[dict, int]:
     if "max_steps" in cfg.env_kwargs:
         horizons = {t: int(cfg.env_kwargs["max_steps"]) for t in tasks}
     else:
-        horizons = {t: int(get_task(cfg.suite, t).max_steps) for t in tasks}
+        horizons = {t: episode_length(cfg.suite, t) for t in tasks}
     info = {
         "image_size": cfg.image_size,
-        "cameras": list(cfg.env_kwargs.get("cameras", K.CAMERAS)),
+        "cameras": list(cfg.env_kwargs.get("cameras", bench.cameras)),
         "control_hz": control_hz,
         "max_episode_steps": horizons,
         "env_kwargs": cfg.env_kwargs,
@@ -484,7 +463,7 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
     Returns:
         the dataset (status ``"complete"`` unless a task ran out of attempts: ``"incomplete"``).
     """
-    from tclewm_rl.envs import list_tasks
+    from tclewm_rl.envs import benchmark, list_tasks
 
     if cfg.resolved_backend == "ray" and importlib.util.find_spec("ray") is None:
         raise ImportError("backend='ray' needs Ray: pip install 'tclewm-rl[ray]' (or 'ray[default]')")
@@ -496,6 +475,8 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
     if unknown:
         raise ValueError(f"unknown tasks {unknown} for suite {cfg.suite!r}; available: {all_tasks}")
     task_ids = {t: all_tasks.index(t) for t in tasks}
+    bench = benchmark(cfg.suite)
+    keep_failed = bool(bench.spec.keep_failed_demos)
     out = Path(cfg.out)
     env_config, horizon = _env_info(cfg, tasks)
     identity = {"suite": cfg.suite, "tasks": tasks, "env_config": env_config}
@@ -549,7 +530,7 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
                 continue
             stats = record["per_task"].setdefault(task, {"attempts": 0, "successes": 0, "failures": 0})
             stats.setdefault("skipped_eval_init", 0)
-            guard = EvalLayoutGuard(cfg.suite, task)
+            guard = bench.eval_start_guard(task)  # None: nothing to check
             max_attempts = cfg.max_attempts_per_task or 3 * cfg.demos_per_task + 10
             seed = _derive_seed(cfg.seed, task_ids[task], stats["attempts"])
             run = {
@@ -588,7 +569,7 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
                         if counts[task] + len(keep) >= cfg.demos_per_task:
                             continue  # surplus episode of the last batch (other workers): not an attempt
                         stats["attempts"] += 1
-                        hit = guard.match(ep)
+                        hit = guard.match(ep) if guard is not None else None
                         if hit is not None:
                             # never train on an evaluation start: a seed stream reproduced the state
                             stats["skipped_eval_init"] += 1
@@ -598,12 +579,12 @@ def collect_demonstrations(cfg: CollectConfig) -> DemoDataset:
                                 task, seed, hit,
                             )  # fmt: skip
                             continue
-                        if episode_succeeded(ep):
+                        succeeded = episode_succeeded(ep)
+                        if succeeded or keep_failed:
                             keep.append(pad_privileged(ep, env_config["privileged"]))
-                            infos.append({"task": task, "run_seed": seed, "attempt": stats["attempts"]})
-                        else:
-                            stats["failures"] += 1
-                    stats["successes"] += len(keep)
+                            info = {"task": task, "run_seed": seed, "attempt": stats["attempts"]}
+                            infos.append(info if not keep_failed else {**info, "success": succeeded})
+                        stats["successes" if succeeded else "failures"] += 1
                     _update_totals(record)
                     ds.append_episodes(keep, episode_info=infos, update={"collection": record})
                     counts[task] += len(keep)

@@ -213,17 +213,20 @@ def make_eval_env(
     slots: Sequence[int],
     num_states: int,
     image_size: int = 64,
-    cameras: Sequence[str] = keys.CAMERAS,
+    cameras: Sequence[str] | None = None,
     max_steps: int | None = None,
     seed: int = 0,
 ) -> TransformedEnv:
-    """The env of ``suite/task`` for evaluation: success terminates the episode, ``InitTracker``
-    marks resets, :class:`EvalInitStates` picks the fixed init states of ``slots``."""
-    from tclewm_rl.envs import make_env
+    """The env of ``suite/task`` for evaluation: success terminates the episode (where the benchmark's
+    episodes do), ``InitTracker`` marks resets, :class:`EvalInitStates` picks the fixed init states of
+    ``slots``; ``cameras`` default to the benchmark's."""
+    from tclewm_rl.envs import make_env, suite_spec
 
+    spec = suite_spec(suite)
     kw = {"max_steps": max_steps} if max_steps else {}
+    cameras = spec.cameras if cameras is None else cameras
     env = make_env(suite, task, image_size=image_size, seed=seed, cameras=tuple(cameras),
-                   terminate_on_success=True, **kw)  # fmt: skip
+                   terminate_on_success=spec.terminate_on_success, **kw)  # fmt: skip
     return TransformedEnv(env, Compose(InitTracker(), EvalInitStates(slots, num_states)))
 
 
@@ -353,11 +356,13 @@ def make_eval_expert(
     """The task's scripted expert inside :class:`RolloutSeeder`: each rollout draws its plan
     (demonstrator style, offsets, noise) from its own generator."""
     from tclewm_rl.collectors.demos import make_expert_policy
+    from tclewm_rl.envs import benchmark
 
     expert = make_expert_policy(suite, task, seed)
+    bench = benchmark(suite)
 
     def reseed(s: int) -> None:
-        expert.module.rng = np.random.default_rng(s)
+        bench.reseed_expert(expert, s)
 
     return RolloutSeeder(
         expert, reseed, base_seed=seed, task_index=task_index, rollouts_per_task=rollouts_per_task
@@ -395,10 +400,14 @@ def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: 
         raise ValueError(
             f"the policy was not trained on tasks {unknown} (it knows {known}); pass --tasks among those"
         )
-    if env.get("action_dim", keys.ACTION_DIM) != keys.ACTION_DIM:
+    from tclewm_rl.envs import suite_spec
+
+    action_dim = suite_spec(suite).action_dim
+    # a policy from before checkpoints recorded it emits our suites' 7-D actions
+    if env.get("action_dim", keys.ACTION_DIM) != action_dim:
         raise ValueError(
-            f"the policy emits {env['action_dim']}-D actions but the {suite} envs take {keys.ACTION_DIM}-D "
-            "end-effector-delta actions"
+            f"the policy emits {env.get('action_dim', keys.ACTION_DIM)}-D actions but the {suite} envs take "
+            f"{action_dim}-D actions; evaluate it on the benchmark it was trained on"
         )
     if meta["kind"] != "oracle":
         want = meta["encoder"]["encoder_config"]["image_size"]
@@ -410,12 +419,15 @@ def check_policy_fits(meta: dict, suite: str, tasks: Sequence[str], image_size: 
 
 
 def _check_env_fits(env, suite: str, task: str, num_tasks: int | None) -> None:
-    shape = tuple(env.action_spec.shape)
-    if shape[-1:] != (keys.ACTION_DIM,):
+    from tclewm_rl.envs import suite_spec, task_id
+
+    shape, want = tuple(env.action_spec.shape), suite_spec(suite).action_dim
+    if shape[-1:] != (want,):
         raise ValueError(
-            f"{suite}/{task} has action shape {shape}; the policy emits {keys.ACTION_DIM}-D actions"
+            f"{suite}/{task} has action shape {shape}, not the ({want},) of its benchmark's spec; "
+            "its make_env and BenchmarkSpec.action_dim disagree"
         )
-    tid = int(env.base_env.task_id)
+    tid = task_id(suite, task)
     if num_tasks is not None and tid >= num_tasks:
         raise ValueError(
             f"{suite}/{task} has task_id {tid} but the policy's task embedding has {num_tasks} entries; "
@@ -621,9 +633,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from tclewm_rl.collectors.demos import make_collector, split_rollout
-    from tclewm_rl.envs import list_tasks
-    from tclewm_rl.envs.init_states import N_INIT_STATES
-    from tclewm_rl.envs.registry import get_task
+    from tclewm_rl.envs import benchmark, list_tasks
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -632,12 +642,14 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results ({RESULTS_JSON}); pass --overwrite or another --out"
         )
-    if cfg.rollouts_per_task > N_INIT_STATES:
+    bench = benchmark(cfg.suite)  # raises KeyError for an unknown suite
+    n_states = bench.spec.n_init_states
+    if cfg.rollouts_per_task > n_states:
         raise ValueError(
-            f"rollouts_per_task={cfg.rollouts_per_task}: each task has {N_INIT_STATES} fixed evaluation init "
-            f"states; use at most {N_INIT_STATES} (and --eval-seeds for repetitions)"
+            f"rollouts_per_task={cfg.rollouts_per_task}: each task has {n_states} fixed evaluation init "
+            f"states; use at most {n_states} (and --eval-seeds for repetitions)"
         )
-    suite_tasks = list_tasks(cfg.suite)  # raises KeyError for an unknown suite
+    suite_tasks = list_tasks(cfg.suite)
     if not suite_tasks:
         raise ValueError(f"suite {cfg.suite!r} has no tasks (its module is not written yet)")
 
@@ -662,7 +674,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if not expert:
         check_policy_fits(meta, cfg.suite, tasks, image_size)
     needs_pixels = not expert and meta["kind"] != "oracle"
-    cameras = tuple(keys.CAMERAS) if (needs_pixels or cfg.videos) else ()
+    cameras = tuple(bench.spec.cameras) if (needs_pixels or cfg.videos) else ()
     out.mkdir(parents=True, exist_ok=True)
 
     R, S = cfg.rollouts_per_task, cfg.eval_seeds
@@ -701,7 +713,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                 _check_env_fits(probe, cfg.suite, task, None if expert else meta["env"].get("num_tasks"))
             finally:
                 probe.close()
-            lift_stage = get_task(cfg.suite, task).has_lift_stage
+            lift_stage = bench.has_lift_stage(task)
             taken = [r for r in reused if r["task"] == task]
             records += taken
             done_slots = {r["slot"] for r in taken}
@@ -758,6 +770,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                                 scale=cfg.video_scale,
                                 label=f"{cfg.suite}/{task}",
                                 view_names=list(cameras),
+                                fps=max(1, round(bench.spec.control_hz)),  # real time at the control rate
                             )
                             videos.append(str(Path("videos") / name))
                         bar.update(1)
