@@ -92,7 +92,11 @@ class PredictorConfig:
     """Action embedder and autoregressive predictor.
 
     Args:
-        action_dim: values per step of the frame-skip-stacked actions, k·7 (28 for k = 4).
+        action_dim: values per step of the frame-skip-stacked actions, k·A (28 for k = 4 and our
+            suites' A = 7).
+        raw_action_dim: A, the size of one env action (the benchmark's ``spec.action_dim``), so that
+            ``frame_skip = action_dim // A`` is read, not guessed; ``None``: 7 (configs written
+            before it was recorded, all on our suites).
         history: h, context latents (the positional embedding length).
         depth: AdaLN-zero blocks.
         heads, dim_head: attention heads and width per head.
@@ -115,6 +119,7 @@ class PredictorConfig:
     proj_hidden: int = 512
     action_smoothed_dim: int = 10
     action_mlp_scale: int = 4
+    raw_action_dim: int | None = None
 
     def __post_init__(self) -> None:
         _positive(
@@ -122,16 +127,25 @@ class PredictorConfig:
             "action_smoothed_dim", "action_mlp_scale",
         )  # fmt: skip
         _probability(self, "dropout", "emb_dropout")
-        if self.action_dim % keys.ACTION_DIM:
+        if self.raw_action_dim is not None and (
+            not isinstance(self.raw_action_dim, int) or self.raw_action_dim < 1
+        ):
+            raise ValueError(f"PredictorConfig: raw_action_dim={self.raw_action_dim!r} must be an int >= 1")
+        if self.action_dim % self.step_action_dim:
             raise ValueError(
-                f"PredictorConfig: action_dim={self.action_dim} must be a multiple of {keys.ACTION_DIM} "
-                f"(frame skip k times the {keys.ACTION_DIM}-D action)"
+                f"PredictorConfig: action_dim={self.action_dim} must be a multiple of {self.step_action_dim} "
+                f"(frame skip k times the {self.step_action_dim}-D action)"
             )
+
+    @property
+    def step_action_dim(self) -> int:
+        """A, the size of one env action (``raw_action_dim``, 7 where a config predates it)."""
+        return self.raw_action_dim if self.raw_action_dim is not None else keys.ACTION_DIM
 
     @property
     def frame_skip(self) -> int:
         """k, raw actions stacked per kept frame."""
-        return self.action_dim // keys.ACTION_DIM
+        return self.action_dim // self.step_action_dim
 
 
 @dataclass

@@ -58,7 +58,8 @@ def open_loop_r2(
     enc = world_model["encoder"]
     norm = world_model["action_norm"].module
     pred = world_model["predictor"].module.eval()
-    h, f = pred.history, pred.action_dim // keys.ACTION_DIM
+    A = int(norm.mean.numel())  # one env action: what the standardiser was fitted on
+    h, f = pred.history, pred.action_dim // A
     views = [k for k in enc.in_keys]
     episodes = dataset.split(split).tolist()[:max_episodes]
     if not episodes:
@@ -71,13 +72,13 @@ def open_loop_r2(
             [enc.module(*(ep.get(v)[i : i + batch_size] for v in views), return_tokens=False)
              for i in range(0, L, batch_size)]
         )  # fmt: skip
-        act = ep.get(keys.ACTION).float()  # [L, 7]
+        act = ep.get(keys.ACTION).float()  # [L, A]
         for s in range(f):
             n = (L - s) // f  # kept frames with a full block after them (the last may lack one)
             if n < h + max_k:
                 continue
             z = z_all[s : s + n * f : f]  # [n, D]
-            b = norm(act[s : s + n * f].reshape(1, n, f * keys.ACTION_DIM))[0]  # [n, A]
+            b = norm(act[s : s + n * f].reshape(1, n, f * A))[0]  # [n, k·A]
             for i in range(h - 1, n - max_k):
                 ctx.append(z[i - h + 1 : i + 1])
                 blk.append(b[i - h + 1 : i])

@@ -69,7 +69,7 @@ class GoalPair:
     init_state: int
     t0: int
     k: int
-    actions: torch.Tensor  # [t0 + k, 7] the expert's actions from the init state
+    actions: torch.Tensor  # [t0 + k, A] the expert's actions from the init state
     goal_pixels: dict[str, torch.Tensor]  # view -> uint8 [3, H, W], the observation at t0 + k
     goal_scene: dict[str, Any]  # scene_of() at t0 + k
     replay_length: int  # L, the expert replay's length
@@ -79,34 +79,15 @@ class GoalPair:
                 "replay_length": self.replay_length}  # fmt: skip
 
 
-def _base(env):
-    from tclewm_rl.envs.torchrl_env import _base_env
-
-    return _base_env(env)
-
-
 def scene_of(env) -> dict[str, Any]:
     """The privileged scene the success test compares: EE position, movable objects' positions,
-    fixture joints as fractions of their range, and whether the gripper is commanded closed."""
-    from tclewm_rl.envs.robot import FINGER_RANGE
+    fixture joints as fractions of their range, and whether the gripper is commanded closed — as the
+    benchmark that built ``env`` reads it (:meth:`~tclewm_rl.envs.benchmark.Benchmark.scene`: this
+    layer never reaches into a simulator)."""
+    from tclewm_rl.envs import env_benchmark
 
-    base = _base(env)
-    sim = base.sim
-    obs = sim.observe()
-    priv = obs["privileged"]
-    movable = [o.name for o in base.task.objects if not o.fixed]
-    joints = {}
-    for name, value in priv.items():
-        if name.endswith("_pose"):
-            continue
-        lo, hi = sim.joint_range(name)
-        joints[name] = (float(value[0]) - lo) / (hi - lo)
-    return {
-        "ee_pos": np.asarray(obs["ee_pos"], dtype=np.float64),
-        "objects": {n: np.asarray(priv[f"{n}_pose"][:3], dtype=np.float64) for n in movable},
-        "joints": joints,
-        "gripper_closed": bool(sim.controller.finger_target < FINGER_RANGE[1] / 2),
-    }
+    bench, _ = env_benchmark(env)
+    return bench.scene(env)
 
 
 def scene_matches(scene: dict, goal: dict, tol: SceneTolerance = SceneTolerance()) -> bool:
@@ -143,12 +124,12 @@ def goal_distance(scene: dict, goal: dict) -> dict[str, float]:
     }
 
 
-def make_goal_env(
-    suite: str, task: str, *, image_size: int = 64, cameras=keys.CAMERAS, max_steps: int = 10_000
-):
-    """The env the protocol runs in: the task's own success neither terminates nor truncates early."""
-    from tclewm_rl.envs import make_env
+def make_goal_env(suite: str, task: str, *, image_size: int = 64, cameras=None, max_steps: int = 10_000):
+    """The env the protocol runs in: the task's own success neither terminates nor truncates early
+    (``cameras``: the benchmark's by default)."""
+    from tclewm_rl.envs import make_env, suite_spec
 
+    cameras = suite_spec(suite).cameras if cameras is None else cameras
     return make_env(suite, task, image_size=image_size, cameras=tuple(cameras), terminate_on_success=False,
                     max_steps=max_steps, seed=0)  # fmt: skip
 
@@ -161,7 +142,7 @@ def build_goal_pairs(
     init_states: Sequence[int],
     seed: int = 0,
     image_size: int = 64,
-    cameras=keys.CAMERAS,
+    cameras=None,
     env=None,
 ) -> tuple[list[GoalPair], dict[str, int]]:
     """Start/goal pairs of ``suite/task`` at offset ``k`` from the given evaluation init states.
@@ -169,14 +150,15 @@ def build_goal_pairs(
     Returns ``(pairs, counts)`` with ``counts = {"replays", "too_short"}``.
     """
     from tclewm_rl.collectors.evaluate import derive_seed
-    from tclewm_rl.envs import list_tasks, make_expert
+    from tclewm_rl.envs import episode_length, list_tasks, make_expert, suite_spec
 
     if k < 1:
         raise ValueError(f"{k=} must be >= 1 control steps")
+    cameras = tuple(suite_spec(suite).cameras if cameras is None else cameras)
     tid = list_tasks(suite).index(task)
     own = env is None
     env = make_goal_env(suite, task, image_size=image_size, cameras=cameras) if own else env
-    max_steps = _base(env).task.max_steps
+    max_steps = episode_length(suite, task)
     pairs, too_short = [], 0
     try:
         for i in init_states:
@@ -219,13 +201,18 @@ class _Baseline:
             raise ValueError(f"unknown baseline {kind!r}; choose one of {list(BASELINES)}")
         self.kind, self.pair, self.t = kind, pair, 0
         self.gen = torch.Generator().manual_seed(seed)
-        grip = float(pair.actions[pair.t0 - 1, 6]) if pair.t0 > 0 else -1.0
-        self.hold = torch.zeros(keys.ACTION_DIM)
-        self.hold[6] = grip  # no motion, the gripper as commanded at the start
+        from tclewm_rl.envs import suite_spec
+
+        spec = suite_spec(pair.suite)
+        self.action_dim = int(pair.actions.shape[-1])
+        self.hold = torch.zeros(self.action_dim)  # no motion ...
+        g = spec.gripper_index
+        if g is not None:  # ... and the gripper as commanded at the start (open before any action)
+            self.hold[g] = float(pair.actions[pair.t0 - 1, g]) if pair.t0 > 0 else -1.0
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         if self.kind == "random":
-            a = torch.rand(keys.ACTION_DIM, generator=self.gen) * 2 - 1
+            a = torch.rand(self.action_dim, generator=self.gen) * 2 - 1
         elif self.kind == "replay" and self.t < self.pair.k:
             a = self.pair.actions[self.pair.t0 + self.t]
         else:

@@ -45,7 +45,7 @@ class MPCActor(TensorDictModuleBase):
     Keyword Args:
         goal_key: where the goal latent [D] is read (the caller encodes the goal image once).
 
-    Reads ``("pixels", view)`` per camera, ``goal_key`` and ``is_init``; writes ``"action"`` [7]
+    Reads ``("pixels", view)`` per camera, ``goal_key`` and ``is_init``; writes ``"action"`` [A]
     and its state under ``("next", ...)``. Batch ``[]`` or ``[B]`` (one plan per row).
 
     The actor computes where the world model is (:attr:`device`, e.g. a GPU) and reads and writes
@@ -53,17 +53,26 @@ class MPCActor(TensorDictModuleBase):
     and the state move back.
     """
 
-    def __init__(self, encoder, action_norm, planner: LatentCEMPlanner, *, cameras=keys.CAMERAS,
+    def __init__(self, encoder, action_norm, planner: LatentCEMPlanner, *, cameras=None,
                  goal_key=GOAL_LATENT) -> None:  # fmt: skip
         super().__init__()
         self.encoder = encoder.eval()
         self.action_norm = action_norm
         self.planner = planner
+        if not cameras:
+            raise ValueError("MPCActor needs cameras: the encoder's views, in its order")
         self.cameras = tuple(cameras)
         self.goal_key = goal_key
         env = planner.env
         self.history, self.latent_dim, self.block_dim = env.history, env.latent_dim, env.action_dim
-        self.frame_skip = self.block_dim // keys.ACTION_DIM
+        # A, one env action: the size the model's action standardiser was fitted on (not a guess)
+        self.step_dim = int(action_norm.mean.numel())
+        if self.block_dim % self.step_dim:
+            raise ValueError(
+                f"the latent env's action blocks have {self.block_dim} values, not a multiple of the "
+                f"{self.step_dim}-D actions the standardiser was fitted on"
+            )
+        self.frame_skip = self.block_dim // self.step_dim
         self.execute_blocks = planner.execute_blocks
         state = (LATENTS, BLOCKS, VALID, QUEUE, POS, PREV_PLAN)
         # the carried state is an input too: collectors hand a policy its in_keys only
@@ -101,7 +110,7 @@ class MPCActor(TensorDictModuleBase):
                 LATENTS: torch.zeros(*batch, h, D, device=device),
                 BLOCKS: torch.zeros(*batch, max(h - 1, 0), A, device=device),
                 VALID: torch.zeros(*batch, 1, dtype=torch.int64, device=device),
-                QUEUE: torch.zeros(*batch, Q, keys.ACTION_DIM, device=device),
+                QUEUE: torch.zeros(*batch, Q, self.step_dim, device=device),
                 POS: torch.full((*batch, 1), Q, dtype=torch.int64, device=device),  # empty: plan now
                 PREV_PLAN: torch.zeros(*batch, self.planner.planning_horizon, A, device=device),
             },
@@ -194,9 +203,9 @@ class MPCActor(TensorDictModuleBase):
         out = self.planner(td)
         plan = out.get(self.planner.plan_key)  # [n, H, A] z-scored
         R, k = self.execute_blocks, self.frame_skip
-        raw = self._unnormalize(plan[:, :R])  # [n, R, k, 7]
+        raw = self._unnormalize(plan[:, :R])  # [n, R, k, A]
         queue, prev, pos = state.get(QUEUE).clone(), state.get(PREV_PLAN).clone(), state.get(POS).clone()
-        queue[idx] = raw.reshape(len(idx), R * k, keys.ACTION_DIM).clamp(-1.0, 1.0)
+        queue[idx] = raw.reshape(len(idx), R * k, self.step_dim).clamp(-1.0, 1.0)
         prev[idx] = plan
         pos[idx] = 0
         state.set(QUEUE, queue)
@@ -205,8 +214,8 @@ class MPCActor(TensorDictModuleBase):
         self.num_plans += len(idx)
 
     def _unnormalize(self, blocks: torch.Tensor) -> torch.Tensor:
-        """z-scored blocks [*, k·7] → raw actions [*, k, 7]."""
-        shaped = blocks.unflatten(-1, (self.frame_skip, keys.ACTION_DIM))
+        """z-scored blocks [*, k·A] → raw actions [*, k, A]."""
+        shaped = blocks.unflatten(-1, (self.frame_skip, self.step_dim))
         return shaped * self.action_norm.std + self.action_norm.mean
 
 
@@ -218,7 +227,7 @@ def make_mpc_actor(
     optim_steps: int = 30,
     num_candidates: int = 300,
     top_k: int = 30,
-    cameras=keys.CAMERAS,
+    cameras=None,
     device=None,
     compile: bool = False,
     workers: int = 1,
@@ -251,6 +260,8 @@ def make_mpc_actor(
     planner = LatentCEMPlanner(
         env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks, workers=workers
     )
+    if cameras is None:  # the views the world model's encoder reads, in its order
+        cameras = tuple(k[-1] for k in world_model["encoder"].in_keys)
     return MPCActor(
         world_model["encoder"].module, world_model["action_norm"].module, planner, cameras=cameras
     )

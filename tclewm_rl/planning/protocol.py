@@ -29,7 +29,6 @@ from typing import Any, Literal
 
 import torch
 
-from tclewm_rl import keys
 from tclewm_rl.analysis.stats import wilson_interval
 from tclewm_rl.config import config_field as _f
 
@@ -233,8 +232,10 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     if cfg.wm_checkpoint:
         wm, meta = load_world_model(cfg.wm_checkpoint, device=device)
         image_size, cameras, frame_skip = model_views(meta)
-    else:  # the baselines alone: no model, the default cameras
-        wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(keys.CAMERAS), None
+    else:  # the baselines alone: no model, the benchmark's cameras
+        from tclewm_rl.envs import suite_spec
+
+        wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(suite_spec(cfg.suite).cameras), None
     out.mkdir(parents=True, exist_ok=True)
     settings = record_settings(cfg)
     done = read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
@@ -347,7 +348,7 @@ def checked_tasks(cfg: PlanConfig) -> list[str]:
     """``cfg.tasks`` (default: every task of ``cfg.suite``), each checked to be one of the suite's."""
     from tclewm_rl.envs import list_tasks
 
-    suite_tasks = list_tasks(cfg.suite)
+    suite_tasks = list_tasks(cfg.suite)  # an unknown suite lists the valid ones
     tasks = list(cfg.tasks or suite_tasks)
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:
@@ -357,9 +358,12 @@ def checked_tasks(cfg: PlanConfig) -> list[str]:
 
 def model_views(meta: dict) -> tuple[int, tuple[str, ...], int]:
     """A world model's image size, cameras (its encoder's views, in order) and frame skip, from its
-    checkpoint metadata (:func:`tclewm_rl.checkpoints.load_world_model`)."""
+    checkpoint metadata (:func:`tclewm_rl.checkpoints.load_world_model`): the frame skip is the one the
+    checkpoint records (k·A over A), not a derivation from our suites' 7-D actions."""
+    from tclewm_rl.modules.presets import PredictorConfig
+
     enc = meta["model_config"]["encoder"]
-    frame_skip = int(meta["model_config"]["predictor"]["action_dim"]) // keys.ACTION_DIM
+    frame_skip = PredictorConfig(**meta["model_config"]["predictor"]).frame_skip
     return int(enc["image_size"]), tuple(enc["views"]), frame_skip
 
 

@@ -75,11 +75,10 @@ def expert_subgoal_frames(suite: str, task: str, init_state: int, *, k: int, see
 def _replay_expert(suite, task, init_state, k, seed, cameras, image_size, max_steps) -> dict[str, Any]:
     """:func:`expert_subgoal_frames` without the cache."""
     from tclewm_rl.collectors.evaluate import derive_seed
-    from tclewm_rl.envs import list_tasks, make_expert
-    from tclewm_rl.envs.registry import get_task
+    from tclewm_rl.envs import episode_length, list_tasks, make_expert
     from tclewm_rl.planning.goals import GOAL_STREAM, make_goal_env
 
-    limit = int(max_steps or get_task(suite, task).max_steps)
+    limit = int(max_steps or episode_length(suite, task))
     env = make_goal_env(suite, task, image_size=image_size, cameras=cameras)
     frames, ended, t = [], False, 0
     try:

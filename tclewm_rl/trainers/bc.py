@@ -249,9 +249,26 @@ def action_chunks(
     return index, pad
 
 
+def _proprio_order(ds) -> tuple:
+    """The proprio keys of the dataset's benchmark, in its order (``spec.proprio_keys``); our suites'
+    five for a dataset whose suite no installed benchmark knows (imported ones)."""
+    suite = ds.manifest.get("suite")
+    if suite:
+        try:
+            from tclewm_rl.envs import suite_spec
+
+            return tuple(suite_spec(str(suite)).proprio_keys)
+        except (KeyError, LookupError, ImportError) as e:
+            log.info(
+                "suite %r of %s: no benchmark (%s); our suites' proprio keys are read", suite, ds.path, e
+            )
+    return keys.PROPRIO_KEYS
+
+
 def _state_keys(ds) -> list:
-    """Proprio + privileged keys of a dataset, in a fixed order (schema order within groups)."""
-    ks = [k for k in keys.PROPRIO_KEYS if k in ds.keys]
+    """Proprio + privileged keys of a dataset, in a fixed order (the benchmark's proprio order, then
+    the privileged keys sorted)."""
+    ks = [k for k in _proprio_order(ds) if k in ds.keys]
     ks += sorted((k for k in ds.keys if isinstance(k, tuple) and k[0] == keys.PRIVILEGED), key=str)
     return ks
 
@@ -382,10 +399,13 @@ class BCTrainer:
         if keys.ACTION not in stats_ds.stats:
             raise ValueError(f"dataset {stats_ds.path} has no action statistics; is it empty?")
         stats = stats_ds.stats[keys.ACTION]
-        if stats["mean"].numel() != keys.ACTION_DIM:
+        self.action_dim = (
+            int(dataset.stats[keys.ACTION]["mean"].numel()) if keys.ACTION in dataset.stats else 0
+        )
+        if stats["mean"].numel() != self.action_dim:
             raise ValueError(
-                f"dataset {stats_ds.path} has {stats['mean'].numel()}-D actions; the policy emits "
-                f"{keys.ACTION_DIM}-D end-effector-delta actions"
+                f"dataset {stats_ds.path} has {stats['mean'].numel()}-D actions but {dataset.path} has "
+                f"{self.action_dim}-D ones; take the action statistics of a dataset of the same benchmark"
             )
         needed = cfg.task_id_offset + max(
             int(dataset.episode_task_ids.max()) + 1, len(dataset.manifest.get("tasks") or [])
@@ -414,11 +434,13 @@ class BCTrainer:
                 horizon=cfg.horizon,
                 num_visual_tokens=int(inputs.shape[-2]),
                 task_id_offset=cfg.task_id_offset,
+                action_dim=self.action_dim,
             )
             seed_everything(cfg.seed)  # head init independent of whether the cache was hit
             self.policy = make_bc_policy(
                 head_cfg, action_mean=stats["mean"], action_std=stats["std"], num_steps=cfg.euler_steps,
                 grid=cfg.grid, token_dtype=cfg.cache_dtype,
+                cameras=tuple(self.encoder_info["encoder_config"]["views"]),
             )  # fmt: skip
         self.head_cfg = head_cfg
         self.policy.to(self.device)
@@ -494,7 +516,7 @@ class BCTrainer:
         mean, std = ref.mean(0), ref.std(0, correction=0)
         head_cfg = DiTHeadConfig.preset(
             cfg.preset, token_dim=cfg.oracle_token_dim, num_tasks=num_tasks, horizon=cfg.horizon,
-            num_visual_tokens=len(dims), task_id_offset=cfg.task_id_offset,
+            num_visual_tokens=len(dims), task_id_offset=cfg.task_id_offset, action_dim=self.action_dim,
         )  # fmt: skip
         self.encoder_info = {"kind": "oracle", "state_keys": [list(k) for k in self.state_keys], "dims": dims}
         head = OracleStateHead(head_cfg, dims, mean, std)
@@ -590,7 +612,7 @@ class BCTrainer:
                 "tasks": m.get("tasks"),
                 "image_size": (m.get("env_config") or {}).get("image_size"),
                 "cameras": (m.get("env_config") or {}).get("cameras", list(keys.CAMERAS)),
-                "action_dim": keys.ACTION_DIM,
+                "action_dim": self.action_dim,
                 "num_tasks": self.head_cfg.num_tasks,
             },
         }

@@ -156,14 +156,41 @@ class TrainWMConfig(TrainConfig):
             raise ValueError(f"sigreg_weight={self.sigreg_weight} must be >= 0")
 
 
-def _model_config(cfg: TrainWMConfig):
+def dataset_action_dim(ds) -> int:
+    """A, the size of one action of ``ds`` (its schema; 7, our suites', for a dataset without one)."""
+    act = (ds.schema or {}).get("action", {}).get("shape")
+    if act is None:
+        return keys.ACTION_DIM
+    if len(act) < 1:
+        raise ValueError(f"dataset {ds.path} stores scalar actions (shape {act}); expected [A] per step")
+    return int(act[-1])
+
+
+def dataset_views(ds) -> tuple[str, ...] | None:
+    """The camera views ``ds`` was collected with, in the benchmark's order, when its manifest records
+    them and it stores them all (``None``: not recorded; the preset's views apply)."""
+    cams = (ds.manifest.get("env_config") or {}).get("cameras")
+    stored = {v for _, v in ds.pixel_keys}
+    if not cams or not all(c in stored for c in cams):
+        return None
+    return tuple(cams)
+
+
+def _model_config(
+    cfg: TrainWMConfig, action_dim: int = keys.ACTION_DIM, views: tuple[str, ...] | None = None
+):
     from tclewm_rl.modules.presets import get_preset
 
     mc = get_preset(cfg.preset)
     # The predictor's context h stays the preset's (paper: 3) whatever the clip length T: with
     # T > h + 1 (e.g. the W = 8 / 16 ablations, which need T >= W) every prediction still sees at
-    # most h frames (the predictor slides its window), as in the paper.
-    mc.predictor = dataclasses.replace(mc.predictor, action_dim=cfg.frame_skip * keys.ACTION_DIM)
+    # most h frames (the predictor slides its window), as in the paper. The checkpoint records the
+    # env's action size A (raw_action_dim) beside k·A, so readers take k from it rather than k·A // 7.
+    mc.predictor = dataclasses.replace(
+        mc.predictor, action_dim=cfg.frame_skip * action_dim, raw_action_dim=int(action_dim)
+    )
+    if views is not None:  # the dataset's benchmark's cameras (ours: the preset's agentview, wrist)
+        mc.encoder = dataclasses.replace(mc.encoder, views=tuple(views))
     return mc
 
 
@@ -233,10 +260,10 @@ def check_dataset_fits(ds, model_cfg, cfg: TrainWMConfig) -> None:
                 f"{model_cfg.encoder.image_size} or choose the matching preset"
             )
     act = schema.get("action", {}).get("shape")
-    if act is not None and tuple(act[-1:]) != (keys.ACTION_DIM,):
+    want_a = model_cfg.predictor.step_action_dim
+    if act is not None and tuple(act[-1:]) != (want_a,):
         raise ValueError(
-            f"dataset {ds.path} has actions of shape {act}; the world model expects {keys.ACTION_DIM}-D "
-            "end-effector-delta actions"
+            f"dataset {ds.path} has actions of shape {act}; the world model expects {want_a}-D actions"
         )
 
 
@@ -256,7 +283,7 @@ class WorldModelTrainer:
         self.device = resolve_device(cfg.device)
         self.precision = resolve_precision(cfg.precision, self.device)
         self.dataset = dataset
-        self.model_cfg = _model_config(cfg)
+        self.model_cfg = _model_config(cfg, dataset_action_dim(dataset), dataset_views(dataset))
         check_dataset_fits(dataset, self.model_cfg, cfg)
         if cfg.batch_size % self.dist.world_size:
             raise ValueError(
