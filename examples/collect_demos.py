@@ -21,7 +21,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 
-from tclewm_rl.cli import command, finish, run  # noqa: E402
+from tclewm_rl.cli import check_suite, command, finish, run  # noqa: E402
 
 
 def parse(argv=None):
@@ -29,7 +29,9 @@ def parse(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--suite", default="goal")
+    parser.add_argument(
+        "--suite", default="goal", help="benchmark: ours, metaworld, dmc, or your own as package.module:attr"
+    )
     parser.add_argument("--tasks", nargs="*", default=None, help="task names (default: the whole suite)")
     parser.add_argument("--demos-per-task", type=int, default=50)
     parser.add_argument("--out", required=True, help="dataset directory")
@@ -69,8 +71,15 @@ def parse(argv=None):
     return cfg, args.threads
 
 
+def _keeps_failures(suite: str) -> bool:
+    from tclewm_rl.envs import suite_spec
+
+    return bool(suite_spec(suite).keep_failed_demos)
+
+
 def main(argv=None) -> None:
     cfg, threads = parse(argv)
+    check_suite(cfg.suite, cfg.tasks)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     import torch
 
@@ -87,7 +96,8 @@ def main(argv=None) -> None:
         f"collected {ds.manifest['episodes']['count']} demonstrations of suite {cfg.suite!r}",
         {"dataset": f"{cfg.out} (manifest.json, storage/)"},
         f"the scripted experts succeeded in {successes} of {record['attempts']} attempts "
-        f"({record['expert_success_rate']:.1%}); the {record['failures']} failed episodes were dropped; "
+        f"({record['expert_success_rate']:.1%}); the {record['failures']} failed episodes were "
+        f"{'kept (this benchmark keeps failures)' if _keeps_failures(cfg.suite) else 'dropped'}; "
         f"train/val episodes {len(ds.split('train'))}/{len(ds.split('val'))}.",
         [
             (command("train_wm.py", *preset, "--data", cfg.out, "--out", wm_out), "a world model on it"),

@@ -41,7 +41,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
+from tclewm_rl.cli import check_suite, command, finish, run, setup_logging, without_option  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 from tclewm_rl.experiments.comparison import CompareConfig, run_comparison  # noqa: E402
 
@@ -136,6 +136,8 @@ def archive_ending(cfg: CompareConfig, out: dict, argv: list[str]) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
+    for suite in cfg.suite:  # --tasks may name tasks of any of the suites (single-task setting)
+        check_suite(suite)
     setup_logging()
     # Run every stage up to --stage (cached stages are skipped), then print the table.
     out = run_comparison(cfg)

@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import command, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import check_suite, command, finish, run, setup_logging  # noqa: E402
 from tclewm_rl.collectors.evaluate import EvalConfig, evaluate  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 
@@ -65,6 +65,7 @@ def ending(cfg: EvalConfig, results: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = parse(argv)
+    check_suite(cfg.suite, cfg.tasks)
     setup_logging()
     # Evaluate: one collector per task, results.json / results.md / videos in --out.
     results = evaluate(cfg)

@@ -35,7 +35,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from tclewm_rl.cli import command, finish, run, setup_logging, without_option  # noqa: E402
+from tclewm_rl.cli import check_suite, command, finish, run, setup_logging, without_option  # noqa: E402
 from tclewm_rl.config import config_from_args, config_parser  # noqa: E402
 
 
@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> dict:
     from tclewm_rl.planning.protocol import evaluate_goals
 
     cfg = parse(argv)
+    check_suite(cfg.suite, cfg.tasks)
     setup_logging()
     if cfg.wm_checkpoint:
         resolve_checkpoint(

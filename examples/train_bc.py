@@ -48,6 +48,16 @@ def _suite(dataset: str) -> str | None:
         return None
 
 
+def _init_states(suite: str) -> int:
+    """The fixed evaluation starts per task of ``suite`` (50 where no benchmark answers)."""
+    try:
+        from tclewm_rl.envs import suite_spec
+
+        return int(suite_spec(suite).n_init_states)
+    except (KeyError, LookupError, ImportError):
+        return 50
+
+
 def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
     out = Path(cfg.out)
@@ -78,10 +88,12 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     suite = _suite(summary["dataset"])
     nxt = []
     if suite:
+        n = _init_states(suite)
+        more = [] if n >= 50 else ["--rollouts-per-task", n]  # a benchmark with fewer fixed starts
         nxt.append(
             (
-                command("evaluate.py", "--policy", out, "--suite", suite, "--out", out / "eval_full"),
-                "the evaluation protocol: 50 rollouts per task x 3 eval seeds",
+                command("evaluate.py", "--policy", out, "--suite", suite, *more, "--out", out / "eval_full"),
+                f"the evaluation protocol: {min(n, 50)} rollouts per task x 3 eval seeds",
             )
         )
     return dict(

@@ -27,7 +27,7 @@ from typing import Any
 
 from tclewm_rl.errors import TclewmError
 
-__all__ = ["USER_ERRORS", "command", "finish", "run", "setup_logging", "without_option"]
+__all__ = ["USER_ERRORS", "check_suite", "command", "finish", "run", "setup_logging", "without_option"]
 
 USER_ERRORS: tuple[type[BaseException], ...] = (TclewmError, ValueError, FileNotFoundError, FileExistsError)
 
@@ -50,6 +50,15 @@ def run(main: Callable[..., Any], argv: list[str] | None = None) -> Any:
         sys.stderr.write(f"error: {e}\n")
         sys.stderr.flush()
         raise SystemExit(1) from None
+
+
+def check_suite(suite: str, tasks: Sequence[str] | None = None) -> list[str]:
+    """Refuse an unknown ``--suite`` (any benchmark: ours, ``metaworld``, or ``package.module:attribute``)
+    or an unknown ``--tasks`` entry before any work starts, the error listing the valid names; returns the
+    tasks (``None``: all of the suite's). Imports the envs only when called (``--help`` stays instant)."""
+    from tclewm_rl.envs import check_tasks
+
+    return check_tasks(suite, None if tasks is None else list(tasks))
 
 
 def setup_logging(level: int = logging.INFO) -> None:
