@@ -40,7 +40,16 @@ from typing import TYPE_CHECKING
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import about, command, config_parser, finish, run, setup_logging, without_option  # noqa: E402
+from tclewm_rl.cli import (  # noqa: E402
+    about,
+    check_suite,
+    command,
+    config_parser,
+    finish,
+    run,
+    setup_logging,
+    without_option,
+)
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.experiments.comparison import CompareConfig
@@ -181,6 +190,8 @@ def _say_how_long(cfg: CompareConfig) -> float | None:
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = parse(argv)
+    for suite in cfg.suite:  # --tasks may name tasks of any of the suites (single-task setting)
+        check_suite(suite)
     setup_logging()
     from tclewm_rl.experiments.comparison import run_comparison
 

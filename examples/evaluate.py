@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
-from tclewm_rl.cli import UsageError, about, command, config_parser, finish, run, setup_logging  # noqa: E402
+from tclewm_rl.cli import UsageError, about, check_suite, command, config_parser, finish, run, setup_logging  # noqa: E402
 
 if TYPE_CHECKING:  # imported where used: --help stays instant (no torch)
     from tclewm_rl.collectors.evaluate import EvalConfig
@@ -89,6 +89,7 @@ def ending(cfg: EvalConfig, results: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = parse(argv)
+    check_suite(cfg.suite, cfg.tasks)
     setup_logging()
     from tclewm_rl.collectors.evaluate import evaluate
 

@@ -32,7 +32,16 @@ import sys
 import time
 from pathlib import Path
 
-from tclewm_rl.cli import about, command, config_parser, finish, run, setup_logging, without_option
+from tclewm_rl.cli import (
+    about,
+    check_suite,
+    command,
+    config_parser,
+    finish,
+    run,
+    setup_logging,
+    without_option,
+)
 
 CONFIG = "tclewm_rl.planning.protocol:PlanConfig"
 
@@ -58,6 +67,7 @@ def parse(argv: list[str] | None = None):
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = parse(argv)
+    check_suite(cfg.suite, cfg.tasks)
     setup_logging()
     from tclewm_rl.checkpoints import resolve_checkpoint
     from tclewm_rl.planning.protocol import evaluate_goals

@@ -78,6 +78,16 @@ def _cache_size(cfg) -> str:
     return f"{size / 1e6:.0f} MB"
 
 
+def _init_states(suite: str) -> int:
+    """The fixed evaluation starts per task of ``suite`` (50 where no benchmark answers)."""
+    try:
+        from tclewm_rl.envs import suite_spec
+
+        return int(suite_spec(suite).n_init_states)
+    except (KeyError, LookupError, ImportError):
+        return 50
+
+
 def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
     """What the run prints last (:func:`tclewm_rl.cli.finish`'s arguments)."""
     out = Path(cfg.out)
@@ -114,12 +124,16 @@ def ending(cfg: TrainBCConfig, summary: dict, argv: list[str]) -> dict:
         per = _seconds_per_rollout(ev)
         basis = "at the closing check's pace" if per else "on a 2-core CPU"
         tasks = _tasks(summary["dataset"]) or 10
+        n = _init_states(suite)
+        more = [] if n >= 50 else ["--rollouts-per-task", n]  # a benchmark with fewer fixed starts
+        full = min(n, 50) * 3 * tasks
         nxt += [
-            (command("evaluate.py", "--policy", out, "--out", out / "eval_full"),
-             f"the evaluation protocol: 50 rollouts per task x 3 eval seeds ({150 * tasks} rollouts)",
-             about(150 * tasks * (per or REFERENCE_S["rollout"]), basis)),
-            (command("evaluate.py", "--policy", out, "--rollouts-per-task", 5, "--eval-seeds", 1,
-                     "--out", out / "eval_quick"), f"quick: 5 rollouts per task ({5 * tasks})",
+            (command("evaluate.py", "--policy", out, "--suite", suite, *more, "--out", out / "eval_full"),
+             f"the evaluation protocol: {min(n, 50)} rollouts per task x 3 eval seeds ({full} rollouts)",
+             about(full * (per or REFERENCE_S["rollout"]), basis)),
+            (command("evaluate.py", "--policy", out, "--suite", suite, "--rollouts-per-task", 5,
+                     "--eval-seeds", 1, "--out", out / "eval_quick"),
+             f"quick: 5 rollouts per task ({5 * tasks})",
              about(5 * tasks * (per or REFERENCE_S["rollout"]), basis)),
         ]  # fmt: skip
     return dict(

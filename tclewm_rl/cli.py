@@ -52,6 +52,7 @@ __all__ = [
     "plan_seconds",
     "train_wm_step",
     "add_dataset_argument",
+    "check_suite",
     "command",
     "config_parser",
     "finish",
@@ -290,6 +291,15 @@ def _user_message(e: BaseException) -> str:
         if isinstance(e, IsADirectoryError):
             return f"{name!r} is a folder, not a file; give the path of a file"
     return str(e)
+
+
+def check_suite(suite: str, tasks: Sequence[str] | None = None) -> list[str]:
+    """Refuse an unknown ``--suite`` (any benchmark: ours, ``metaworld``, or ``package.module:attribute``)
+    or an unknown ``--tasks`` entry before any work starts, the error listing the valid names; returns the
+    tasks (``None``: all of the suite's). Imports the envs only when called (``--help`` stays instant)."""
+    from tclewm_rl.envs import check_tasks
+
+    return check_tasks(suite, None if tasks is None else list(tasks))
 
 
 def setup_logging(level: int = logging.INFO) -> None:
