@@ -20,4 +20,13 @@ fi
 # torch first and pinned, so that the CPU wheel is taken and nothing pulls a multi-GB CUDA build.
 # (GPU users: install the CUDA torch build of your choice first; any 2.5 <= torch < 2.15 works.)
 python3 -c "import torch" 2>/dev/null || python3 -m pip install -q --disable-pip-version-check torch==2.13.0
-python3 -m pip install -q --disable-pip-version-check -e ".[${TCLEWM_EXTRAS:-dev}]"
+
+# Meta-World v3 (--suite metaworld; docs/metaworld.md) is installed too, unless TCLEWM_METAWORLD=0.
+# Meta-World 3.1.1 pins mujoco==3.3.0 and we pin 4.0.1, so it goes in without its dependencies
+# (--no-deps), after the ones it really needs: gymnasium (ours) and the "metaworld" extra (scipy,
+# imageio). Its one line that breaks on MuJoCo 4 is mended on our side
+# (tclewm_rl/envs/metaworld/mend.py); `pip check` names the ignored pin, which is expected.
+extras="${TCLEWM_EXTRAS:-dev}"
+[ "${TCLEWM_METAWORLD:-1}" = 0 ] || extras="$extras,metaworld"
+python3 -m pip install -q --disable-pip-version-check -e ".[$extras]"
+[ "${TCLEWM_METAWORLD:-1}" = 0 ] || python3 -m pip install -q --disable-pip-version-check --no-deps metaworld==3.1.1
