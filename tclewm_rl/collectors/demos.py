@@ -676,6 +676,10 @@ def _new_record(cfg: CollectConfig, tasks: list[str]) -> dict:
 
 
 def _update_totals(record: dict) -> None:
+    for stats in record["per_task"].values():
+        # the expert's success on each task (the protocol's check that a demonstrator is good enough)
+        counted = stats["attempts"] - stats.get("skipped_eval_init", 0)
+        stats["expert_success_rate"] = stats["successes"] / counted if counted > 0 else 0.0
     attempts = sum(s["attempts"] for s in record["per_task"].values())
     successes = sum(s["successes"] for s in record["per_task"].values())
     skipped = sum(s.get("skipped_eval_init", 0) for s in record["per_task"].values())

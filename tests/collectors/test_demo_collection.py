@@ -44,6 +44,9 @@ def _check_demos(ds: DemoDataset, n: int) -> None:
     rec = ds.manifest["collection"]
     assert rec["attempts"] == rec["failures"] + n
     assert rec["expert_success_rate"] == pytest.approx(n / rec["attempts"])
+    for stats in rec["per_task"].values():  # the expert success of each task
+        counted = stats["attempts"] - stats["skipped_eval_init"]
+        assert stats["expert_success_rate"] == pytest.approx(stats["successes"] / counted)
 
 
 def test_collect_direct_two_tasks_resume_and_refusals(tmp_path):
