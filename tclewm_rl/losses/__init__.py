@@ -5,6 +5,7 @@
   (TC-LeWM), exact under ``torch.distributed``.
 - :class:`LeWMLoss`: prediction + lambda * SIGReg, with the variance-allocation diagnostics.
 - :class:`FlowMatchingBCLoss`: the flow-matching behaviour-cloning loss of the policy head.
+- :class:`MLPBCLoss`: CortexBench's MSE behaviour-cloning loss of the MLP head.
 
 Each composes alone in a user's own loop::
 
@@ -15,6 +16,7 @@ Each composes alone in a user's own loop::
 
 from tclewm_rl.losses.flow_matching import FlowMatchingBCLoss
 from tclewm_rl.losses.lewm import LeWMLoss, LeWMLossConfig
+from tclewm_rl.losses.mlp_bc import MLPBCLoss
 from tclewm_rl.losses.prediction import PredictionLoss, prediction_mse
 from tclewm_rl.losses.sigreg import (
     SIGRegConfig,
@@ -32,6 +34,7 @@ __all__ = [
     "FlowMatchingBCLoss",
     "LeWMLoss",
     "LeWMLossConfig",
+    "MLPBCLoss",
     "PredictionLoss",
     "prediction_mse",
     "SIGRegConfig",
