@@ -406,9 +406,14 @@ def load_bc_policy(
                 f"{enc['digest'][:12]}); the policy only works with the encoder it was trained on"
             )
         hp = {**hp, "cameras": list(info["encoder_config"]["views"])}
-        policy = make_bc_policy_from_hparams(hp, encoder=encoder)
-        policy.head.load_state_dict(rec["head"])
-        policy.normalizer.load_state_dict(rec["normalizer"])
+        if rec.get("head_kind") == "mlp":  # CortexBench's MLP head (trainers/bc_mlp.py)
+            from tclewm_rl.modules.mlp_policy import mlp_rollout_policy
+
+            policy = mlp_rollout_policy(hp, rec, encoder=encoder)
+        else:
+            policy = make_bc_policy_from_hparams(hp, encoder=encoder)
+            policy.head.load_state_dict(rec["head"])
+            policy.normalizer.load_state_dict(rec["normalizer"])
     policy.to(device).eval()
     meta = {
         "kind": kind,

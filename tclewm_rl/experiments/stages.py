@@ -306,6 +306,9 @@ def bc_stage(
     for k in _BC_UNION_FIELDS:  # in the key only where set: every other BC stage keeps its key
         if conf.get(k) == 0:
             conf.pop(k)
+    if conf.get("head") == "dit":  # the DiT head's stages keep the keys they had before --head existed
+        conf.pop("head")
+        conf.pop("frames", None)
     inputs = {"data": data, "wm": wm} if encoder == "wm" else {"data": data}
     if union is not None:
         inputs["union"] = union  # whose action statistics and task numbering the head uses

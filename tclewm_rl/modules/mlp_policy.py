@@ -32,7 +32,14 @@ from tclewm_rl.modules.policy import ActionNormalizer, VisualEncoder
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FRAME_EMBEDDINGS", "CORTEXBENCH_HIDDEN", "MLPHead", "MLPBCPolicy", "make_mlp_bc_policy"]
+__all__ = [
+    "FRAME_EMBEDDINGS",
+    "CORTEXBENCH_HIDDEN",
+    "MLPHead",
+    "MLPBCPolicy",
+    "EmbeddingHistory",
+    "make_mlp_bc_policy",
+]
 
 FRAME_EMBEDDINGS = "frame_embeddings"  # [*, K, D]: frozen embeddings of the last K frames, oldest first
 CORTEXBENCH_HIDDEN = (256, 256, 256)
@@ -244,6 +251,82 @@ class MLPBCPolicy(TensorDictModuleBase):
         }
 
 
+class EmbeddingHistory(TensorDictModuleBase):
+    """Frozen embeddings of each env's last ``frames`` frames, for an :class:`MLPBCPolicy` in rollouts.
+
+    Each call encodes the current frame (per view CLS tokens of ``encoder``, no gradients) and writes
+    ``FRAME_EMBEDDINGS`` [*B, K, D], oldest first. Rows whose ``init_key`` flag is set (TorchRL's
+    ``InitTracker``: an env was just reset) start a new history filled with the current frame, as
+    CortexBench's embedding buffer does at reset. Stateful by design, like
+    :class:`~tclewm_rl.modules.policy.ActionChunkExecutor` (each collector worker holds its own copy);
+    it must see every step of every env, which the executor guarantees for a chunk of one.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> class Enc:  # stands for a frozen VisualEncoder: CLS = the mean pixel per view
+        ...     def encode_tokens(self, pixels):
+        ...         x = torch.stack([p.float().mean((1, 2, 3)) for p in pixels.values()], 1)  # [N, V]
+        ...         return x[..., None, None], x[..., None]
+        >>> hist = EmbeddingHistory(Enc(), cameras=("cam",), frames=3)
+        >>> def step(value, init):
+        ...     td = TensorDict({("pixels", "cam"): torch.full((1, 3, 2, 2), value, dtype=torch.uint8),
+        ...                      keys.IS_INIT: torch.tensor([[init]])}, [1])
+        ...     return hist(td)[FRAME_EMBEDDINGS][0, :, 0].tolist()
+        >>> step(1, True), step(2, False), step(3, False), step(4, False), step(9, True)
+        ([1.0, 1.0, 1.0], [1.0, 1.0, 2.0], [1.0, 2.0, 3.0], [2.0, 3.0, 4.0], [9.0, 9.0, 9.0])
+    """
+
+    def __init__(self, encoder: VisualEncoder, *, cameras: Sequence[str], frames: int, init_key=keys.IS_INIT):
+        super().__init__()
+        if frames < 1:
+            raise ValueError(f"{frames=} must be >= 1")
+        if isinstance(encoder, nn.Module):
+            encoder.requires_grad_(False)
+            encoder.eval()
+            self.encoder = encoder
+        else:
+            self.__dict__["encoder"] = encoder
+        self.cameras, self.frames, self.init_key = tuple(cameras), int(frames), init_key
+        self.in_keys = [*((keys.PIXELS, c) for c in self.cameras), init_key]
+        self.out_keys = [FRAME_EMBEDDINGS]
+        self._history: torch.Tensor | None = None  # [*B, K, D]
+
+    def reset(self) -> None:
+        """Forget every history; the next call starts each env's anew."""
+        self._history = None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims == 0:
+            out = self.forward(tensordict.unsqueeze(0))
+            tensordict.set(FRAME_EMBEDDINGS, out.get(FRAME_EMBEDDINGS).squeeze(0))
+            return tensordict
+        batch = tensordict.batch_size
+        pixels = {c: tensordict.get((keys.PIXELS, c)) for c in self.cameras}
+        flat = {c: x.reshape(-1, *x.shape[-3:]) for c, x in pixels.items()}
+        with torch.no_grad():
+            _, cls = self.encoder.encode_tokens(flat)  # [N, V, C]
+        emb = cls.float().reshape(*batch, -1)  # [*B, D]
+        init = tensordict.get(self.init_key, None)
+        fresh = self._history is None or self._history.shape[:-2] != batch
+        restart = torch.ones(batch, dtype=torch.bool) if fresh else torch.zeros(batch, dtype=torch.bool)
+        if init is not None:
+            restart = restart | init.reshape(batch).cpu()
+        elif not fresh:
+            raise KeyError(
+                f"{self.init_key!r} is missing from the input, so env resets cannot be seen and the frame "
+                "history would run into the next episode; append torchrl.envs.InitTracker() to the env"
+            )
+        if fresh:
+            hist = emb.unsqueeze(-2).expand(*batch, self.frames, emb.shape[-1]).clone()
+        else:
+            hist = torch.cat([self._history[..., 1:, :], emb.unsqueeze(-2)], -2)
+        restart = restart.to(hist.device)
+        hist[restart] = emb[restart].unsqueeze(-2).expand(-1, self.frames, -1)
+        self._history = hist
+        tensordict.set(FRAME_EMBEDDINGS, hist.clone())
+        return tensordict
+
+
 def make_mlp_bc_policy(
     *,
     embed_dim: int,
@@ -282,4 +365,35 @@ def make_mlp_bc_policy(
         proprio_keys=proprio_keys, action_low=action_low, action_high=action_high,
     )  # fmt: skip
     log.info("BC policy: MLP head %s on %d features", head.hidden, in_dim)
+    return policy
+
+
+def mlp_rollout_policy(hparams: Mapping, weights: Mapping, *, encoder: VisualEncoder) -> TensorDictModuleBase:
+    """A trained MLP policy for rollouts: :class:`EmbeddingHistory` (the frozen ``encoder``) then the head.
+
+    Args:
+        hparams: :attr:`MLPBCPolicy.hparams`, as a BC checkpoint records them.
+        weights: ``{"head", "normalizer", "features": {"mean", "std"}}`` state dicts and statistics.
+        encoder: the frozen encoder the policy was trained on.
+
+    Returns:
+        a ``TensorDictSequential`` reading pixels (one frame per step), ``IS_INIT`` and the proprio
+        keys, writing ``keys.ACTION`` and ``keys.ACTION_CHUNK`` [*, 1, A]; its ``horizon`` is 1.
+    """
+    from tensordict.nn import TensorDictSequential
+
+    frames, in_dim = int(hparams["frames"]), int(hparams["in_dim"])
+    head = MLPHead(in_dim, int(hparams["action_dim"]), hparams["hidden"])
+    head.load_state_dict(weights["head"])
+    A = int(hparams["action_dim"])
+    normalizer = ActionNormalizer(torch.zeros(A), torch.ones(A))
+    normalizer.load_state_dict(weights["normalizer"])
+    core = MLPBCPolicy(
+        head, normalizer, weights["features"]["mean"], weights["features"]["std"], frames=frames,
+        cameras=hparams["cameras"], proprio_keys=[tuple(k) for k in hparams["proprio_keys"]],
+        action_low=hparams["action_low"], action_high=hparams["action_high"],
+    )  # fmt: skip
+    history = EmbeddingHistory(encoder, cameras=hparams["cameras"], frames=frames)
+    policy = TensorDictSequential(history, core)
+    policy.horizon = 1
     return policy

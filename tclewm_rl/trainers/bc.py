@@ -127,6 +127,12 @@ class TrainBCConfig(TrainConfig):
     encoder: Literal["wm", "random", "oracle"] = _f(
         "wm", "wm (trained encoder), random (lower bound) or oracle (proprio + privileged state)"
     )
+    head: Literal["dit", "mlp"] = _f(
+        "dit",
+        "dit (flow-matching DiT on 34 visual tokens, action chunks) or mlp (CortexBench's MLP (256, 256, 256)"
+        " on the CLS embeddings of --frames stacked frames + proprio, MSE, one action per step)",
+    )
+    frames: int = _f(3, "--head mlp: frames whose embeddings the MLP reads (CortexBench: 3)")
     data: str = _f("", "dataset directory (default: the dataset the world model was trained on)")
     out: str = _f("runs/bc", "output directory: checkpoint.pt, summary.json, logs, eval/")
     cache_dir: str = _f("runs/token_cache", "token cache folder (entries keyed by dataset + encoder)")
@@ -185,12 +191,16 @@ class TrainBCConfig(TrainConfig):
     def __post_init__(self):
         self._check(
             at_least_1=("steps", "batch_size", "horizon", "euler_steps", "grid", "log_every", "ckpt_every",
-                        "oracle_token_dim", "eval_workers"),
+                        "oracle_token_dim", "eval_workers", "frames"),
             at_least_0=("val_every", "val_batches", "stop_after", "eval_rollouts", "eval_max_tasks",
                         "threads", "task_id_offset", "num_tasks"),
         )  # fmt: skip
         if self.encoder not in ("wm", "random", "oracle"):
             raise ValueError(f"encoder={self.encoder!r} must be 'wm', 'random' or 'oracle'")
+        if self.head not in ("dit", "mlp"):
+            raise ValueError(f"head={self.head!r} must be 'dit' or 'mlp'")
+        if self.head == "mlp" and self.encoder == "oracle":
+            raise ValueError("head='mlp' reads frozen frame embeddings: use --encoder wm or random")
         if self.random_architecture:
             if self.encoder != "random" or self.wm_checkpoint:
                 raise ValueError(
@@ -382,7 +392,7 @@ class BCTrainer:
         if keys.ACTION not in stats_ds.stats:
             raise ValueError(f"dataset {stats_ds.path} has no action statistics; is it empty?")
         stats = stats_ds.stats[keys.ACTION]
-        if stats["mean"].numel() != keys.ACTION_DIM:
+        if cfg.head == "dit" and stats["mean"].numel() != keys.ACTION_DIM:
             raise ValueError(
                 f"dataset {stats_ds.path} has {stats['mean'].numel()}-D actions; the policy emits "
                 f"{keys.ACTION_DIM}-D end-effector-delta actions"
@@ -405,6 +415,14 @@ class BCTrainer:
             self.policy = FlowMatchingPolicy(
                 head, ActionNormalizer(stats["mean"], stats["std"]), num_steps=cfg.euler_steps, grid=cfg.grid
             )
+        elif cfg.head == "mlp":
+            from tclewm_rl.trainers.bc_mlp import build_mlp_policy
+
+            tokens = self._token_inputs(cache)
+            seed_everything(cfg.seed)
+            cams = tuple(self.encoder_info["encoder_config"]["views"])
+            self.policy, mlp_data = build_mlp_policy(dataset, tokens, cams, stats, frames=cfg.frames)
+            head_cfg = None
         else:
             inputs = self._token_inputs(cache)
             head_cfg = DiTHeadConfig.preset(
@@ -422,8 +440,13 @@ class BCTrainer:
             )  # fmt: skip
         self.head_cfg = head_cfg
         self.policy.to(self.device)
-        self.data = BCData(dataset, inputs, horizon=cfg.horizon)
-        self.loss = FlowMatchingBCLoss(self.policy)
+        if cfg.head == "mlp":
+            from tclewm_rl.losses import MLPBCLoss
+
+            self.data, self.loss = mlp_data, MLPBCLoss(self.policy)
+        else:
+            self.data = BCData(dataset, inputs, horizon=cfg.horizon)
+            self.loss = FlowMatchingBCLoss(self.policy)
         if cfg.mask_padding:
             self.loss.set_keys(pad_mask=PAD_MASK)
         params = [p for p in self.policy.head.parameters() if p.requires_grad]
@@ -575,14 +598,21 @@ class BCTrainer:
     def policy_record(self) -> dict[str, Any]:
         """What :func:`load_bc_policy` needs: kind, hparams, head + normaliser weights, encoder info."""
         hp = self.policy.hparams
-        hp["head"] = dataclasses.asdict(self.head_cfg)
+        if self.head_cfg is not None:  # the MLP head's hparams are its own (hp["head"] == "mlp")
+            hp["head"] = dataclasses.asdict(self.head_cfg)
         ds = self.dataset
         m = ds.manifest
         return {
             "kind": self.cfg.encoder,
+            "head_kind": self.cfg.head,
             "hparams": hp,
             "head": self.policy.head.state_dict(),
             "normalizer": self.policy.normalizer.state_dict(),
+            **(
+                {"features": {"mean": self.policy.feature_mean, "std": self.policy.feature_std}}
+                if self.cfg.head == "mlp"
+                else {}
+            ),  # fmt: skip
             "encoder": {k: v for k, v in self.encoder_info.items() if k != "cache_key"},
             "state_keys": [list(k) for k in self.state_keys],
             "env": {
@@ -590,8 +620,8 @@ class BCTrainer:
                 "tasks": m.get("tasks"),
                 "image_size": (m.get("env_config") or {}).get("image_size"),
                 "cameras": (m.get("env_config") or {}).get("cameras", list(keys.CAMERAS)),
-                "action_dim": keys.ACTION_DIM,
-                "num_tasks": self.head_cfg.num_tasks,
+                "action_dim": self.policy.action_dim,
+                "num_tasks": self.head_cfg.num_tasks if self.head_cfg is not None else None,
             },
         }
 
@@ -629,6 +659,9 @@ class BCTrainer:
             )
         self.policy.head.load_state_dict(state["policy"]["head"])
         self.policy.normalizer.load_state_dict(state["policy"]["normalizer"])
+        if "features" in state["policy"]:
+            self.policy.feature_mean.copy_(state["policy"]["features"]["mean"])
+            self.policy.feature_std.copy_(state["policy"]["features"]["std"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"])
@@ -700,7 +733,7 @@ def train_bc(cfg: TrainBCConfig) -> dict[str, Any]:
         check_resume_config(
             TrainBCConfig(**state["train_config"]), cfg,
             ("preset", "encoder", "steps", "batch_size", "lr", "weight_decay", "horizon", "seed",
-             "mask_padding", "grid", "task_id_offset", "num_tasks"),
+             "mask_padding", "grid", "task_id_offset", "num_tasks", "head", "frames"),
         )  # fmt: skip
         trainer.load_state_dict(state)
         logger_state = state.get("logger")

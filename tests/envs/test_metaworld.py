@@ -214,6 +214,13 @@ def test_frames_are_not_blank_and_match_metaworlds_own_renderer():
     env.close()
 
 
+def test_renders_at_cortexbenchs_size():
+    env = mw_env.MetaWorldEnv("hammer-v3", image_size=256)  # CortexBench's 256 x 256
+    frame = env.reset(init_state_index=0)["pixels", "top_cap2"]
+    assert frame.shape == (3, 256, 256) and frame.float().std() > 20
+    env.close()
+
+
 def test_top_cap2_is_the_forks_targetbody_camera():
     """Our free camera is the ``targetbody`` camera CortexBench's fork defines: same eye, axes, fovy."""
     env = mw_env.MetaWorldEnv("drawer-open-v3", cameras=("top_cap2",), image_size=64)
