@@ -315,6 +315,8 @@ def _reseed_flow_policies(module: torch.nn.Module, device: str) -> Callable[[int
     gen = torch.Generator(device=device)
     flows = [m for m in module.modules() if isinstance(m, FlowMatchingPolicy)]
     if not flows:
+        if getattr(module, "deterministic", False):  # the MLP head (modules/mlp_policy.py): no noise
+            return lambda seed: None
         raise TypeError(f"{type(module).__name__} holds no FlowMatchingPolicy whose noise could be seeded")
     for m in flows:
         m.generator = gen

@@ -396,4 +396,5 @@ def mlp_rollout_policy(hparams: Mapping, weights: Mapping, *, encoder: VisualEnc
     history = EmbeddingHistory(encoder, cameras=hparams["cameras"], frames=frames)
     policy = TensorDictSequential(history, core)
     policy.horizon = 1
+    policy.deterministic = True  # no sampling noise: evaluation's per-rollout reseeding has nothing to seed
     return policy

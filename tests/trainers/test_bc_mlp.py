@@ -70,6 +70,15 @@ def test_mlp_trains_records_its_head_and_reloads_for_rollouts(setup, tmp_path):
         rolled = actor(obs)[keys.ACTION]
         trained = trainer.policy(trainer.data.get(torch.tensor([start + t])))[keys.ACTION]
         torch.testing.assert_close(rolled, trained, atol=1e-4, rtol=1e-4)
+    # evaluation's actor (chunk executor + per-rollout seeding) takes the MLP checkpoint too
+    from tclewm_rl.collectors.evaluate import EVAL_SLOT, make_bc_actor
+
+    eval_actor = make_bc_actor(str(tmp_path / "run"))
+    obs = TensorDict(
+        {keys.PIXELS: ep[keys.PIXELS][:1].to_dict(), keys.EE_POS: ep[keys.EE_POS][:1],
+         keys.IS_INIT: torch.tensor([[True]]), EVAL_SLOT: torch.zeros(1, dtype=torch.long)}, [1],
+    )  # fmt: skip
+    assert eval_actor(obs)[keys.ACTION].shape == (1, 7)
 
 
 def test_dit_stays_the_default_and_mlp_refuses_the_oracle(setup, tmp_path):
