@@ -5,6 +5,7 @@
   (TC-LeWM), exact under ``torch.distributed``.
 - :class:`LeWMLoss`: prediction + lambda * SIGReg, with the variance-allocation diagnostics.
 - :class:`FlowMatchingBCLoss`: the flow-matching behaviour-cloning loss of the policy head.
+- :class:`MLPBCLoss`: CortexBench's MSE behaviour-cloning loss of the MLP head.
 
 Each composes alone in a user's own loop::
 
@@ -20,6 +21,7 @@ default_headless_gl()
 
 from tclewm_rl.losses.flow_matching import FlowMatchingBCLoss  # noqa: E402
 from tclewm_rl.losses.lewm import LeWMLoss, LeWMLossConfig  # noqa: E402
+from tclewm_rl.losses.mlp_bc import MLPBCLoss  # noqa: E402
 from tclewm_rl.losses.prediction import PredictionLoss, prediction_mse  # noqa: E402
 from tclewm_rl.losses.sigreg import (  # noqa: E402
     SIGRegConfig,
@@ -37,6 +39,7 @@ __all__ = [
     "FlowMatchingBCLoss",
     "LeWMLoss",
     "LeWMLossConfig",
+    "MLPBCLoss",
     "PredictionLoss",
     "prediction_mse",
     "SIGRegConfig",
