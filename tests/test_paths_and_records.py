@@ -35,7 +35,12 @@ def _user_error(main, argv, capsys) -> str:
     with pytest.raises(SystemExit) as info:
         run(main, argv)
     assert info.value.code == 1
-    err = capsys.readouterr().err
+    # from "error: " on its last line (a progress bar may have drawn on stderr before it, unterminated)
+    full = capsys.readouterr().err
+    assert "Traceback" not in full, full
+    last = full.strip().splitlines()[-1] if full.strip() else ""
+    assert "error: " in last, full
+    err = last[last.index("error: ") :] + "\n"
     assert err.startswith("error: "), err
     return err
 
