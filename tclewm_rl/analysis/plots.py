@@ -17,6 +17,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import NullFormatter
 
 from tclewm_rl.analysis.anova import FACTORS
+from tclewm_rl.analysis.inference import holm
 from tclewm_rl.analysis.latent_stats import latent_norms
 from tclewm_rl.analysis.variance import normalized_progress
 
@@ -341,7 +342,12 @@ def _difference_rows(axd, comps, display, cols, col_names, many) -> None:
                 rows.append((ci, col, name, True))
     if many:  # the primary's tasks first, then every comparison's average
         rows = [r for r in rows if not r[3]] + [r for r in rows if r[3]]
-    holm = any(c[col].get("p_holm") is not None for c in comps for col in cols if c.get(col))
+    # p only where the tables give one: on the tested column (the average, or the one suite); the
+    # first comparison is the primary, the others are Holm-adjusted over the setting's comparisons
+    # (as tclewm_rl.analysis.results_files does)
+    tested = "avg" if "avg" in cols else cols[-1]
+    family = [c[tested]["p"] for c in comps if c.get(tested) and c[tested].get("p") is not None]
+    adjusted = holm(family) if len(family) == len(comps) and len(comps) > 1 else None
     colors = [_COMPARISON_COLORS[i % len(_COMPARISON_COLORS)] for i in range(len(comps))]
     xs = []
     for k, (ci, col, _name, with_interval) in enumerate(rows):
@@ -358,10 +364,11 @@ def _difference_rows(axd, comps, display, cols, col_names, many) -> None:
                 axd.plot([wl, wh], [y, y], lw=1, color="black")
                 right = max(hi, wh)
             xs += [lo, right]
-            p = e.get("p_holm") if ci > 0 and e.get("p_holm") is not None else e["p"]
-            axd.annotate(
-                f"p={p:.2g}", (right, y), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7
-            )
+            if col == tested and e.get("p") is not None:
+                text = f"Holm p={adjusted[ci]:.2g}" if adjusted is not None and ci > 0 else f"p={e['p']:.2g}"
+                axd.annotate(
+                    text, (right, y), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7
+                )
         axd.plot(d, y, "o", color="black" if with_interval else colors[ci], ms=4)
     names = [name if with_interval or not many else name for _, _, name, with_interval in rows]
     axd.set_yticks(range(len(rows)), names[::-1], fontsize=8)
@@ -376,8 +383,8 @@ def _difference_rows(axd, comps, display, cols, col_names, many) -> None:
     what = titles.get(next(iter(methods), None), "stratified bootstrap (thin: Welch t over seeds)")
     what = what if len(methods) <= 1 else "seed level where >= 2 seeds, else rollouts only"
     extra = ["per task: Δ of the means only (no interval on 2 seeds)"] if many else []
-    if len(comps) > 1:
-        extra.append("p of the other rows Holm-adjusted" if holm else "p unadjusted")
+    if tested == "avg":
+        extra.append("p on the averages only")
     axd.set_title("\n".join(["Δ with 95 % intervals and p", what, "; ".join(extra)]).strip(), fontsize=9)
     axd.grid(axis="x", alpha=0.3)
     handles = [Line2D([], [], color=colors[i], lw=4) for i in range(len(comps))]
