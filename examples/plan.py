@@ -88,25 +88,67 @@ def main(argv: list[str] | None = None) -> dict:
     for k, block in results["by_k"].items():
         s = block["summary"]
         parts.append(f"k={k}: " + ", ".join(f"{m} {100 * v['success']:.0f} %" for m, v in s.items()))
+    swm = cfg.protocol == "swm"
     planned = f"planned with {cfg.wm_checkpoint}" if cfg.wm_checkpoint else "ran the baselines"
     more = ["--wm-checkpoint", cfg.wm_checkpoint] if cfg.wm_checkpoint else ["--methods", *cfg.methods]
     # a pair at offset k costs about k/20 of one at k = 20 (its env steps and planning horizon scale with k)
     this = cfg.pairs_per_task * sum(k / 20 for k in cfg.ks)
 
-    def when(pairs: int) -> str:
-        return about(wall * pairs * (20 / 20 + 40 / 20) / this, "at this run's pace")
+    def when(pairs: int, ks=(20, 40)) -> str:
+        return about(wall * pairs * sum(k / 20 for k in ks) / this, "at this run's pace")
 
+    if swm:  # stable-worldmodel's protocol: one offset (25), LeWM's 50 episodes
+        next_steps = [
+            (
+                command("plan.py", *more, "--suite", cfg.suite, "--pairs-per-task", 50, "--out", f"{out}_50"),
+                "50 pairs per task, as LeWM's Reacher",
+                when(50, cfg.ks),
+            )
+        ]
+    else:
+        next_steps = [
+            (
+                command(
+                    "plan.py",
+                    *more,
+                    "--suite",
+                    cfg.suite,
+                    "--ks",
+                    20,
+                    40,
+                    "--pairs-per-task",
+                    20,
+                    "--out",
+                    f"{out}_k20_k40",
+                ),
+                "both offsets, more pairs",
+                when(20),
+            ),
+            (
+                command(
+                    "plan.py",
+                    *more,
+                    "--suite",
+                    cfg.suite,
+                    "--ks",
+                    20,
+                    40,
+                    "--pairs-per-task",
+                    2,
+                    "--out",
+                    f"{out}_k20_k40_quick",
+                ),
+                "quick: both offsets, 2 pairs per task",
+                when(2),
+            ),
+        ]
     finish(
-        done=f"{planned} ({', '.join(cfg.methods)}) on {cfg.suite} under the goal protocol",
+        done=f"{planned} ({', '.join(cfg.methods)}) on {cfg.suite} under the "
+        f"{'stable-worldmodel ' if swm else ''}goal protocol",
         outputs={"results": f"{out / 'results.md'}, {out / 'results.json'}", "videos": str(out / "videos")},
         meaning="; ".join(parts) + " of the pairs not already solved at the start (one world model: no "
         "training-seed spread).",
-        next_steps=[(command("plan.py", *more, "--suite", cfg.suite,
-                             "--ks", 20, 40, "--pairs-per-task", 20, "--out", f"{out}_k20_k40"),
-                     "both offsets, more pairs", when(20)),
-                    (command("plan.py", *more, "--suite", cfg.suite,
-                             "--ks", 20, 40, "--pairs-per-task", 2, "--out", f"{out}_k20_k40_quick"),
-                     "quick: both offsets, 2 pairs per task", when(2))],
+        next_steps=next_steps,
     )  # fmt: skip
     return results
 

@@ -194,7 +194,8 @@ def _pixels(td: TensorDictBase, cameras) -> dict[str, torch.Tensor]:
 
 
 class _Baseline:
-    """A baseline policy on one pair: writes ``"action"`` from the step index."""
+    """A baseline policy on one pair: writes ``"action"`` from the step index. The action size is the
+    pair's own (its recorded actions'); the benchmark's gripper, if any, is held as at the start."""
 
     def __init__(self, kind: str, pair: GoalPair, seed: int) -> None:
         if kind not in BASELINES:
@@ -223,7 +224,8 @@ class _Baseline:
 
 
 def make_baseline(kind: str, pair: GoalPair, *, seed: int = 0) -> Callable[[TensorDictBase], TensorDictBase]:
-    """The ``noop``, ``random`` or ``replay`` policy of one pair (a callable writing ``"action"``)."""
+    """The ``noop``, ``random`` or ``replay`` policy of one pair (a callable writing ``"action"``); the
+    gripper, where the pair's benchmark has one (``BenchmarkSpec.gripper_index``), held as at the start."""
     return _Baseline(kind, pair, seed)
 
 

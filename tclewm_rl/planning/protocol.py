@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import torch
 
+from tclewm_rl import keys
 from tclewm_rl.analysis.stats import wilson_interval
 from tclewm_rl.config import config_field as _f
 from tclewm_rl.errors import UnreadableFileError
@@ -40,6 +41,20 @@ log = logging.getLogger(__name__)
 __all__ = ["OtherSettingsError", "PlanConfig", "evaluate_goals", "wilson_interval"]
 
 METHODS = ("mpc", "noop", "random", "replay")
+PROTOCOLS = ("goal", "task", "swm")
+# suites evaluated under stable-worldmodel's joint-angle protocol (tclewm_rl.planning.swm_protocol)
+SWM_SUITES = ("dmc",)
+
+
+def default_protocol(suite: str) -> str:
+    """The goal protocol a suite is evaluated under by default: ``swm`` for DeepMind Control (its
+    published baseline's), ``goal`` for our suites.
+
+    Examples:
+        >>> default_protocol("dmc"), default_protocol("spatial")
+        ('swm', 'goal')
+    """
+    return "swm" if suite in SWM_SUITES else "goal"
 
 
 @dataclass
@@ -49,14 +64,19 @@ class PlanConfig:
     wm_checkpoint: str = _f(
         "", "world-model checkpoint (file or run dir) to plan with (not needed without --methods mpc)"
     )
-    protocol: Literal["goal", "task"] = _f(
-        "goal",
+    protocol: Literal["auto", "goal", "task", "swm"] = _f(
+        "auto",
         "goal: start/goal pairs k steps apart (docs/planning.md); task: the whole task, following the "
-        "expert's subgoal images every k steps, success by the task's own predicate",
+        "expert's subgoal images every k steps, success by the task's own predicate; swm: "
+        "stable-worldmodel's (LeWM's Reacher) protocol, start and goal from held-out data episodes, "
+        "success by the joint angles (tclewm_rl.planning.swm_protocol); auto: the suite's own (swm for "
+        "dmc, goal otherwise)",
     )
     suite: str = _f("", "suite whose tasks give the pairs")
     tasks: list[str] | None = _f(None, "task names (default: every task of the suite)")
-    ks: list[int] = _f((20,), "goal offsets k in control steps (the protocol uses 20 and 40)")
+    ks: list[int] | None = _f(
+        None, "goal offsets k in control steps (default: 20; 25 for --protocol swm; the budget is 2k)"
+    )
     pairs_per_task: int = _f(10, "pairs per task and k: fixed evaluation init states 0..N-1 (at most 50)")
     rollouts_per_task: int = _f(
         10, "--protocol task: rollouts per task, from the fixed evaluation init states 0..N-1 (at most 50)"
@@ -116,8 +136,29 @@ class PlanConfig:
             )
         if not self.suite:
             raise ValueError("suite is required (e.g. --suite spatial)")
-        if self.protocol not in ("goal", "task"):
-            raise ValueError(f"protocol={self.protocol!r}: choose 'goal' or 'task'")
+        if self.protocol not in ("auto", *PROTOCOLS):
+            raise ValueError(f"protocol={self.protocol!r}: choose one of {['auto', *PROTOCOLS]}")
+        if self.protocol == "auto":
+            self.protocol = default_protocol(self.suite)
+        if self.protocol == "swm" and self.suite not in SWM_SUITES:
+            raise ValueError(
+                f"protocol='swm' needs a suite whose envs carry the joint angles and restore a recorded "
+                f"state ({list(SWM_SUITES)}), not {self.suite!r}; use --protocol goal"
+            )
+        if self.protocol != "swm" and self.suite in SWM_SUITES:
+            raise ValueError(
+                f"suite {self.suite!r} has no scene-level goal test or scripted expert: use --protocol swm "
+                "(stable-worldmodel's joint-angle goals)"
+            )
+        if self.protocol == "swm" and self.tasks:  # known before any simulator is built
+            from tclewm_rl.envs.benchmark import get_benchmark
+
+            for t in self.tasks:
+                get_benchmark(self.suite).task_id(t)  # an unknown task lists the valid ones
+        if self.ks is None:
+            from tclewm_rl.planning.swm_protocol import GOAL_OFFSET
+
+            self.ks = [GOAL_OFFSET] if self.protocol == "swm" else [20]
         self.ks = [int(k) for k in self.ks]
         self.methods = list(self.methods)
         self.tasks = None if self.tasks is None else list(self.tasks)
@@ -225,6 +266,10 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     from tclewm_rl.config import resolve_device
     from tclewm_rl.threads import configure_threads
 
+    if cfg.protocol == "swm":
+        from tclewm_rl.planning.swm_protocol import evaluate_swm
+
+        return evaluate_swm(cfg)
     configure_threads(cfg.threads)
     device = resolve_device(cfg.device)
     out = Path(cfg.out)
@@ -368,14 +413,24 @@ def checked_tasks(cfg: PlanConfig) -> list[str]:
     return tasks
 
 
-def model_views(meta: dict) -> tuple[int, tuple[str, ...], int]:
+def model_views(meta: dict, action_dim: int | None = None) -> tuple[int, tuple[str, ...], int]:
     """A world model's image size, cameras (its encoder's views, in order) and frame skip, from its
-    checkpoint metadata (:func:`tclewm_rl.checkpoints.load_world_model`): the frame skip is the one the
-    checkpoint records (k·A over A), not a derivation from our suites' 7-D actions."""
-    from tclewm_rl.modules.presets import PredictorConfig
-
+    checkpoint metadata (:func:`tclewm_rl.checkpoints.load_world_model`). The raw action's size is its
+    action statistics' (the benchmark it was trained on); ``action_dim``, where given, is the size the
+    caller's benchmark takes (``BenchmarkSpec.action_dim``), and a model of another size is refused."""
     enc = meta["model_config"]["encoder"]
-    frame_skip = PredictorConfig(**meta["model_config"]["predictor"]).frame_skip
+    block = int(meta["model_config"]["predictor"]["action_dim"])
+    stats = meta.get("action_stats") or {}
+    own = len(stats["mean"]) if "mean" in stats else keys.ACTION_DIM
+    if action_dim is not None and own != action_dim:
+        raise ValueError(
+            f"the world model was trained on {own}-D actions but this benchmark takes {action_dim}-D: "
+            "pass a world model trained on this suite (examples/train_wm.py --suite ...)"
+        )
+    if block % own:
+        raise ValueError(f"the world model's action block ({block} values) is not a multiple of its {own}-D "
+                         "action")  # fmt: skip
+    frame_skip = block // own
     return int(enc["image_size"]), tuple(enc["views"]), frame_skip
 
 
