@@ -51,15 +51,15 @@ def parse(argv: list[str] | None = None):
     parser = config_parser(CONFIG, description=__doc__, argv=argv)
     args = parser.parse_args(argv)
     from tclewm_rl.config import config_from_args
-    from tclewm_rl.planning.protocol import METHODS, PlanConfig
+    from tclewm_rl.planning.protocol import DEFAULT_METHODS, PLANNERS, PlanConfig
 
     if not args.suite:
         parser.error("--suite is required (e.g. --suite spatial)")
     task = args.protocol == "task"
-    methods = list(args.methods or (["mpc"] if task else METHODS))
+    methods = list(args.methods or (["mpc"] if task else DEFAULT_METHODS))
     if task and not args.wm_checkpoint:
         parser.error("--protocol task plans with a world model: pass --wm-checkpoint")
-    if not args.wm_checkpoint and "mpc" in methods:
+    if not args.wm_checkpoint and any(m in PLANNERS for m in methods):
         parser.error("--wm-checkpoint is required to plan (or --methods noop random replay: the baselines)")
     base = PlanConfig(wm_checkpoint=args.wm_checkpoint or "", suite=args.suite, methods=methods)
     return config_from_args(base, args)

@@ -124,6 +124,11 @@ def latentplan_stage(cache: StageCache, cfg: CompareConfig, data: dict, wm: dict
     base = _plan_config(cfg, data, ["mpc"], ckpt)
     conf = {k: v for k, v in base.to_dict().items() if k not in _PLAN_NON_KEY | {"image_size"}}
     conf |= {"format": PLANNING_FORMAT, "r2_max_k": R2_MAX_K, "r2_split": "val"}
+    # the cost options (issue #37) enter the key only away from LeWM's L2, so that the stages run
+    # before they existed keep their keys
+    for field, default in (("cost", "l2"), ("whiten_frames", 4096)):
+        if conf.get(field) == default:
+            conf.pop(field)
 
     def work(d: Path, resumed: bool) -> dict:
         # resume: an unfinished attempt's per-pair records (records.jsonl) are kept, the rest run

@@ -13,7 +13,9 @@ Pairs (fixed before any result; see ``docs/planning.md``):
 - success, checked after every step on the privileged scene: the end effector within 3 cm of its
   goal position, every movable object within 3 cm of its goal position, every fixture joint within
   10 % of its range of its goal value, and the gripper commanded open or closed as at the goal;
-- pairs that already succeed at the start are counted and left out of every success rate.
+- pairs that already succeed at the start are counted and left out of every success rate;
+- pairs whose start differs from the goal only in the gripper command (one gripper step solves them,
+  whatever the planner) are counted and reported apart, left out of the main success rates.
 
 Baselines on the same pairs: ``noop`` (no motion, the gripper held as at the start), ``random``
 (uniform actions in the box, seeded per pair) and ``replay`` (the expert's own k actions from the
@@ -41,6 +43,7 @@ __all__ = [
     "SceneTolerance",
     "build_goal_pairs",
     "goal_distance",
+    "gripper_only",
     "make_baseline",
     "run_pair",
     "scene_matches",
@@ -110,6 +113,22 @@ def scene_matches(scene: dict, goal: dict, tol: SceneTolerance = SceneTolerance(
     if any(abs(scene["joints"][j] - f) > tol.joint_fraction for j, f in goal["joints"].items()):
         return False
     return scene["gripper_closed"] == goal["gripper_closed"]
+
+
+def gripper_only(scene: dict, goal: dict, tol: SceneTolerance = SceneTolerance()) -> bool:
+    """Whether ``scene`` differs from ``goal`` only in the gripper command: such a pair is solved by one
+    gripper step whatever the planner (issue #37), so it is counted and reported apart.
+
+    Examples:
+        >>> g = {"ee_pos": np.zeros(3), "objects": {}, "joints": {}, "gripper_closed": False}
+        >>> gripper_only({**g, "gripper_closed": True}, g), gripper_only(g, g)
+        (True, False)
+        >>> gripper_only({**g, "gripper_closed": True, "ee_pos": np.array([0.1, 0, 0])}, g)
+        False
+    """
+    if scene["gripper_closed"] == goal["gripper_closed"]:
+        return False
+    return scene_matches({**scene, "gripper_closed": goal["gripper_closed"]}, goal, tol)
 
 
 def goal_distance(scene: dict, goal: dict) -> dict[str, float]:
@@ -256,6 +275,7 @@ def run_pair(
     start = scene_of(env)
     out: dict[str, Any] = {
         "solved_at_start": scene_matches(start, pair.goal_scene, tol),
+        "gripper_only": gripper_only(start, pair.goal_scene, tol),
         **goal_distance(start, pair.goal_scene),
     }
     cameras = list(pair.goal_pixels)

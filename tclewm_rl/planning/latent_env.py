@@ -102,6 +102,8 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         horizon: the planning step that gets the reward (and is truncated).
         device: where the env and predictor live.
         precision: ``"fp32"`` (default) or ``"bf16"``: the predictor under bf16 autocast.
+        cost_transform: ``W`` [D, D] or ``None``: the cost is ``‖(ẑ − z_goal) W‖²`` instead of the
+            squared L2 (:mod:`tclewm_rl.planning.whitening`: the model's latent whitening).
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -125,6 +127,7 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         horizon: int,
         device: torch.device | str = "cpu",
         precision: str = "fp32",
+        cost_transform: torch.Tensor | None = None,
     ) -> None:
         missing = [a for a in _INTERFACE if not hasattr(predictor, a)]
         if not isinstance(predictor, nn.Module) or missing:
@@ -149,6 +152,13 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             )
         self.horizon = horizon
         self.precision = precision
+        D = int(predictor.latent_dim)
+        if cost_transform is not None:
+            cost_transform = torch.as_tensor(cost_transform, dtype=torch.float32, device=device)
+            if cost_transform.shape != (D, D) or not bool(torch.isfinite(cost_transform).all()):
+                raise ValueError(f"cost_transform must be a finite [{D}, {D}] matrix, got "
+                                 f"{tuple(cost_transform.shape)}")  # fmt: skip
+        self.cost_transform = cost_transform
         # whether predict_next takes the leading tokens every row shares (ARPredictor does)
         self._takes_shared = "shared" in inspect.signature(predictor.predict_next).parameters
         self.history = h = int(predictor.history)
@@ -259,7 +269,10 @@ class LatentPlanningEnv(ModelBasedEnvBase):
                 z_next = self.predictor.predict_next(z, mod, n)
         z_next = z_next.float()  # the latents and the cost stay fp32
         last = step >= self.horizon  # [*, 1]
-        cost = (z_next - goal).square().sum(-1, keepdim=True)
+        diff = z_next - goal
+        if self.cost_transform is not None:  # the whitened cost: ||(z - g) W||^2
+            diff = diff @ self.cost_transform
+        cost = diff.square().sum(-1, keepdim=True)
         reward = torch.where(last, -cost, torch.zeros_like(cost))
         return TensorDict(
             {
@@ -336,10 +349,16 @@ def make_start(
 
 
 def make_latent_env(
-    world_model, *, horizon: int, device: torch.device | str = "cpu", precision: str = "fp32"
+    world_model,
+    *,
+    horizon: int,
+    device: torch.device | str = "cpu",
+    precision: str = "fp32",
+    cost_transform: torch.Tensor | None = None,
 ) -> LatentPlanningEnv:
     """The latent env of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`):
-    its predictor, and action bounds from its action statistics and frame skip."""
+    its predictor, and action bounds from its action statistics and frame skip; ``cost_transform``:
+    see :class:`LatentPlanningEnv`."""
     try:
         predictor = world_model["predictor"].module
         norm = world_model["action_norm"].module
@@ -350,4 +369,5 @@ def make_latent_env(
         ) from None
     k = predictor.action_dim // norm.mean.numel()
     low, high = normalized_action_bounds(norm.mean, norm.std, k)
-    return LatentPlanningEnv(predictor, low, high, horizon=horizon, device=device, precision=precision)
+    return LatentPlanningEnv(predictor, low, high, horizon=horizon, device=device, precision=precision,
+                             cost_transform=cost_transform)  # fmt: skip

@@ -232,6 +232,7 @@ def make_mpc_actor(
     compile: bool = False,
     workers: int = 1,
     precision: str = "fp32",
+    cost_transform: torch.Tensor | None = None,
 ) -> MPCActor:
     """The MPC actor of a loaded world model (:func:`tclewm_rl.checkpoints.load_world_model`).
 
@@ -243,7 +244,9 @@ def make_mpc_actor(
     predictor under bf16 autocast (:class:`~tclewm_rl.planning.LatentPlanningEnv`; fast only with
     bf16 matrix units), which changes the predictions by bf16's rounding. ``device``: where the
     latent env plans, by default the world model's (load it there:
-    ``load_world_model(path, device="cuda")``); the simulator's tensordicts may stay on the CPU."""
+    ``load_world_model(path, device="cuda")``); the simulator's tensordicts may stay on the CPU.
+    ``cost_transform``: the whitened cost's ``W`` (:mod:`tclewm_rl.planning.whitening`), ``None`` for
+    the squared L2."""
     from tclewm_rl.planning.latent_env import make_latent_env
 
     model_device = next(world_model.parameters()).device
@@ -256,7 +259,8 @@ def make_mpc_actor(
 
     if compile:
         world_model["predictor"].module.compile_planning(threads=1 if workers > 1 else 0)
-    env = make_latent_env(world_model, horizon=horizon, device=device, precision=precision)
+    env = make_latent_env(world_model, horizon=horizon, device=device, precision=precision,
+                          cost_transform=cost_transform)  # fmt: skip
     planner = LatentCEMPlanner(
         env, horizon, optim_steps, num_candidates, top_k, execute_blocks=execute_blocks, workers=workers
     )

@@ -40,7 +40,12 @@ log = logging.getLogger(__name__)
 
 __all__ = ["OtherSettingsError", "PlanConfig", "evaluate_goals", "wilson_interval"]
 
-METHODS = ("mpc", "noop", "random", "replay")
+METHODS = ("mpc", "cem1", "noop", "random", "replay")
+DEFAULT_METHODS = ("mpc", "noop", "random", "replay")
+# the methods that plan with the world model: the CEM of the settings, and the floor that matters, a
+# one-iteration CEM (random shooting in the planner's own Gaussian, the elites' mean executed)
+PLANNERS = ("mpc", "cem1")
+COSTS = ("l2", "whitened")
 PROTOCOLS = ("goal", "task", "swm")
 # suites evaluated under stable-worldmodel's joint-angle protocol (tclewm_rl.planning.swm_protocol)
 SWM_SUITES = ("dmc",)
@@ -84,8 +89,17 @@ class PlanConfig:
     max_steps: int = _f(0, "--protocol task: episode limit in control steps (0: the task's own)")
     workers: int = _f(1, "--protocol task: evaluation collector workers (processes when > 1)")
     methods: list[str] | None = _f(
-        None, f"what runs on the pairs: any of {list(METHODS)} (default: all; --protocol task: mpc)"
+        None,
+        f"what runs on the pairs: any of {list(METHODS)} (default: {list(DEFAULT_METHODS)}; --protocol "
+        "task: mpc); cem1 is the CEM of these settings cut to one iteration (random shooting in the "
+        "planner's own Gaussian)",
     )
+    cost: str = _f(
+        "l2",
+        "the planning cost: l2 (LeWM's squared L2 between latents) or whitened (the Mahalanobis distance "
+        "under the model's own latent covariance over its training frames: tclewm_rl.planning.whitening)",
+    )
+    whiten_frames: int = _f(4096, "--cost whitened: training frames the latent covariance is taken over")
     horizon: int = _f(
         0, "planning horizon in action blocks (0: k / frame skip, i.e. 5 for k=20, 10 for k=40)"
     )
@@ -129,8 +143,8 @@ class PlanConfig:
 
     def __post_init__(self):
         if self.methods is None:
-            self.methods = ["mpc"] if self.protocol == "task" else list(METHODS)
-        if not self.wm_checkpoint and "mpc" in self.methods:
+            self.methods = ["mpc"] if self.protocol == "task" else list(DEFAULT_METHODS)
+        if not self.wm_checkpoint and any(m in PLANNERS for m in self.methods):
             raise ValueError(
                 "wm_checkpoint is required to plan (--methods mpc): a world model from examples/train_wm.py"
             )
@@ -167,6 +181,10 @@ class PlanConfig:
         bad = [m for m in self.methods if m not in METHODS]
         if bad or not self.methods:
             raise ValueError(f"methods={self.methods}: choose among {list(METHODS)}")
+        if self.cost not in COSTS:
+            raise ValueError(f"cost={self.cost!r}: choose one of {list(COSTS)}")
+        if self.whiten_frames < 2:
+            raise ValueError(f"whiten_frames={self.whiten_frames} must be >= 2 (a covariance)")
         if not 1 <= self.pairs_per_task <= 50:
             raise ValueError(f"pairs_per_task={self.pairs_per_task} must be in 1..50 (the fixed init states)")
         if self.protocol == "task":
@@ -223,10 +241,13 @@ class PlanConfig:
         return dataclasses.asdict(self)
 
 
-def _summary(records: list[dict], methods: list[str]) -> dict[str, dict]:
+def _summary(records: list[dict], methods: list[str], *, gripper_only: bool = False) -> dict[str, dict]:
+    """Per method: the success over the pairs not solved at the start, the gripper-only pairs left out
+    (``gripper_only=True``: over the gripper-only pairs alone; records without the flag count as not)."""
     out = {}
     for m in methods:
-        rs = [r for r in records if r["method"] == m and not r["solved_at_start"]]
+        rs = [r for r in records if r["method"] == m and not r["solved_at_start"]
+              and bool(r.get("gripper_only", False)) == gripper_only]  # fmt: skip
         s = sum(r["success"] for r in rs)
         lo, hi = wilson_interval(s, len(rs))
         out[m] = {"pairs": len(rs), "successes": s, "success": s / len(rs) if rs else math.nan,
@@ -244,7 +265,9 @@ def _markdown(results: dict) -> str:
             "",
             f"{c['pairs']} pairs from {c['replays']} expert replays "
             f"({c['too_short']} replays shorter than k); "
-            f"{c['solved_at_start']} pairs already solved at the start, left out. Median distance of the "
+            f"{c['solved_at_start']} pairs already solved at the start, left out; "
+            f"{c.get('gripper_only', 0)} that differ from their goal only in the gripper command, reported "
+            "apart below. Median distance of the "
             f"others' start from the goal: EE {100 * d['ee']:.1f} cm, farthest object "
             f"{100 * d['object']:.1f} cm, joints {100 * d['joint']:.0f} % of range.",
             "",
@@ -256,6 +279,11 @@ def _markdown(results: dict) -> str:
             lines.append(
                 f"| {m} | {100 * s['success']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] | {s['pairs']} |"
             )
+        grip = block.get("summary_gripper_only") or {}
+        if any(s["pairs"] for s in grip.values()):
+            lines += ["", "Gripper-only pairs (one gripper step solves them):", "",
+                      "| method | successes | pairs |", "| --- | --- | --- |"]  # fmt: skip
+            lines += [f"| {m} | {s['successes']} | {s['pairs']} |" for m, s in grip.items()]
         lines.append("")
     return "\n".join(lines)
 
@@ -279,9 +307,11 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
         )
     refuse_unfinished(out / RECORDS_NAME, cfg)
     tasks = checked_tasks(cfg)
+    cost_transform, cost_info = None, {"cost": cfg.cost}
     if cfg.wm_checkpoint:
         wm, meta = load_world_model(cfg.wm_checkpoint, device=device)
         image_size, cameras, frame_skip = model_views(meta)
+        cost_transform, cost_info = planning_cost(cfg, wm, meta)
     else:  # the baselines alone: no model, the benchmark's cameras
         from tclewm_rl.envs import suite_spec
 
@@ -291,15 +321,48 @@ def evaluate_goals(cfg: PlanConfig) -> dict[str, Any]:
     done = read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
     restart_records(out / RECORDS_NAME, settings, done.values())
     with (out / RECORDS_NAME).open("a") as log_file:
-        return _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device)
+        results = _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device,
+                            cost_transform)  # fmt: skip
+    return _with_cost_info(out, results, cost_info)
 
 
-def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device) -> dict[str, Any]:
+def planning_cost(cfg: PlanConfig, wm, meta: dict) -> tuple[torch.Tensor | None, dict]:
+    """The planners' ``cost_transform`` for ``cfg.cost`` (``None`` for l2) and what to record of it."""
+    if cfg.cost == "l2" or not any(m in PLANNERS for m in cfg.methods):
+        return None, {"cost": cfg.cost}
+    from tclewm_rl.planning.whitening import model_whitening
+
+    w = model_whitening(meta, wm, frames=cfg.whiten_frames, seed=cfg.seed)
+    info = {"cost": cfg.cost, **{k: v for k, v in w.items() if k != "W"}}
+    return w["W"].to(next(wm.parameters()).device), info
+
+
+def _with_cost_info(out: Path, results: dict, info: dict) -> dict:
+    """``results`` with the planning cost's record, written back to ``results.json``."""
+    results["planning_cost"] = info
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return results
+
+
+def make_planners(cfg: PlanConfig, wm, horizon: int, cameras, cost_transform=None) -> dict[str, Any]:
+    """The MPC actors of ``cfg.methods``' planners: ``mpc`` (``cfg.iterations``) and ``cem1`` (one
+    iteration), the same horizon, candidates, elites and cost."""
+    from tclewm_rl.planning.mpc import make_mpc_actor
+
+    return {m: make_mpc_actor(wm, horizon=horizon, execute_blocks=cfg.execute_blocks or None,
+                              optim_steps=1 if m == "cem1" else cfg.iterations, num_candidates=cfg.candidates,
+                              top_k=cfg.top_k, cameras=cameras, compile=cfg.compile_planner,
+                              workers=cfg.planner_workers, precision=cfg.planner_precision,
+                              cost_transform=cost_transform)
+            for m in PLANNERS if m in cfg.methods}  # fmt: skip
+
+
+def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device,
+              cost_transform=None) -> dict[str, Any]:  # fmt: skip
     """:func:`evaluate_goals`' loop over k, tasks, pairs and methods (``done``: the kept records)."""
     from tclewm_rl.collectors.video import write_video
     from tclewm_rl.config import machine_info
     from tclewm_rl.planning.goals import build_goal_pairs, make_baseline, make_goal_env, run_pair
-    from tclewm_rl.planning.mpc import make_mpc_actor
     from tclewm_rl.progress import progress_bar
 
     t_start = time.perf_counter()
@@ -309,12 +372,10 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                        unit="pair", disable=not cfg.progress)  # fmt: skip
     for k in cfg.ks:
         H = cfg.horizon or (max(1, math.ceil(k / frame_skip)) if frame_skip else 0)
-        actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
-                               optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
-                               cameras=cameras, compile=cfg.compile_planner, workers=cfg.planner_workers,
-                               precision=cfg.planner_precision) if "mpc" in cfg.methods else None  # fmt: skip
+        actors = make_planners(cfg, wm, H, cameras, cost_transform)
+        actor = next(iter(actors.values()), None)  # any of them encodes the goal (one encoder)
         records: list[dict] = []
-        counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0}
+        counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0, "gripper_only": 0}
         t_k = time.perf_counter()
         for task in tasks:
             env = make_goal_env(cfg.suite, task, image_size=image_size, cameras=cameras)
@@ -330,33 +391,34 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                     kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
                     for m in cfg.methods:
                         check_claimed_pair(out / RECORDS_NAME, kept[m], pair.record())
-                    if actor is not None and kept["mpc"] is None:
+                    if actor is not None and any(kept[m] is None for m in actors):
                         goal_latent = actor.encode(*(pair.goal_pixels[v][None] for v in cameras))[0]
-                    solved0 = None
+                    solved0 = grip0 = None
                     for m in cfg.methods:
                         if kept[m] is not None:  # run before this resumed attempt: the same outcome
                             records.append(kept[m])
-                            solved0 = kept[m]["solved_at_start"]
+                            solved0, grip0 = kept[m]["solved_at_start"], kept[m].get("gripper_only", False)
                             if m == "mpc" and j < cfg.videos and kept[m].get("video"):
                                 videos.append(kept[m]["video"])
                             continue
                         noise = cfg.seed * 1_000_003 + pair.init_state
-                        if m == "mpc":
+                        if m in actors:
                             torch.manual_seed(noise)  # the planner draws from torch's global stream
-                            policy = actor
+                            policy = actors[m]
                         else:
                             policy = make_baseline(m, pair, seed=noise)
                         want_video = m == "mpc" and j < cfg.videos
                         t0 = time.perf_counter()
-                        plans0 = actor.num_plans if m == "mpc" else 0
+                        plans0 = actors[m].num_plans if m in actors else 0
                         res = run_pair(env, pair, policy, goal_latent=goal_latent, keep_frames=want_video)
                         rec = {**pair.record(), "method": m, "success": res["success"], "steps": res["steps"],
                                "solved_at_start": res["solved_at_start"],
+                               "gripper_only": res["gripper_only"],
                                **{d: round(res[d], 4) for d in ("start_ee_dist", "start_object_dist",
                                                                 "start_joint_dist")},
                                "wall_s": round(time.perf_counter() - t0, 3),
-                               "plans": actor.num_plans - plans0 if m == "mpc" else 0}  # fmt: skip
-                        solved0 = res["solved_at_start"]
+                               "plans": actors[m].num_plans - plans0 if m in actors else 0}  # fmt: skip
+                        solved0, grip0 = res["solved_at_start"], res["gripper_only"]
                         if want_video:
                             rec["video"] = _video(out, write_video, pair, res, cameras, cfg.video_scale)
                             videos.append(rec["video"])
@@ -364,6 +426,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
                         log_file.write(json.dumps(rec, default=str) + "\n")
                         log_file.flush()
                     counts["solved_at_start"] += int(bool(solved0))
+                    counts["gripper_only"] += int(bool(grip0) and not solved0)
                     bar.update(1)
             finally:
                 env.close()
@@ -380,6 +443,7 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
             "execute_blocks": cfg.execute_blocks or H,
             "counts": counts,
             "summary": _summary(records, cfg.methods),
+            "summary_gripper_only": _summary(records, cfg.methods, gripper_only=True),
             "records": records,
             "wall_s": round(time.perf_counter() - t_k, 2),  # this attempt's (resumed pairs cost nothing)
             "planning_calls": sum(r.get("plans", 0) for r in records),
@@ -395,10 +459,10 @@ def _evaluate(cfg, out, tasks, wm, image_size, cameras, frame_skip, done, log_fi
 RECORDS_NAME = "records.jsonl"
 _RECORD_SETTINGS = ("suite", "ks", "methods", "horizon", "execute_blocks", "iterations", "candidates",
                     "top_k", "seed", "compile_planner", "planner_workers", "planner_precision",
-                    "device")  # fmt: skip
+                    "device", "cost", "whiten_frames")  # fmt: skip
 # settings added after records were first written, with the value every record written before had:
 # a records file without the field resumes as if it held this value
-_SETTING_DEFAULTS = {"planner_precision": "fp32", "device": "cpu"}
+_SETTING_DEFAULTS = {"planner_precision": "fp32", "device": "cpu", "cost": "l2", "whiten_frames": 4096}
 
 
 def checked_tasks(cfg: PlanConfig) -> list[str]:

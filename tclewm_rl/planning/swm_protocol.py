@@ -191,7 +191,9 @@ def evaluate_swm(cfg) -> dict[str, Any]:
     from tclewm_rl.envs.benchmark import get_benchmark
     from tclewm_rl.planning.protocol import (
         RECORDS_NAME,
+        _with_cost_info,
         model_views,
+        planning_cost,
         read_records,
         record_settings,
         restart_records,
@@ -215,6 +217,7 @@ def evaluate_swm(cfg) -> dict[str, Any]:
     if cfg.wm_checkpoint:
         wm, meta = load_world_model(cfg.wm_checkpoint, device=device)
         image_size, cameras, frame_skip = model_views(meta, bench.spec.action_dim)
+        cost_transform, cost_info = planning_cost(cfg, wm, meta)
         if not set(cameras) <= set(bench.spec.cameras):
             raise ValueError(
                 f"the world model sees {list(cameras)} but {cfg.suite} renders {list(bench.spec.cameras)}: "
@@ -222,20 +225,23 @@ def evaluate_swm(cfg) -> dict[str, Any]:
             )
     else:
         wm, image_size, cameras, frame_skip = None, cfg.image_size, tuple(bench.spec.cameras), None
+        cost_transform, cost_info = None, {"cost": cfg.cost}
     out.mkdir(parents=True, exist_ok=True)
     settings = {**record_settings(cfg), "protocol": "swm"}
     done = read_records(out / RECORDS_NAME, settings) if cfg.resume else {}
     restart_records(out / RECORDS_NAME, settings, done.values())
     with (out / RECORDS_NAME).open("a") as log_file:
-        return _evaluate(cfg, bench, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device)
+        views = (image_size, cameras, frame_skip, cost_transform)
+        results = _evaluate(cfg, bench, out, tasks, wm, views, done, log_file, device)
+    return _with_cost_info(out, results, cost_info)
 
 
-def _evaluate(cfg, bench, out, tasks, wm, image_size, cameras, frame_skip, done, log_file, device):
+def _evaluate(cfg, bench, out, tasks, wm, views, done, log_file, device):
+    image_size, cameras, frame_skip, cost_transform = views
     from tclewm_rl.collectors.evaluate import write_video
     from tclewm_rl.config import machine_info
     from tclewm_rl.planning.goals import make_baseline
-    from tclewm_rl.planning.mpc import make_mpc_actor
-    from tclewm_rl.planning.protocol import _summary, _video
+    from tclewm_rl.planning.protocol import _summary, _video, make_planners
 
     t_start = time.perf_counter()
     results: dict[str, Any] = {"config": cfg.to_dict(), "protocol": "swm", "machine": machine_info(device),
@@ -244,12 +250,8 @@ def _evaluate(cfg, bench, out, tasks, wm, image_size, cameras, frame_skip, done,
     frame_skip_used = frame_skip or bench.spec.frame_skip
     for k in cfg.ks:
         H = cfg.horizon or max(1, math.ceil(k / frame_skip_used))
-        actor = None
-        if "mpc" in cfg.methods:
-            actor = make_mpc_actor(wm, horizon=H, execute_blocks=cfg.execute_blocks or None,
-                                   optim_steps=cfg.iterations, num_candidates=cfg.candidates, top_k=cfg.top_k,
-                                   cameras=cameras, compile=cfg.compile_planner, workers=cfg.planner_workers,
-                                   precision=cfg.planner_precision)  # fmt: skip
+        actors = make_planners(cfg, wm, H, cameras, cost_transform)
+        actor = next(iter(actors.values()), None)  # any of them encodes the goal (one encoder)
         records: list[dict] = []
         counts = {"pairs": 0, "replays": 0, "too_short": 0, "solved_at_start": 0}
         t_k = time.perf_counter()
@@ -265,7 +267,7 @@ def _evaluate(cfg, bench, out, tasks, wm, image_size, cameras, frame_skip, done,
                 for j, pair in enumerate(pairs):
                     kept = {m: done.get((k, task, pair.init_state, m)) for m in cfg.methods}
                     goal_latent = None
-                    if actor is not None and kept["mpc"] is None:
+                    if actor is not None and any(kept[m] is None for m in actors):
                         goal_latent = actor.encode(*(pair.goal_pixels[v][None] for v in cameras))[0]
                     solved0 = None
                     for m in cfg.methods:
@@ -276,20 +278,20 @@ def _evaluate(cfg, bench, out, tasks, wm, image_size, cameras, frame_skip, done,
                                 videos.append(kept[m]["video"])
                             continue
                         noise = cfg.seed * 1_000_003 + pair.init_state
-                        if m == "mpc":
+                        if m in actors:
                             torch.manual_seed(noise)  # the planner draws from torch's global stream
-                            policy = actor
+                            policy = actors[m]
                         else:
                             policy = make_baseline(m, pair, seed=noise)
                         want_video = m == "mpc" and j < cfg.videos
-                        t0, plans0 = time.perf_counter(), actor.num_plans if m == "mpc" else 0
+                        t0, plans0 = time.perf_counter(), actors[m].num_plans if m in actors else 0
                         res = run_state_pair(env, pair, policy, goal_latent=goal_latent,
                                              keep_frames=want_video)  # fmt: skip
                         rec = {**pair.record(), "method": m, "success": res["success"], "steps": res["steps"],
                                "solved_at_start": res["solved_at_start"],
                                "start_joint_dist": round(res["start_joint_dist"], 5),
                                "wall_s": round(time.perf_counter() - t0, 3),
-                               "plans": actor.num_plans - plans0 if m == "mpc" else 0}  # fmt: skip
+                               "plans": actors[m].num_plans - plans0 if m in actors else 0}  # fmt: skip
                         solved0 = res["solved_at_start"]
                         if want_video:
                             rec["video"] = _video(out, write_video, pair, res, cameras, cfg.video_scale)
