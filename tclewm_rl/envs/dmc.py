@@ -386,3 +386,7 @@ class DMCBenchmark(Benchmark):
 
     def make_expert(self, env, *, seed: int | None = None) -> RandomDataPolicy:
         return RandomDataPolicy(_base(env).action_dim, seed=seed)
+
+    def reseed_expert(self, expert, seed: int) -> None:
+        """Re-seed the data policy's torch generator (before one evaluation rollout)."""
+        getattr(expert, "module", expert).gen.manual_seed(int(seed))

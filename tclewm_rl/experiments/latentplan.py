@@ -85,6 +85,7 @@ _PLAN_NON_KEY |= {"compile_planner", "planner_workers", "planner_precision"}
 # where the model plans: the comparison's --device, which is in no stage key (the training stages' neither)
 _PLAN_NON_KEY |= {"device"}
 _CEM_FIELDS = ("horizon", "execute_blocks", "iterations", "candidates", "top_k")  # MPC's alone
+_COST_FIELDS = ("cost", "whiten_frames")  # the planners' cost (issue #37): the baselines have none
 _PLAN_BOOT_SEED = 2000  # the arms' bootstrap streams (rollouts only), apart from the BC report's
 
 
@@ -186,7 +187,9 @@ def baselines_stage(cache: StageCache, cfg: CompareConfig, data: dict, label: st
     from tclewm_rl.planning.protocol import evaluate_goals
 
     base = _plan_config(cfg, data, cfg.planning_baselines)
-    conf = {k: v for k, v in base.to_dict().items() if k not in _PLAN_NON_KEY and k not in _CEM_FIELDS}
+    # the baselines plan nothing: the planners' cost is not theirs either
+    conf = {k: v for k, v in base.to_dict().items()
+            if k not in _PLAN_NON_KEY and k not in _CEM_FIELDS and k not in _COST_FIELDS}  # fmt: skip
     conf["format"] = PLANNING_FORMAT
 
     def work(d: Path, resumed: bool) -> dict:

@@ -240,3 +240,15 @@ def test_frames_are_dm_controls_own_beside_our_suites_env(bench, tmp_path):
         np.testing.assert_array_equal(got, want)
     # the frames show the scene: arm and target differ from the floor, and the arm moves
     assert reference.std() > 5 and np.abs(reference[0].astype(int) - reference[-1]).max() > 0
+
+
+def test_reseeding_the_data_policy_repeats_its_actions(bench):
+    env = bench.make_env("reacher-easy", cameras=(), seed=0)
+    try:
+        policy = bench.make_expert(env, seed=0)
+        first = env.rollout(5, policy, break_when_any_done=False)["action"]
+        bench.reseed_expert(policy, 0)
+        again = env.rollout(5, policy, break_when_any_done=False)["action"]
+    finally:
+        env.close()
+    assert torch.equal(first, again)

@@ -154,3 +154,52 @@ def test_plan_example_baselines_on_dmc(tmp_path):
                          timeout=300)  # fmt: skip
     assert bad.returncode == 1 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
     assert "reacher-easy" in bad.stderr
+
+
+def _dmc_world_model(path: Path) -> Path:
+    """An untrained world model of the dmc benchmark's view and 2-D actions, saved as train_wm saves one.
+    Its action block is 7 actions (14 values): the protocol must take the frame skip from the model, and
+    the model presets' check of a multiple of 7 still holds."""
+    from tclewm_rl.checkpoints import (
+        CHECKPOINT_NAME,
+        WM_CHECKPOINT_FORMAT,
+        build_world_model,
+        save_checkpoint,
+    )
+    from tclewm_rl.modules.presets import EncoderConfig, PredictorConfig, WorldModelConfig
+
+    torch.manual_seed(0)
+    mc = WorldModelConfig(
+        EncoderConfig(image_size=64, patch_size=16, width=32, depth=1, heads=2, latent_dim=16, proj_hidden=32,
+                      views=("fixed",)),
+        PredictorConfig(action_dim=14, depth=1, heads=2, dim_head=8, mlp_dim=32, proj_hidden=32),
+    )  # fmt: skip
+    mean, std = torch.zeros(2), torch.full((2,), 0.58)  # uniform on [-1, 1]
+    wm = build_world_model(mc, mean, std)
+    save_checkpoint(path / CHECKPOINT_NAME, {
+        "format": WM_CHECKPOINT_FORMAT, "step": 0, "train_config": {}, "model_config": mc.to_dict(),
+        "dataset": {"path": "", "fingerprint": ""},
+        "action_stats": {"mean": mean.tolist(), "std": std.tolist()},
+        "world_model": wm.state_dict(),
+    })  # fmt: skip
+    return path
+
+
+def test_plan_example_plans_on_dmc_with_a_world_model_and_writes_the_video(tmp_path):
+    ckpt = _dmc_world_model(tmp_path / "wm")
+    out = tmp_path / "plan"
+    cmd = [sys.executable, str(ROOT / "examples" / "plan.py"), "--suite", "dmc", "--tasks", TASK,
+           "--wm-checkpoint", str(ckpt), "--methods", "mpc", "cem1", "replay", "--pairs-per-task", "1",
+           "--iterations", "2", "--candidates", "8", "--top-k", "2", "--videos", "1", "--device", "cpu",
+           "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    block = results["by_k"][str(GOAL_OFFSET)]
+    assert block["frame_skip"] == 7 and block["horizon"] == 4  # ceil(25 / 7) blocks of the model's 7
+    recs = {r["method"]: r for r in block["records"]}
+    if not recs["mpc"]["solved_at_start"]:
+        assert recs["mpc"]["plans"] >= 1 and recs["cem1"]["plans"] >= 1
+    assert recs["replay"]["success"]
+    # the video: the rollout beside the goal's image
+    assert results["videos"] and (out / results["videos"][0]).stat().st_size > 0
