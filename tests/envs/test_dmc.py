@@ -252,3 +252,15 @@ def test_reseeding_the_data_policy_repeats_its_actions(bench):
     finally:
         env.close()
     assert torch.equal(first, again)
+
+
+def test_batched_envs_take_the_data_policy(bench):
+    from torchrl.envs import SerialEnv
+
+    env = SerialEnv(2, lambda: bench.make_env("reacher-easy", cameras=(), seed=0))
+    try:
+        policy = bench.make_expert(bench.make_env("reacher-easy", cameras=()), seed=0)
+        td = env.rollout(3, policy, break_when_any_done=False)
+    finally:
+        env.close()
+    assert td["action"].shape == (2, 3, 2) and not torch.equal(td["action"][0], td["action"][1])
