@@ -196,6 +196,7 @@ def evaluate_swm(cfg) -> dict[str, Any]:
         planning_cost,
         read_records,
         record_settings,
+        refuse_unfinished,
         restart_records,
     )
     from tclewm_rl.threads import configure_threads
@@ -208,6 +209,7 @@ def evaluate_swm(cfg) -> dict[str, Any]:
         raise FileExistsError(
             f"{out} already holds results (results.json); pass --overwrite, --resume or another --out"
         )
+    refuse_unfinished(out / RECORDS_NAME, cfg)
     tasks = list(cfg.tasks or bench.list_tasks())
     for t in tasks:
         bench.task_id(t)  # an unknown task lists the valid ones
@@ -238,7 +240,7 @@ def evaluate_swm(cfg) -> dict[str, Any]:
 
 def _evaluate(cfg, bench, out, tasks, wm, views, done, log_file, device):
     image_size, cameras, frame_skip, cost_transform = views
-    from tclewm_rl.collectors.evaluate import write_video
+    from tclewm_rl.collectors.video import write_video
     from tclewm_rl.config import machine_info
     from tclewm_rl.planning.goals import make_baseline
     from tclewm_rl.planning.protocol import _summary, _video, make_planners
