@@ -158,8 +158,8 @@ def test_plan_example_baselines_on_dmc(tmp_path):
 
 def _dmc_world_model(path: Path) -> Path:
     """An untrained world model of the dmc benchmark's view and 2-D actions, saved as train_wm saves one.
-    Its action block is 7 actions (14 values): the protocol must take the frame skip from the model, and
-    the model presets' check of a multiple of 7 still holds."""
+    Its action block is 7 actions (14 values), not the benchmark's frame skip 5: the protocol must take
+    the frame skip from the model."""
     from tclewm_rl.checkpoints import (
         CHECKPOINT_NAME,
         WM_CHECKPOINT_FORMAT,
@@ -172,7 +172,8 @@ def _dmc_world_model(path: Path) -> Path:
     mc = WorldModelConfig(
         EncoderConfig(image_size=64, patch_size=16, width=32, depth=1, heads=2, latent_dim=16, proj_hidden=32,
                       views=("fixed",)),
-        PredictorConfig(action_dim=14, depth=1, heads=2, dim_head=8, mlp_dim=32, proj_hidden=32),
+        PredictorConfig(action_dim=14, raw_action_dim=2, depth=1, heads=2, dim_head=8, mlp_dim=32,
+                        proj_hidden=32),
     )  # fmt: skip
     mean, std = torch.zeros(2), torch.full((2,), 0.58)  # uniform on [-1, 1]
     wm = build_world_model(mc, mean, std)
