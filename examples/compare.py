@@ -19,6 +19,8 @@ r"""Raw LeWM vs TC-LeWM end to end: demonstrations → world models → BC → e
         --suite long --out ~/runs/all_suites   # one WM on the 40 tasks, then one BC head per suite
     python examples/compare.py --suite spatial --seeds 3 --precision fp32 --planning-ks 20 40 \
         --planning-only --out ~/runs/planning   # Raw vs TC planning: collect, WMs, MPC, report (no BC)
+    python examples/compare.py --suite spatial --suite goal --seeds 3 --preset paper --device cuda \
+        --ray HEAD_IP:6379 --out /shared/runs/paper   # every stage a Ray task on a cluster (docs/cluster.md)
 
 Every stage is cached in --out/stages/<stage>-<hash of its inputs and config>/ (done.json marks a
 finished one), so re-running the same command resumes a killed run and skips finished stages,
@@ -59,7 +61,7 @@ CONFIG = "tclewm_rl.experiments.comparison:CompareConfig"
 
 def parse(argv: list[str] | None = None) -> CompareConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(CONFIG, description=__doc__, skip=("suite",), argv=argv)
+    parser = config_parser(CONFIG, description=__doc__, skip=("suite", "ray"), argv=argv)
     # --suite a --suite b and --suite a b both work
     parser.add_argument(
         "--suite",
@@ -68,6 +70,16 @@ def parse(argv: list[str] | None = None) -> CompareConfig:
         dest="suite",
         default=None,
         help="suites to compare (repeat --suite or give several)",
+    )
+    # --ray alone: a local Ray; --ray HOST:PORT joins that cluster (docs/cluster.md)
+    parser.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run every stage as a Ray task (needs the ray extra): a local Ray, or the cluster whose head is "
+        "at ADDRESS (HOST:PORT or auto); --out must be on storage every node mounts at the same path",
     )
     args = parser.parse_args(argv)
     if not args.suite:

@@ -31,7 +31,17 @@ CONFIG = "tclewm_rl.experiments.pilot:PilotConfig"
 
 def parse(argv: list[str] | None = None) -> PilotConfig:
     """The validated config of this command line; runs nothing."""
-    parser = config_parser(CONFIG, description=__doc__, argv=argv)
+    parser = config_parser(CONFIG, description=__doc__, skip=("ray",), argv=argv)
+    # --ray alone: a local Ray; --ray HOST:PORT joins that cluster (docs/cluster.md)
+    parser.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run every stage as a Ray task (needs the ray extra): a local Ray, or the cluster whose head is "
+        "at ADDRESS (HOST:PORT or auto); --out must be on storage every node mounts at the same path",
+    )
     args = parser.parse_args(argv)
     from tclewm_rl.config import config_from_args
     from tclewm_rl.experiments.pilot import PilotConfig

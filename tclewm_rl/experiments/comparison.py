@@ -52,6 +52,7 @@ stages themselves in :mod:`~tclewm_rl.experiments.stages`, the rows (methods and
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -276,6 +277,12 @@ class CompareConfig:
     )
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     progress: bool = _f(True, "show progress bars")
+    ray: str | None = _f(
+        None,
+        "run every stage as a Ray task (experiments.ray_runner; needs the ray extra): '' or 'local' for a "
+        "local Ray, else the address of a cluster's head (HOST:PORT), whose nodes all mount --out at the "
+        "same path (docs/cluster.md). Not part of the stage keys: the same stages, files and report",
+    )
     archive: str | None = _f(
         None,
         "write the records and result files (per-rollout records, analysis reports; no datasets or "
@@ -406,6 +413,10 @@ class CompareConfig:
                 f"of the windows (e.g. {math.lcm(*self.window)}) or windows that divide T"
             )
         self._check_planning()
+        if self.ray is not None and not self.plan and not self.archive:
+            from tclewm_rl.experiments.ray_runner import require_ray
+
+            require_ray()  # before anything runs: the error says how to install it
 
     def _check_planning(self) -> None:
         """The planning options (``planning_*``): off unless ``planning_ks`` names an offset."""
@@ -640,18 +651,24 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
             len(cache.graph),
         )  # fmt: skip
         return {**out, "archive": got, "closed": names}
-    # A stage that must run may read a restored stage's files, which an archive does not keep: move
-    # that stage aside and compute it anew (each pass reopens at least one, so this ends).
-    while True:
-        cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan)
-        try:
-            return _run_recipe(cfg, cache)
-        except RestoredInputError as e:
-            for d in e.dirs:
-                log.warning(
-                    "stage %s reads %s, restored from an archive without its files: recomputing it (the "
-                    "restored copy is kept in %s)", e.stage, d.name, reopen(d),
-                )  # fmt: skip
+    runner = contextlib.nullcontext(None)  # every stage in this process, one at a time
+    if cfg.ray is not None and not cfg.plan:  # every stage a Ray task (a plan runs nothing)
+        from tclewm_rl.experiments.ray_runner import ray_stage_runner
+
+        runner = ray_stage_runner(cfg.ray, cfg)
+    with runner as run_stage:
+        # A stage that must run may read a restored stage's files, which an archive does not keep: move
+        # that stage aside and compute it anew (each pass reopens at least one, so this ends).
+        while True:
+            cache = StageCache(cfg.out, device=cfg.device, plan=cfg.plan, runner=run_stage)
+            try:
+                return _run_recipe(cfg, cache)
+            except RestoredInputError as e:
+                for d in e.dirs:
+                    log.warning(
+                        "stage %s reads %s, restored from an archive without its files: recomputing it (the "
+                        "restored copy is kept in %s)", e.stage, d.name, reopen(d),
+                    )  # fmt: skip
 
 
 def _group_jobs(
@@ -755,17 +772,30 @@ def _run_recipe(cfg: CompareConfig, cache: StageCache) -> dict[str, Any]:
     datas: dict[str, dict] = {}
     union, shared = None, None
     if cfg.setting == "all-suites":
-        # every suite's demonstrations, then one dataset of them all and the world models on it
-        for g in ordered(groups):
-            datas[g.name] = collect_stage(cache, cfg, g.suite, tasks=g.tasks)
-        union = union_stage(cache, cfg, {g.suite: datas[g.name] for g in groups})
+        # every suite's demonstrations, then one dataset of them all and the world models on it: one
+        # graph, so that under --ray the collections run at once and each world model once the union is
         shared = {"wm": {}}
+
+        def collect(g: Group) -> None:
+            datas[g.name] = collect_stage(cache, cfg, g.suite, tasks=g.tasks)
+
+        def make_union() -> None:
+            shared["union"] = union_stage(cache, cfg, {g.suite: datas[g.name] for g in groups})
+
+        def union_wm(lab, sd) -> None:
+            _method_wm(
+                cache, cfg, shared, shared["union"], by_label[lab], sd, f"{UNION_LABEL}/{lab}/seed{sd}"
+            )
+
+        first = [Job(("collect", g.name), (), partial(collect, g)) for g in ordered(groups)]
+        first.append(Job(("union",), tuple(j.id for j in first), make_union))
         if last >= STAGES.index("wm"):
-            run_jobs(cache, [
-                Job(("wm", lab, sd), (), partial(_method_wm, cache, cfg, shared, union, by_label[lab], sd,
-                                                 f"{UNION_LABEL}/{lab}/seed{sd}"))
+            first += [
+                Job(("wm", lab, sd), (("union",),), partial(union_wm, lab, sd))
                 for lab, sd in ordered(method_jobs)
-            ])  # fmt: skip
+            ]
+        run_jobs(cache, first)
+        union = shared.pop("union")
     # One list of every group's stages, group after group in this process's order of preference,
     # each group's collection a job its stages wait on: a process that finds every ready stage of a
     # group held by the other one goes on with the next group (its collection, its world models)

@@ -124,6 +124,11 @@ class PilotConfig:
     device: str = _f("auto", "auto, cpu or cuda[:N] (not part of the stage keys)")
     threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     progress: bool = _f(True, "show progress bars")
+    ray: str | None = _f(
+        None,
+        "run every stage as a Ray task (needs the ray extra): '' or 'local' for a local Ray, else the "
+        "address of a cluster's head (HOST:PORT); --out on storage every node mounts (docs/cluster.md)",
+    )
 
     def __post_init__(self):
         self.budgets = tuple(self.budgets)
@@ -142,6 +147,10 @@ class PilotConfig:
         for name in ("rollouts_per_task", "eval_seeds", "min_rollouts", "collect_workers", "eval_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.ray is not None:
+            from tclewm_rl.experiments.ray_runner import require_ray
+
+            require_ray()  # before anything runs: the error says how to install it
 
     def compare_config(self, budget: dict[str, int]) -> CompareConfig:
         """The comparison config of one budget (cpu model sizes, one seed, the random baseline)."""
@@ -189,11 +198,52 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
     """Run (or resume) every budget of the pilot; writes ``pilot.json``, ``pilot.md``, ``budget.json``."""
     import torch
 
-    from tclewm_rl.analysis.stats import Arm, bootstrap_success, compare_arms
-
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    cache = StageCache(cfg.out, device=cfg.device)
+    if cfg.ray is None:
+        return _run_pilot(cfg, StageCache(cfg.out, device=cfg.device))
+    from tclewm_rl.experiments.ray_runner import ray_stage_runner
+
+    with ray_stage_runner(cfg.ray, cfg) as runner:  # every stage a Ray task
+        return _run_pilot(cfg, StageCache(cfg.out, device=cfg.device, runner=runner))
+
+
+def _budget_stages(cache: StageCache, cfg: PilotConfig, ccfg, data: dict, variant: Variant, tag: str):
+    """One budget's stages after its collection ``data`` (those of ``cfg.arms``) as one graph, run by the
+    recipes' scheduler, so that under ``--ray`` the random arm's BC and evaluation run beside the world
+    model. Returns the records by name: ``wm``, ``bc/trained``, ``eval/trained``, ``objpose``,
+    ``bc/random``, ``eval/random``."""
+    from tclewm_rl.experiments.scheduler import Job, run_jobs
+
+    r: dict[str, dict] = {}
+    tasks = data["config"]["tasks"]
+    stages = {  # name: (the names it reads, how to run it)
+        "wm": ((), lambda: wm_stage(cache, ccfg, data, variant, cfg.seed)),
+        "bc/trained": (("wm",), lambda: bc_stage(cache, ccfg, data, r["wm"], cfg.seed,
+                                                 f"{tag}/{cfg.method}")),
+        "eval/trained": (("bc/trained",), lambda: eval_stage(cache, ccfg, cfg.suite, tasks, r["bc/trained"],
+                                                              f"{tag}/trained")),
+        "objpose": (("wm",), lambda: _objpose_stage(cache, cfg, data, r["wm"], cfg.seed, tag)),
+        # the random arm's BC does not depend on the world model (its key has no WM input)
+        "bc/random": ((), lambda: bc_stage(cache, ccfg, data, None, cfg.seed, f"{tag}/random",
+                                           encoder="random")),
+        "eval/random": (("bc/random",), lambda: eval_stage(cache, ccfg, cfg.suite, tasks, r["bc/random"],
+                                                            f"{tag}/random")),
+    }  # fmt: skip
+    arm = {"wm": "trained", "bc/trained": "trained", "eval/trained": "trained", "objpose": "trained"}
+
+    def job(name: str) -> Job:
+        deps, fn = stages[name]
+        return Job((name,), tuple((d,) for d in deps), lambda: r.__setitem__(name, fn()))
+
+    run_jobs(cache, [job(n) for n in stages if arm.get(n, "random") in cfg.arms])
+    return r
+
+
+def _run_pilot(cfg: PilotConfig, cache: StageCache) -> dict[str, Any]:
+    """:func:`run_pilot`'s body on ``cache``."""
+    from tclewm_rl.analysis.stats import Arm, bootstrap_success, compare_arms
+
     t0 = time.perf_counter()
     variant = Variant(cfg.method, cfg.method, 4, 0.09)
     rows = []
@@ -209,19 +259,12 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
                 f"{n} rollouts per encoder < min_rollouts={cfg.min_rollouts}; raise --rollouts-per-task"
             )
         tag = f"{cfg.suite}/{text}"
-        if cfg.arms == ("random",):  # only the random arm: it needs no world model
-            bc = bc_stage(cache, ccfg, data, None, cfg.seed, f"{tag}/random", encoder="random")
-            eval_stage(cache, ccfg, cfg.suite, tasks, bc, f"{tag}/random")
+        r = _budget_stages(cache, cfg, ccfg, data, variant, tag)
+        if len(cfg.arms) == 1:  # one arm only: nothing to compare
             continue
-        wm = wm_stage(cache, ccfg, data, variant, cfg.seed)
-        bcs = {"trained": bc_stage(cache, ccfg, data, wm, cfg.seed, f"{tag}/{cfg.method}")}
-        evs = {"trained": eval_stage(cache, ccfg, cfg.suite, tasks, bcs["trained"], f"{tag}/trained")}
-        op = _objpose_stage(cache, cfg, data, wm, cfg.seed, tag)
-        if cfg.arms == ("trained",):
-            continue
-        # the random arm's stage does not depend on the world model (its key has no WM input)
-        bcs["random"] = bc_stage(cache, ccfg, data, None, cfg.seed, f"{tag}/random", encoder="random")
-        evs["random"] = eval_stage(cache, ccfg, cfg.suite, tasks, bcs["random"], f"{tag}/random")
+        wm, op = r["wm"], r["objpose"]
+        bcs = {k: r[f"bc/{k}"] for k in ("trained", "random")}
+        evs = {k: r[f"eval/{k}"] for k in ("trained", "random")}
         arms = {}
         for k, ev in evs.items():
             s, r = eval_counts(ev, tasks)

@@ -3,7 +3,9 @@
 A recipe (:func:`tclewm_rl.experiments.comparison.run_comparison`) lists its stages as :class:`Job`
 records with the ids of the stages they read, in this process's order of preference; :func:`run_jobs` runs
 each once its inputs are done, passing over a stage another process holds (``StageBusy``) for the
-next one that is ready. :func:`plan_markdown` renders the stages a ``--plan`` lists.
+next one that is ready: one at a time in this process, or under ``--ray`` as many at once as are
+ready, each a Ray task (:mod:`tclewm_rl.experiments.ray_runner`). :func:`plan_markdown` renders the
+stages a ``--plan`` lists.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import logging
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 from tclewm_rl.estimates import REFERENCE, stage_seconds
@@ -35,35 +38,82 @@ class Job:
 BUSY_POLL_S = 20.0  # how often a process with nothing else to do looks again at the stages others hold
 
 
-def run_jobs(cache: StageCache, jobs: Sequence[Job]) -> None:
+def run_jobs(cache: StageCache, jobs: Sequence[Job], *, poll_s: float | None = None) -> None:
     """Run ``jobs`` in their order, each once its inputs are done. A stage another process holds is
     passed over for the next one that is ready (another kind of stage included, e.g. an evaluation
     while the other process trains the last BC), and taken up again when it is done there: the
-    processes sharing a comparison wait only when nothing else is left to do."""
+    processes sharing a comparison wait only when nothing else is left to do.
+
+    With ``cache.runner`` set (``--ray``: every stage a Ray task), up to ``runner.parallel`` ready
+    jobs run at once, each in a thread of this process that holds its stage's lock and waits for
+    its task; the cluster runs them as its resources allow. Without it, one job at a time, here.
+    The order of preference, the dependencies and the passing over are the same either way: this is
+    the only scheduler of the recipes' stages."""
+    parallel = max(1, int(getattr(cache.runner, "parallel", 1) or 1))
+    poll = (getattr(cache.runner, "poll_s", BUSY_POLL_S) if poll_s is None else poll_s) or BUSY_POLL_S
     pending, done = list(jobs), set()
     known = {j.id for j in jobs}
     busy_logged: set = set()
+    passed: set = set()  # held elsewhere, passed over since the last job finished or the last poll
+    running: dict[Future, Job] = {}
+    pool = ThreadPoolExecutor(parallel, thread_name_prefix="stage") if parallel > 1 else None
+    if cache.runner is not None and hasattr(cache.runner, "expect"):
+        cache.runner.expect(len(jobs))  # the progress lines' count of what is left
     previous, cache.wait = cache.wait, False
     try:
         while pending:
-            ready = [j for j in pending if all(d in done or d not in known for d in j.deps)]
-            if not ready:
-                raise RuntimeError(f"stages {[j.id for j in pending]} wait on inputs no job makes")
-            for j in ready:
+            started = {j.id for j in running.values()}
+            ready = [
+                j for j in pending
+                if j.id not in started and j.id not in passed
+                and all(d in done or d not in known for d in j.deps)
+            ]  # fmt: skip
+            if not ready and not running:
+                if not passed:
+                    raise RuntimeError(f"stages {[j.id for j in pending]} wait on inputs no job makes")
+                time.sleep(poll)  # everything ready is held elsewhere: look again
+                passed.clear()
+                continue
+            for j in ready[: parallel - len(running)]:
+                running[_start(pool, j)] = j
+                if pool is None:
+                    break  # one at a time: its outcome decides what comes next
+            finished, _ = wait(running, timeout=poll if passed else None, return_when=FIRST_COMPLETED)
+            if not finished:  # a poll went by with stages held elsewhere: look at them again
+                passed.clear()
+            for fut in finished:
+                j = running.pop(fut)
                 try:
-                    j.run()
+                    fut.result()
                 except StageBusy as e:
+                    passed.add(j.id)
                     if j.id not in busy_logged:
                         log.info("stage %s is running in another process; going on with the next one", e)
                         busy_logged.add(j.id)
                     continue
                 pending.remove(j)
                 done.add(j.id)
-                break  # from the top: an earlier job of this order may have become ready
-            else:
-                time.sleep(BUSY_POLL_S)  # everything ready is held elsewhere: look again
+                passed.clear()  # from the top: an earlier job of this order may have become ready
     finally:
         cache.wait = previous
+        if pool is not None:
+            # a failure leaves the other jobs' threads waiting on their tasks: they end with the Ray
+            # session (the command exits), each stage resumable where its task stopped
+            pool.shutdown(wait=not running, cancel_futures=True)
+
+
+def _start(pool: ThreadPoolExecutor | None, job: Job) -> Future:
+    """``job.run()`` in a thread of ``pool``, or (no pool) here and now, as a finished future."""
+    if pool is not None:
+        return pool.submit(job.run)
+    fut: Future = Future()
+    try:
+        job.run()
+    except StageBusy as e:
+        fut.set_exception(e)
+    else:
+        fut.set_result(None)
+    return fut
 
 
 def plan_markdown(events: list[dict]) -> str:

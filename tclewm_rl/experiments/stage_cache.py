@@ -15,6 +15,12 @@ One process runs a stage at a time: an exclusive ``flock`` on ``<stage dir>/.loc
 ``StageCache(wait=False)`` gets :class:`StageBusy` and goes on with another stage
 (:mod:`tclewm_rl.experiments.scheduler`).
 
+Where a stage's work runs is the cache's ``runner``: None computes it in this process
+(:func:`compute_stage`); :class:`tclewm_rl.experiments.ray_runner.RayStageRunner` computes it in a
+Ray task on some node of a cluster, which calls the same :func:`compute_stage` there. Either way the
+lock is held by the process that asked for the stage, and ``done.json`` is written last by the
+process that computed it.
+
 A cached record is checked before it is used (:func:`read_record`): the paths of its outputs must lie
 under ``out``, so a ``done.json`` edited or copied from elsewhere cannot point the comparison at a
 dataset or checkpoint outside it.
@@ -55,8 +61,10 @@ __all__ = [
     "StageBusy",
     "StageCache",
     "StageLock",
+    "compute_stage",
     "stage_key",
     "is_restored",
+    "read_attempts",
     "read_record",
     "stage_machines",
     "write_json_atomic",
@@ -236,21 +244,32 @@ def _attempt_left_files(d: Path) -> bool:
     )
 
 
-class _AttemptClock:
-    """The seconds of this attempt at a stage, written to ``d/.attempts.json`` every ``HEARTBEAT_S``
-    (and at the end) beside those of earlier attempts, so that a stage resumed after a stop reports
-    the time of all its attempts (a stopped one to within a heartbeat), not only of the last."""
+def read_attempts(d: Path) -> dict[str, float]:
+    """The attempts at the stage in directory ``d`` so far: ``{name: seconds}`` in the order they
+    began, a name being ``<UTC start>/<where>/<pid>/<index>`` (``where``: the Ray node under
+    ``--ray``, else the host). Empty when none began."""
+    try:
+        return {str(k): float(v) for k, v in read_json(d / ATTEMPTS_NAME, shape=Each((int, float))).items()}
+    except (FileNotFoundError, ValueError):  # none yet, or a damaged clock file
+        return {}
 
-    def __init__(self, d: Path):
+
+class _AttemptClock:
+    """The seconds of this attempt at a stage, written to ``d/.attempts.json`` when it begins, every
+    ``HEARTBEAT_S`` and at the end, beside those of earlier attempts, so that a stage resumed after a
+    stop reports the time of all its attempts (a stopped one to within a heartbeat), not only of the
+    last, and a stage running elsewhere (another node) shows where it began."""
+
+    def __init__(self, d: Path, where: str = ""):
+        import socket
         import threading
 
         self.path = d / ATTEMPTS_NAME
-        try:
-            self.earlier = {k: float(v) for k, v in read_json(self.path, shape=Each((int, float))).items()}
-        except (FileNotFoundError, ValueError):  # a damaged clock file: this attempt's seconds only
-            self.earlier = {}
-        self.name = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) + f"/{os.getpid()}/{len(self.earlier)}"
+        self.earlier = read_attempts(d)  # a damaged clock file: this attempt's seconds only
+        start = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        self.name = f"{start}/{where or socket.gethostname()}/{os.getpid()}/{len(self.earlier)}"
         self.t0 = time.perf_counter()
+        self._write()  # at once: who runs the stage is known before its first heartbeat
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, name="stage-attempt-clock", daemon=True)
         self._thread.start()
@@ -298,17 +317,31 @@ class StageCache:
     """
 
     def __init__(
-        self, root: str | os.PathLike, *, device: str = "cpu", plan: bool = False, wait: bool = True
+        self,
+        root: str | os.PathLike,
+        *,
+        device: str = "cpu",
+        plan: bool = False,
+        wait: bool = True,
+        runner: Callable[..., tuple[dict, bool]] | None = None,
     ):
         self.root = Path(root)
         self.device = device
         self.plan = plan  # only list the stages: an unfinished one is not run (see ``run``)
         self.wait = wait  # False: a stage another process runs raises StageBusy instead of waiting
+        # where a stage's work runs: None in this process (compute_stage), else runner(cache, stage, key,
+        # config, in_keys, work, d, label) -> (record, resumed), e.g. a Ray task (experiments.ray_runner)
+        self.runner = runner
         self.stages = self.root / "stages"
         self.events: list[dict] = []
         # every stage this cache was asked for, by directory name: its kind, key, label, input keys
         # and status (the graph an archive closes over, tclewm_rl.experiments.archive)
         self.graph: dict[str, dict] = {}
+
+    def __getstate__(self) -> dict:
+        # what a stage's work takes along to the process that computes it (a Ray task, pickled with
+        # it): the directories, not this process's runner, its lock-holding threads or its events
+        return {**self.__dict__, "runner": None, "events": [], "graph": {}}
 
     def path(self, stage: str, key: str) -> Path:
         return self.stages / f"{stage}-{key}"
@@ -377,30 +410,10 @@ class StageCache:
         return None
 
     def _run_locked(self, stage, key, config, in_keys, work, d: Path, done: Path, label: str) -> dict:
-        resumed = _attempt_left_files(d)
-        write_json_atomic(
-            d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys}
-        )
-        log.info("stage %s-%s (%s): %s", stage, key, label or "-", "resuming" if resumed else "running")
-        clock = _AttemptClock(d)
-        try:
-            outputs = work(d, resumed)
-        finally:
-            attempts = clock.stop()
-        rec = {
-            "stage": stage,
-            "key": key,
-            "label": label,
-            "config": dict(config),
-            "inputs": in_keys,
-            "outputs": outputs,
-            # every attempt's wall time (a stopped one's to within HEARTBEAT_S), and their sum
-            "seconds": round(sum(attempts.values()), 2),
-            "attempt_seconds": list(attempts.values()),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "machine": machine_info(self.device),  # what "seconds" was measured on
-        }
-        write_json_atomic(done, rec)  # last act of the stage: its presence means "finished"
+        if self.runner is None:
+            rec, resumed = compute_stage(self.root, self.device, stage, key, config, in_keys, work, d, label)
+        else:  # elsewhere (a Ray task), by the same compute_stage; this process keeps the lock meanwhile
+            rec, resumed = self.runner(self, stage, key, config, in_keys, work, d, label)
         return self._event({**rec, "dir": str(d), "status": "resumed" if resumed else "ran"}, label)
 
     def _event(self, rec: dict, label: str) -> dict:
@@ -430,6 +443,57 @@ class StageCache:
         if rec["status"] == "cached":
             log.info("stage %s-%s (%s): cached", rec["stage"], rec["key"], label or "-")
         return rec
+
+
+def compute_stage(
+    root: Path,
+    device: str,
+    stage: str,
+    key: str,
+    config,
+    in_keys,
+    work,
+    d: Path,
+    label: str,
+    *,
+    where: str = "",
+) -> tuple[dict, bool]:
+    """Compute one stage in directory ``d`` (its lock held by whoever asked for it): ``work(d,
+    resumed)``, then ``done.json`` as the very last act. Returns ``(record, resumed)``.
+
+    Run again after an attempt that died (a Ray task retried on another node), it never trusts what
+    that attempt left: a ``done.json`` of this key means the attempt finished and only its answer was
+    lost, so its record is returned; anything else is an unfinished stage, resumed by the stage's own
+    mechanism (``resumed`` True) or started over. ``where`` names the machine in the attempt's name.
+    """
+    done = d / DONE_NAME
+    if done.exists():  # a finished attempt whose answer was lost (its node died after the marker)
+        rec = read_record(done, Path(root))
+        if rec.get("key") == key:
+            return rec, False
+    resumed = _attempt_left_files(d)
+    write_json_atomic(d / "config.json", {"stage": stage, "key": key, "config": config, "inputs": in_keys})
+    log.info("stage %s-%s (%s): %s", stage, key, label or "-", "resuming" if resumed else "running")
+    clock = _AttemptClock(d, where)
+    try:
+        outputs = work(d, resumed)
+    finally:
+        attempts = clock.stop()
+    rec = {
+        "stage": stage,
+        "key": key,
+        "label": label,
+        "config": dict(config),
+        "inputs": in_keys,
+        "outputs": outputs,
+        # every attempt's wall time (a stopped one's to within HEARTBEAT_S), and their sum
+        "seconds": round(sum(attempts.values()), 2),
+        "attempt_seconds": list(attempts.values()),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": machine_info(device),  # what "seconds" was measured on (the node that computed it)
+    }
+    write_json_atomic(done, rec)  # last act of the stage: its presence means "finished"
+    return rec, resumed
 
 
 def stage_machines(records) -> dict[str, int]:
