@@ -56,6 +56,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -655,6 +656,9 @@ def run_comparison(cfg: CompareConfig) -> dict[str, Any]:
     if cfg.ray is not None and not cfg.plan:  # every stage a Ray task (a plan runs nothing)
         from tclewm_rl.experiments.ray_runner import ray_stage_runner
 
+        # the records' and stages' paths as every node sees them (a task's working directory is not
+        # this command's)
+        cfg = dataclasses.replace(cfg, out=os.path.abspath(cfg.out))
         runner = ray_stage_runner(cfg.ray, cfg)
     with runner as run_stage:
         # A stage that must run may read a restored stage's files, which an archive does not keep: move

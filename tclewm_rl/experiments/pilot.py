@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -204,6 +205,8 @@ def run_pilot(cfg: PilotConfig) -> dict[str, Any]:
         return _run_pilot(cfg, StageCache(cfg.out, device=cfg.device))
     from tclewm_rl.experiments.ray_runner import ray_stage_runner
 
+    # the records' and stages' paths as every node sees them (a task's working directory is not ours)
+    cfg = dataclasses.replace(cfg, out=os.path.abspath(cfg.out))
     with ray_stage_runner(cfg.ray, cfg) as runner:  # every stage a Ray task
         return _run_pilot(cfg, StageCache(cfg.out, device=cfg.device, runner=runner))
 

@@ -61,12 +61,16 @@ __all__ = [
 RAY_INSTALL = "pip install 'tclewm-rl[ray]'"
 MAX_RETRIES = 5  # resubmissions of a task whose node or worker died (system failures only)
 POLL_S = 5.0  # how often a driver looks again at stages another process holds (the scheduler's poll)
-MONITOR_S = 1.0  # how often the driver reads the attempts of the stages it has sent out
+MONITOR_S = 2.0  # how often the driver reads the attempts of the stages it has sent out
 PARALLEL = 512  # stages in flight at once (one waiting thread each); the cluster queues the rest
-# stages that train or run a network: a whole GPU each under --device cuda
+# stages that train or run a network: a GPU each under --device cuda
 GPU_STAGES = frozenset({"wm", "bc", "latentplan", "analyze", "objpose"})
-# an evaluation steps CPU envs and runs its BC policy on the device: a share of a GPU under cuda
-EVAL_GPU_SHARE = 0.25
+# An evaluation steps CPU envs and runs its BC policy on the device: under cuda it needs a share of
+# a GPU (a task asking for none sees every GPU, unaccounted). The GPU stages ask for 0.9 of one, not
+# all of it, so that an evaluation's policy (0.1) runs beside a training on the same GPU: otherwise
+# every evaluation would wait for a GPU no stage trains on, behind all the training.
+GPU_SHARE = 0.9
+EVAL_GPU_SHARE = 0.1
 
 
 class RayMissingError(TclewmError, ValueError):
@@ -89,14 +93,15 @@ def stage_resources(
     """What a stage's Ray task asks for: ``{"num_cpus", "num_gpus"}``.
 
     A collection asks for a CPU per env worker (``--collect-workers``), an evaluation for a CPU per
-    env worker per task (``--eval-workers``, at least ``--threads``) and, with ``gpu``, a share of a
+    env worker per task (``--eval-workers``, at least ``--threads``) and, with ``gpu``, a tenth of a
     GPU for its policy; the world-model and BC training, the analyses and the planning ask for
     ``--threads`` CPUs (at least 1: Ray sets the task's ``OMP_NUM_THREADS`` to it) and, with ``gpu``,
-    one whole GPU; everything else (the report, the all-suites union) for one CPU.
+    0.9 of a GPU (no two of them share one; an evaluation may join); everything else (the report, the
+    all-suites union) for one CPU.
 
     Examples:
         >>> stage_resources("wm", gpu=True)
-        {'num_cpus': 1, 'num_gpus': 1}
+        {'num_cpus': 1, 'num_gpus': 0.9}
         >>> stage_resources("collect", gpu=True, collect_workers=4)
         {'num_cpus': 4, 'num_gpus': 0}
         >>> stage_resources("eval", gpu=False, eval_workers=2)
@@ -108,7 +113,7 @@ def stage_resources(
     if stage == "eval":
         return {"num_cpus": max(int(eval_workers), cpus), "num_gpus": EVAL_GPU_SHARE if gpu else 0}
     if stage in GPU_STAGES:
-        return {"num_cpus": cpus, "num_gpus": 1 if gpu else 0}
+        return {"num_cpus": cpus, "num_gpus": GPU_SHARE if gpu else 0}
     return {"num_cpus": 1, "num_gpus": 0}
 
 
