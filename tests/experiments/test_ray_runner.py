@@ -213,9 +213,11 @@ PILOT_NOT_RESULTS = {"seconds", "stage_seconds", "machines"}
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # two pilots: 8 min on the shared 2-core machine; the CI runs the comparison's test
 def test_the_pilot_on_a_local_ray_is_the_pilot_without_it(tmp_path, cli_args):
     """``pilot_budget.py --ray`` (no address: a local Ray) runs each stage as a Ray task and chooses
-    from the same stages and rollouts as the pilot without Ray."""
+    from the same stages and rollouts as the pilot without Ray (its stage graph per budget is the
+    one ``tests/experiments/test_pilot.py`` runs without Ray)."""
     pytest.importorskip("ray")
     rows = {}
     for name, extra in (("one", []), ("ray", ["--ray"])):
