@@ -171,14 +171,10 @@ class RayStageRunner:
 
         name = f"{stage}-{key}"
         res = self.needs(stage)
+        earlier = set(read_attempts(d))  # of commands before this one (a stage resumed)
         with self._lock:
             self._cache = cache
-            self._inflight[name] = {
-                "label": label,
-                "dir": Path(d),
-                "seen": set(read_attempts(d)),
-                "node": None,
-            }
+            self._inflight[name] = {"label": label, "dir": Path(d), "seen": set(earlier), "node": None}
         asks = " and ".join(f"{v:g} {k[4:-1].upper()}" for k, v in res.items() if v)
         self._line(name, label, f"queued, asks for {asks}")
         ref = self._task.options(**res, name=f"{stage}:{label or key}").remote(
@@ -192,10 +188,10 @@ class RayStageRunner:
             raise (e.cause if isinstance(e.cause, Exception) else e) from None
         finally:
             with self._lock:
-                info = self._inflight.pop(name, None)
-        retried = len(read_attempts(d)) - len(info["seen"]) if info else 0
+                self._inflight.pop(name, None)
+        attempts = len(set(read_attempts(d)) - earlier)  # this command's: more than one after a node died
         what = f"{'resumed and ' if resumed else ''}done on {where} in {float(rec.get('seconds') or 0):.1f} s"
-        self._line(name, label, what + (f" ({retried} attempts)" if retried > 1 else ""), finished=1)
+        self._line(name, label, what + (f" ({attempts} attempts)" if attempts > 1 else ""), finished=1)
         return rec, resumed
 
     def _line(self, name: str, label: str, what: str, *, finished: int = 0) -> None:
