@@ -310,6 +310,9 @@ def setup_logging(level: int = logging.INFO) -> None:
         datefmt="%H:%M:%S",
         stream=sys.stderr,
     )
+    # basicConfig does nothing where an import already gave the root logger a handler (absl's, when
+    # parsing imported dm_control to check --tasks): set the level anyway, or every INFO line is lost
+    logging.getLogger().setLevel(level)
 
 
 def without_option(argv: list[str], option: str) -> list[str]:
