@@ -140,6 +140,14 @@ def _declared() -> tuple[set[str], set[str]]:
     return {name(r) for r in project["dependencies"]}, extras
 
 
+# Installed beside the declared dependencies, not through them, each for its reason; imported only
+# where used (inside a function), never at module level.
+INSTALLED_APART = {
+    "metaworld": "its mujoco==3.3.0 pin conflicts with ours: scripts/setup.sh installs it with --no-deps "
+    "after the [metaworld] extra (pyproject.toml, docs/metaworld.md)",
+}
+
+
 def test_every_imported_package_is_a_declared_dependency():
     core, extras = _declared()
     dists = packages_distributions()  # module name -> the installed distributions that provide it
@@ -148,6 +156,8 @@ def test_every_imported_package_is_a_declared_dependency():
     for path in sorted([*ROOT.glob("tclewm_rl/**/*.py"), *ROOT.glob("examples/*.py")]):
         for module, top in _imports(path).items():
             if module in sys.stdlib_module_names or module in local or module == "__future__":
+                continue
+            if module in INSTALLED_APART and not top:
                 continue
             provided = {d.lower().replace("_", "-") for d in dists.get(module, [module])}
             allowed = core if top else core | extras
