@@ -187,6 +187,9 @@ class RayStageRunner:
             log.debug("the task's traceback: %s", e)
             raise (e.cause if isinstance(e.cause, Exception) else e) from None
         finally:
+            info = self._inflight.get(name)
+            if info is not None:  # attempts begun and ended between two looks of the monitor
+                self._note_attempts(name, info)
             with self._lock:
                 self._inflight.pop(name, None)
         attempts = len(set(read_attempts(d)) - earlier)  # this command's: more than one after a node died
@@ -211,16 +214,20 @@ class RayStageRunner:
             with self._lock:
                 items = list(self._inflight.items())
             for name, info in items:
-                for attempt in read_attempts(info["dir"]):
-                    if attempt in info["seen"]:
-                        continue
-                    node = attempt.split("/")[1] if attempt.count("/") >= 3 else "?"
-                    earlier = info["node"]
-                    with self._lock:
-                        info["seen"].add(attempt)
-                        info["node"] = node
-                    again = f" (again: its attempt on {earlier} ended with its node)" if earlier else ""
-                    self._line(name, info["label"], f"running on {node}{again}")
+                self._note_attempts(name, info)
+
+    def _note_attempts(self, name: str, info: dict[str, Any]) -> None:
+        """One line per attempt at stage ``name`` not seen yet: where it began (again, after a node died)."""
+        for attempt in read_attempts(info["dir"]):
+            if attempt in info["seen"]:
+                continue
+            node = attempt.split("/")[1] if attempt.count("/") >= 3 else "?"
+            earlier = info["node"]
+            with self._lock:
+                info["seen"].add(attempt)
+                info["node"] = node
+            again = f" (again: its attempt on {earlier} ended with its node)" if earlier else ""
+            self._line(name, info["label"], f"running on {node}{again}")
 
     def close(self) -> None:
         self._stop.set()
