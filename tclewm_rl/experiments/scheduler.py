@@ -167,7 +167,9 @@ def _time_left(events: list[dict]) -> str | None:
     if not left:
         return None
     known = [k for k in left if k in done]
-    refs = [(e["stage"], stage_seconds(e["stage"], e.get("config") or {}))
+    # a stage without its config (an event of an older plan) has no reference estimate: "no estimate
+    # yet", rather than the near-zero time of an empty config
+    refs = [(e["stage"], stage_seconds(e["stage"], e["config"]) if e.get("config") else None)
             for e in events if e["status"] != "cached" and e["stage"] not in done]  # fmt: skip
     unknown = collections.Counter(k for k, sec in refs if sec is None)
     parts = []
