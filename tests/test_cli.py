@@ -79,5 +79,7 @@ def test_every_example_ends_through_the_shared_front_door():
     assert scripts
     for f in scripts:
         text = f.read_text()
-        imports_run = re.search(r"^from tclewm_rl\.cli import [^\n]*\brun\b", text, re.M)
+        # one line, or a parenthesised list over several (as ruff wraps a long one)
+        imported = re.search(r"^from tclewm_rl\.cli import (\([^)]*\)|[^\n]*)", text, re.M)
+        imports_run = imported and re.search(r"\brun\b", imported.group(1))
         assert imports_run and 'if __name__ == "__main__":\n    run(main)' in text, f

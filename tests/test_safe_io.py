@@ -32,6 +32,9 @@ _LOADING_MODULES = {"torch", "pickle", "np", "numpy", "marshal", "yaml", "dill",
 _LOADING_METHODS = {"load_memmap", "load_memmap_", "memmap_refresh_", "read_pickle", "unsafe_load", "loads",
                     "read_table", "read_parquet", "ParquetFile", "ParquetDataset", "open_file", "open_stream",
                     "read_feather", "load_state_dict_from_url"}  # fmt: skip
+# Calls named load that read no file of a user's: dm_control's suite.load(domain, task) builds a task from
+# the package's own model files.
+_NOT_READERS = {"suite.load"}
 _PICKLE_MODULES = {"pickle", "cPickle", "dill", "cloudpickle", "shelve", "marshal", "joblib", "_pickle"}
 
 
@@ -45,7 +48,9 @@ def deserialising_calls(source: str) -> list[str]:
             f = node.func
             if isinstance(f, ast.Attribute):
                 owner = f.value.attr if isinstance(f.value, ast.Attribute) else getattr(f.value, "id", "")
-                if (
+                if f"{owner}.{f.attr}" in _NOT_READERS:
+                    pass
+                elif (
                     f.attr in ("load", "loads")
                     and owner != "json"
                     and (owner in _LOADING_MODULES or f.attr == "load")

@@ -385,7 +385,7 @@ def _difference_rows(axd, comps, display, cols, col_names, many) -> None:
     extra = ["per task: Δ of the means only (no interval on 2 seeds)"] if many else []
     if tested == "avg":
         extra.append("p on the averages only")
-    axd.set_title("\n".join(["Δ with 95 % intervals and p", what, "; ".join(extra)]).strip(), fontsize=9)
+    axd.set_title("\n".join(["Δ with 95 % intervals and p", what, *extra]), fontsize=9)  # a line each: fits
     axd.grid(axis="x", alpha=0.3)
     handles = [Line2D([], [], color=colors[i], lw=4) for i in range(len(comps))]
     names = [
